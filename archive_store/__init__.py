@@ -1,0 +1,1 @@
+"""The MAP-Elites container as a library: tessellations, insert, select, metrics, journal."""

@@ -1,0 +1,143 @@
+"""The evaluator pool: W Ray actors, each with a compiled rollout, sharing out a batch of policies.
+
+Results come back in order; transitions stay in Ray's object store and are handed on as object
+references (the learner fetches them, the caller never has to). A worker that dies mid-batch is
+restarted by Ray and its share re-run on the new process, so a batch is never lost or half-counted.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+from typing import Any
+
+import jax
+import numpy as np
+import ray
+
+from evaluators.compilation_cache import enable_compilation_cache
+from evaluators.rollout import Evaluation, EvaluatorConfig, Transitions, build_evaluator, policy_keys
+
+
+class EvaluatorWorker:
+    """One evaluator process: builds the rollout once and compiles it once per batch shape."""
+
+    def __init__(self, config: EvaluatorConfig, cache_dir: str | None = None):
+        enable_compilation_cache(cache_dir)
+        self.config = config
+        self.evaluator = build_evaluator(config)
+
+    @ray.method(num_returns=2)
+    def evaluate(self, genotypes: np.ndarray, keys: np.ndarray) -> tuple[Evaluation, Transitions]:
+        """Roll out `genotypes` with per-policy `keys`; both results are host arrays."""
+        return jax.device_get(self.evaluator(genotypes, keys))
+
+    def warmup(self, batch_size: int) -> float:
+        """Compile (or load from the cache) the rollout for `batch_size`; returns the seconds it took."""
+        start = time.perf_counter()
+        genotypes = np.zeros((batch_size, self.evaluator.genotype_size), np.float32)
+        jax.block_until_ready(self.evaluator(genotypes, policy_keys(jax.random.PRNGKey(0), batch_size)))
+        return time.perf_counter() - start
+
+    def pid(self) -> int:
+        return os.getpid()
+
+    def device(self) -> str:
+        return str(jax.devices()[0])
+
+
+class EvaluatorPoolError(RuntimeError):
+    """A share of a batch could not be evaluated even after the worker's restarts."""
+
+
+@dataclasses.dataclass
+class PoolResult:
+    """A batch's evaluation, in the order of its genotypes, and its transitions in the object store."""
+
+    evaluation: Evaluation
+    transitions: list[ray.ObjectRef]  # one `Transitions` per worker share, in batch order
+    shares: list[int]  # the number of policies in each share
+
+
+class EvaluatorPool:
+    """W evaluator workers on the current Ray cluster (call `ray.init` or `start_local_ray` first).
+
+    `gpus_per_worker=None` shares the cluster's GPUs out evenly (fractions when W exceeds them) and
+    runs on the CPU when there are none.
+    """
+
+    def __init__(self, config: EvaluatorConfig, num_workers: int = 1, gpus_per_worker: float | None = None,
+                 cpus_per_worker: float = 1.0, max_restarts: int = 3, cache_dir: str | None = None):
+        if num_workers < 1:
+            raise ValueError(f"num_workers must be >= 1, got {num_workers}")
+        if not ray.is_initialized():
+            raise RuntimeError("EvaluatorPool needs a running Ray: call services.ray_runtime.start_local_ray() "
+                               "or ray.init(address=...) first")
+        if gpus_per_worker is None:
+            total_gpus = ray.cluster_resources().get("GPU", 0.0)
+            gpus_per_worker = min(1.0, total_gpus / num_workers) if total_gpus else 0.0
+        self.config = config
+        self.num_workers = num_workers
+        self.gpus_per_worker = gpus_per_worker
+        self.evaluator = build_evaluator(config)  # local and never compiled: checks batches, tells sizes
+        env_vars = {"XLA_PYTHON_CLIENT_PREALLOCATE": "false"}
+        if gpus_per_worker == 0:
+            env_vars["JAX_PLATFORMS"] = "cpu"
+        actor = ray.remote(EvaluatorWorker).options(
+            num_cpus=cpus_per_worker, num_gpus=gpus_per_worker, max_restarts=max_restarts,
+            max_task_retries=max_restarts, runtime_env={"env_vars": env_vars})
+        self._workers = [actor.remote(config, cache_dir) for _ in range(num_workers)]
+
+    @property
+    def genotype_size(self) -> int:
+        return self.evaluator.genotype_size
+
+    def split(self, batch_size: int) -> list[int]:
+        """Share sizes: as even as possible, empty shares dropped."""
+        return [len(s) for s in np.array_split(np.arange(batch_size), self.num_workers) if len(s)]
+
+    def evaluate(self, genotypes: np.ndarray, key: jax.Array) -> PoolResult:
+        """Evaluate a [B, genotype_size] float32 batch; the same `key` gives the same result."""
+        self.evaluator.check_genotypes(genotypes)
+        keys = policy_keys(key, len(genotypes))
+        shares = self.split(len(genotypes))
+        bounds = np.cumsum([0] + shares)
+        scores, transitions = [], []
+        for worker, lo, hi in zip(self._workers, bounds[:-1], bounds[1:]):
+            score_ref, transitions_ref = worker.evaluate.remote(genotypes[lo:hi], keys[lo:hi])
+            scores.append(score_ref)
+            transitions.append(transitions_ref)
+        try:
+            parts: list[Evaluation] = ray.get(scores)
+        except ray.exceptions.RayActorError as err:
+            raise EvaluatorPoolError(f"an evaluator worker died more often than its restarts allow: {err}") from err
+        evaluation = Evaluation(*(np.concatenate(field) for field in zip(*parts)))
+        return PoolResult(evaluation, transitions, shares)
+
+    def warmup(self, batch_size: int) -> list[float]:
+        """Compile every worker's rollout for its share of `batch_size`; seconds per worker."""
+        return ray.get([w.warmup.remote(n) for w, n in zip(self._workers, self.split(batch_size))])
+
+    def worker_pids(self) -> list[int]:
+        return ray.get([w.pid.remote() for w in self._workers])
+
+    def worker_devices(self) -> list[str]:
+        return ray.get([w.device.remote() for w in self._workers])
+
+    def shutdown(self) -> None:
+        for worker in self._workers:
+            ray.kill(worker)
+        self._workers = []
+
+    def __enter__(self) -> EvaluatorPool:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.shutdown()
+
+
+def gather_transitions(result: PoolResult) -> Transitions:
+    """Fetch a batch's transitions from the object store into one `Transitions` (batch order)."""
+    parts: list[Transitions] = ray.get(result.transitions)
+    return Transitions(*(np.concatenate(field) for field in zip(*parts)))

@@ -1,0 +1,174 @@
+"""The batched rollout: B policies (flat genotypes) for T steps in one jitted, vmapped `lax.scan`."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from evaluators.tasks import TASKS, SolverSettings, Task, make_task
+from learner.networks import PolicyNetwork, PolicySpec
+
+
+class Evaluation(NamedTuple):
+    """Fitness (sum of rewards up to termination) and descriptor (feet-contact fractions) per policy."""
+
+    fitness: np.ndarray  # [B] float32
+    descriptors: np.ndarray  # [B, D] float32 in [0, 1]
+
+
+class Transitions(NamedTuple):
+    """A batch of episodes, batch-major and compact: `obs[:, t + 1]` is the next observation of step t.
+
+    Steps after a termination are padding: `valid` is False there and their entries are zero.
+    """
+
+    obs: np.ndarray  # [B, T + 1, O] float32
+    actions: np.ndarray  # [B, T, A] float32, in [-1, 1]
+    rewards: np.ndarray  # [B, T] float32
+    terminations: np.ndarray  # [B, T] bool: the robot fell at this step
+    truncations: np.ndarray  # [B, T] bool: the episode was cut at T while alive
+    valid: np.ndarray  # [B, T] bool: the step happened (no termination before it)
+
+    @property
+    def num_steps(self) -> int:
+        """Number of real (valid) environment steps."""
+        return int(np.sum(self.valid))
+
+    def flat(self) -> dict[str, np.ndarray]:
+        """The valid transitions as rows: obs, actions, rewards, next_obs, terminations, truncations."""
+        valid = np.asarray(self.valid)
+        obs = np.asarray(self.obs)
+        return {
+            "obs": obs[:, :-1][valid],
+            "actions": np.asarray(self.actions)[valid],
+            "rewards": np.asarray(self.rewards)[valid],
+            "next_obs": obs[:, 1:][valid],
+            "terminations": np.asarray(self.terminations)[valid],
+            "truncations": np.asarray(self.truncations)[valid],
+        }
+
+
+RolloutFn = Callable[[jax.Array, jax.Array], tuple[Evaluation, Transitions]]
+
+
+def make_rollout(task: Task, policy: PolicyNetwork, episode_length: int, stochastic: bool = False) -> RolloutFn:
+    """Jitted `rollout(genotypes [B, G] float32, keys [B, 2] uint32) -> (Evaluation, Transitions)`.
+
+    Each policy's episode depends only on its genotype and its key, so results do not depend on how a
+    batch is split. `stochastic` samples Gaussian-head actions (SAC policies); otherwise actions are
+    the policy's mean.
+    """
+    if episode_length < 1:
+        raise ValueError(f"episode_length must be >= 1, got {episode_length}")
+
+    def episode(genotype: jax.Array, key: jax.Array):
+        params = policy.unravel(genotype)
+        reset_key, action_key = jax.random.split(key)
+        data = task.reset(reset_key)
+        obs0 = task.observe(data)
+
+        def env_step(carry, t):
+            data, obs, alive = carry
+            act_key = jax.random.fold_in(action_key, t) if stochastic else None
+            action = policy.act(params, obs, act_key)
+            data, out = task.step(data, action)
+            valid = alive
+            record = (jnp.where(valid, action, 0.0), jnp.where(valid, out.obs, 0.0),
+                      jnp.where(valid, out.reward, 0.0), out.terminated & valid, valid,
+                      out.feet_contact & valid)
+            return (data, out.obs, alive & ~out.terminated), record
+
+        (_, _, alive_at_end), (actions, next_obs, rewards, terminations, valid, contacts) = jax.lax.scan(
+            env_step, (data, obs0, jnp.ones((), bool)), jnp.arange(episode_length))
+        steps = jnp.maximum(jnp.sum(valid), 1)
+        evaluation = Evaluation(
+            fitness=jnp.sum(rewards),
+            descriptors=jnp.sum(contacts, axis=0, dtype=jnp.float32) / steps,
+        )
+        truncations = jnp.zeros((episode_length,), bool).at[-1].set(alive_at_end)
+        transitions = Transitions(
+            obs=jnp.concatenate([obs0[None], next_obs]), actions=actions, rewards=rewards,
+            terminations=terminations, truncations=truncations, valid=valid,
+        )
+        return evaluation, transitions
+
+    return jax.jit(jax.vmap(episode))
+
+
+class BatchEvaluator:
+    """A task, a policy network and an episode length, with the rollout compiled once per batch shape.
+
+    Calls are validated at this edge: genotypes must be a [B, genotype_size] float32 array.
+    """
+
+    def __init__(self, task: Task, policy: PolicyNetwork, episode_length: int, stochastic: bool = False):
+        if (policy.obs_size, policy.action_size) != (task.obs_size, task.action_size):
+            raise ValueError(
+                f"policy sizes (obs {policy.obs_size}, action {policy.action_size}) do not match task "
+                f"{task.name} (obs {task.obs_size}, action {task.action_size})")
+        self.task = task
+        self.policy = policy
+        self.episode_length = int(episode_length)
+        self._rollout = make_rollout(task, policy, self.episode_length, stochastic)
+
+    @property
+    def genotype_size(self) -> int:
+        return self.policy.genotype_size
+
+    def check_genotypes(self, genotypes) -> None:
+        """Raise ValueError unless `genotypes` is a [B, genotype_size] float32 array with B >= 1."""
+        expected = self.genotype_size
+        dtype = getattr(genotypes, "dtype", None)
+        shape = tuple(getattr(genotypes, "shape", ()))
+        if dtype != np.float32:
+            raise ValueError(f"genotypes must be float32 of shape [B, {expected}], got dtype {dtype}")
+        if len(shape) != 2 or shape[1] != expected or shape[0] < 1:
+            raise ValueError(
+                f"genotypes must have shape [B, {expected}] (genotype length {expected} for task "
+                f"{self.task.name} and policy {list(self.policy.spec.hidden_sizes)}), got {list(shape)}")
+
+    def __call__(self, genotypes, keys) -> tuple[Evaluation, Transitions]:
+        """Evaluate on the device; returns device arrays (no host transfer)."""
+        self.check_genotypes(genotypes)
+        keys = jnp.asarray(keys)
+        if keys.shape != (genotypes.shape[0], 2) or keys.dtype != jnp.uint32:
+            raise ValueError(f"keys must be uint32 of shape [{genotypes.shape[0]}, 2], got "
+                             f"{keys.dtype} {list(keys.shape)}")
+        return self._rollout(jnp.asarray(genotypes), keys)
+
+    def evaluate(self, genotypes, key: jax.Array) -> tuple[Evaluation, Transitions]:
+        """Evaluate with per-policy keys split from one key; returns host (numpy) arrays."""
+        return jax.device_get(self(genotypes, policy_keys(key, len(genotypes))))
+
+
+def policy_keys(key: jax.Array, n: int) -> np.ndarray:
+    """The [n, 2] uint32 per-policy keys of a batch (the pool splits these, so results match)."""
+    return np.asarray(jax.random.split(key, n), dtype=np.uint32)
+
+
+@dataclasses.dataclass(frozen=True)
+class EvaluatorConfig:
+    """Everything that fixes a compiled rollout but the batch size."""
+
+    task: str
+    episode_length: int = 1000
+    policy: PolicySpec = PolicySpec()
+    stochastic: bool = False
+    solver: SolverSettings = SolverSettings()
+
+    def __post_init__(self) -> None:
+        if self.task not in TASKS:
+            raise ValueError(f"task must be one of {list(TASKS)}, got {self.task!r}")
+        if int(self.episode_length) < 1:
+            raise ValueError(f"episode_length must be >= 1, got {self.episode_length}")
+
+
+def build_evaluator(config: EvaluatorConfig) -> BatchEvaluator:
+    """The task's batch evaluator for `config` (loads the model; compiles lazily per batch shape)."""
+    task = make_task(config.task, config.solver)
+    policy = PolicyNetwork(config.policy, task.obs_size, task.action_size)
+    return BatchEvaluator(task, policy, config.episode_length, config.stochastic)

@@ -1,0 +1,119 @@
+"""Policy networks, defined once: the learner trains them and the evaluators unravel genotypes into them.
+
+A genotype is the flat float32 vector of a policy's parameters (`jax.flatten_util.ravel_pytree` order).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Callable, Literal
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.flatten_util import ravel_pytree
+
+ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
+    "tanh": jnp.tanh,
+    "relu": jax.nn.relu,
+    "elu": jax.nn.elu,
+}
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicySpec:
+    """What a client needs to rebuild a policy from a genotype (travels with the archive's metadata)."""
+
+    hidden_sizes: tuple[int, ...] = (64, 64)
+    activation: str = "tanh"
+    head: Literal["deterministic", "gaussian"] = "deterministic"
+
+    def __post_init__(self) -> None:
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}, got {self.activation!r}")
+        if self.head not in ("deterministic", "gaussian"):
+            raise ValueError(f"head must be 'deterministic' or 'gaussian', got {self.head!r}")
+        if not self.hidden_sizes or any(int(h) <= 0 for h in self.hidden_sizes):
+            raise ValueError(f"hidden_sizes must be positive integers, got {self.hidden_sizes!r}")
+        object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in self.hidden_sizes))
+
+    def to_dict(self) -> dict:
+        return {"hidden_sizes": list(self.hidden_sizes), "activation": self.activation, "head": self.head}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> PolicySpec:
+        return cls(hidden_sizes=tuple(d["hidden_sizes"]), activation=d["activation"], head=d["head"])
+
+
+class PolicyMLP(nn.Module):
+    """MLP torso; a tanh deterministic head, or a Gaussian head returning (mean, log_std)."""
+
+    hidden_sizes: tuple[int, ...]
+    action_size: int
+    activation: str = "tanh"
+    gaussian: bool = False
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> jax.Array | tuple[jax.Array, jax.Array]:
+        act = ACTIVATIONS[self.activation]
+        h = obs
+        for size in self.hidden_sizes:
+            h = act(nn.Dense(size)(h))
+        if not self.gaussian:
+            return jnp.tanh(nn.Dense(self.action_size)(h))
+        mean = nn.Dense(self.action_size)(h)
+        log_std = jnp.clip(nn.Dense(self.action_size)(h), LOG_STD_MIN, LOG_STD_MAX)
+        return mean, log_std
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyNetwork:
+    """A policy of a fixed observation/action size, with its genotype <-> parameters mapping."""
+
+    spec: PolicySpec
+    obs_size: int
+    action_size: int
+
+    @property
+    def module(self) -> PolicyMLP:
+        return PolicyMLP(self.spec.hidden_sizes, self.action_size, self.spec.activation,
+                         gaussian=self.spec.head == "gaussian")
+
+    def init(self, key: jax.Array):
+        """Random parameters (Flax's default initializers)."""
+        return self.module.init(key, jnp.zeros((self.obs_size,), jnp.float32))
+
+    @functools.cached_property
+    def _param_shapes(self):
+        return jax.eval_shape(self.init, jax.random.key(0))
+
+    @property
+    def genotype_size(self) -> int:
+        return int(sum(np.prod(leaf.shape) for leaf in jax.tree.leaves(self._param_shapes)))
+
+    @functools.cached_property
+    def _unravel(self) -> Callable:
+        zeros = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), self._param_shapes)
+        with jax.ensure_compile_time_eval():
+            return ravel_pytree(zeros)[1]
+
+    def unravel(self, genotype: jax.Array):
+        """Flat float32 genotype -> parameter PyTree."""
+        return self._unravel(genotype)
+
+    def init_genotypes(self, key: jax.Array, n: int) -> jax.Array:
+        """`n` random policies as a [n, genotype_size] float32 array."""
+        return jax.vmap(lambda k: ravel_pytree(self.init(k))[0])(jax.random.split(key, n))
+
+    def act(self, params, obs: jax.Array, key: jax.Array | None = None) -> jax.Array:
+        """Action in [-1, 1]^A. Gaussian heads sample when given a key and return tanh(mean) otherwise."""
+        out = self.module.apply(params, obs)
+        if self.spec.head == "deterministic":
+            return out
+        mean, log_std = out
+        if key is None:
+            return jnp.tanh(mean)
+        return jnp.tanh(mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape))

@@ -1,0 +1,1 @@
+"""The processes and their edges: archive server and client, coordinator, configuration, CLI."""

@@ -1,0 +1,49 @@
+"""The `gacqd` command line: `tasks` as a real subprocess, `evaluate` in the session's Ray."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from evaluators.tasks import make_task, task_names
+from services.cli import main
+
+
+def test_tasks_json_lists_every_task_with_its_sizes():
+    out = subprocess.run([os.path.join(os.path.dirname(sys.executable), "gacqd"), "tasks", "--json"],
+                         check=True, capture_output=True, text=True, timeout=120).stdout
+    rows = {row["task"]: row for row in json.loads(out)}
+    assert list(rows) == task_names()
+    for name, row in rows.items():
+        task = make_task(name)
+        assert (row["obs_size"], row["action_size"], row["descriptor_size"]) == (
+            task.obs_size, task.action_size, task.descriptor_size)
+        assert row["episode_length"] == 1000
+        assert row["solver"] == task.solver_settings()
+
+
+def test_evaluate_json_reports_fitness_descriptors_and_rate(ray_session, capsys):
+    argv = ["evaluate", "--task", "ant_uni", "--batch-size", "8", "--episode-length", "50", "--seed", "0", "--json"]
+    assert main(argv) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert len(report["fitness"]) == 8 and np.isfinite(report["fitness"]).all()
+    descriptors = np.asarray(report["descriptors"])
+    assert descriptors.shape == (8, 4) and ((descriptors >= 0) & (descriptors <= 1)).all()
+    assert report["env_steps_per_s"] > 0 and report["solver"]["solver"] == "newton"
+    assert main(argv) == 0  # the same seed gives the same numbers
+    assert json.loads(capsys.readouterr().out)["fitness"] == report["fitness"]
+
+
+def test_bad_arguments_exit_with_a_usage_error(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["evaluate", "--task", "ant_uni", "--batch-size", "0"])
+    assert exit_info.value.code == 2
+    assert "must be a positive integer" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["evaluate", "--task", "walker"])
+    assert "invalid choice" in capsys.readouterr().err

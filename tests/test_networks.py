@@ -1,0 +1,44 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.flatten_util import ravel_pytree
+
+from learner.networks import PolicyNetwork, PolicySpec
+
+
+def test_genotype_round_trip_and_size():
+    net = PolicyNetwork(PolicySpec(hidden_sizes=(64, 64)), obs_size=27, action_size=8)
+    params = net.init(jax.random.PRNGKey(0))
+    flat, _ = ravel_pytree(params)
+    # (27*64 + 64) + (64*64 + 64) + (64*8 + 8): the paper's [64, 64] ant policy.
+    assert net.genotype_size == flat.size == 27 * 64 + 64 + 64 * 64 + 64 + 64 * 8 + 8
+    rebuilt = net.unravel(flat)
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(rebuilt)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_actions_in_bounds_and_gaussian_head_samples():
+    obs = jnp.linspace(-3, 3, 11, dtype=jnp.float32)
+    det = PolicyNetwork(PolicySpec(), 11, 3)
+    a = det.act(det.init(jax.random.PRNGKey(1)), obs)
+    assert a.shape == (3,) and bool(jnp.all(jnp.abs(a) <= 1))
+
+    gauss = PolicyNetwork(PolicySpec(head="gaussian"), 11, 3)
+    params = gauss.init(jax.random.PRNGKey(1))
+    mean_action = gauss.act(params, obs)
+    s1 = gauss.act(params, obs, jax.random.PRNGKey(2))
+    s2 = gauss.act(params, obs, jax.random.PRNGKey(3))
+    assert gauss.genotype_size == det.genotype_size + 64 * 3 + 3  # the log-std layer
+    assert not np.allclose(s1, s2) and bool(jnp.all(jnp.abs(s1) <= 1))
+    np.testing.assert_array_equal(mean_action, gauss.act(params, obs))
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"activation": "sigmoid"}, "activation must be one of"),
+    ({"head": "beta"}, "head must be"),
+    ({"hidden_sizes": (64, 0)}, "hidden_sizes must be positive"),
+])
+def test_policy_spec_rejects_bad_values(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        PolicySpec(**kwargs)
