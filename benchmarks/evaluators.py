@@ -1,0 +1,143 @@
+"""Evaluator throughput: env steps/s of the bare jitted rollout and of the Ray pool (transitions on the host).
+
+    python -m benchmarks.evaluators --tasks ant_uni humanoid_uni --batch-sizes 128 1024 4096 \
+        --episode-length 1000 --out benchmarks/results/evaluators.json
+
+Bare: the jitted rollout on this process's default device, timed to `block_until_ready` (transitions
+stay on the device). Pool: one `EvaluatorPool` worker per GPU (the whole card), timed from the call
+until fitness and descriptors are back and the transitions are in Ray's object store on the host.
+Each figure is the median of `--repeats` timed runs after a compile/warm-up run; XLA_FLAGS is recorded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import time
+from importlib import metadata
+
+import jax
+import numpy as np
+
+
+def card_name() -> str:
+    try:
+        out = subprocess.run(["nvidia-smi", "--query-gpu=name", "--format=csv,noheader"], capture_output=True,
+                             text=True, timeout=30, check=True).stdout.strip().splitlines()
+        return out[0] if out else jax.devices()[0].device_kind
+    except (OSError, subprocess.SubprocessError):
+        return f"cpu ({platform.processor() or platform.machine()}, {os.cpu_count()} cores)"
+
+
+def versions() -> dict[str, str]:
+    names = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "ray", "flax")
+    found = {}
+    for name in names:
+        try:
+            found[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            found[name] = "missing"
+    return {"python": platform.python_version(), **found}
+
+
+def median_seconds(fn, repeats: int) -> float:
+    times = []
+    for i in range(repeats):
+        start = time.perf_counter()
+        fn(i)
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def bench_bare(config, batch_size: int, repeats: int) -> dict:
+    from evaluators.rollout import build_evaluator, policy_keys
+
+    evaluator = build_evaluator(config)
+    genotypes = np.asarray(evaluator.policy.init_genotypes(jax.random.PRNGKey(0), batch_size))
+    genotypes = jax.device_put(genotypes)
+    start = time.perf_counter()
+    jax.block_until_ready(evaluator(genotypes, policy_keys(jax.random.PRNGKey(1), batch_size)))
+    compile_s = time.perf_counter() - start
+    keys = [policy_keys(jax.random.PRNGKey(100 + i), batch_size) for i in range(repeats)]
+    seconds = median_seconds(lambda i: jax.block_until_ready(evaluator(genotypes, keys[i])), repeats)
+    return {"bare_seconds": seconds, "bare_compile_seconds": compile_s, "solver": evaluator.task.solver_settings()}
+
+
+def bench_pool(config, batch_size: int, repeats: int, workers: int) -> dict:
+    import ray
+
+    from evaluators.pool import EvaluatorPool, gather_transitions
+    from evaluators.rollout import build_evaluator
+
+    genotypes = np.asarray(build_evaluator(config).policy.init_genotypes(jax.random.PRNGKey(0), batch_size))
+    with EvaluatorPool(config, num_workers=workers) as pool:
+        warm_s = max(pool.warmup(batch_size))
+        results = []
+
+        def run(i):
+            result = pool.evaluate(genotypes, jax.random.PRNGKey(100 + i))
+            ray.wait(result.transitions, num_returns=len(result.transitions), fetch_local=False)
+            results.append(result)
+
+        seconds = median_seconds(run, repeats)
+        start = time.perf_counter()
+        transitions = gather_transitions(results[-1])
+        fetch_s = time.perf_counter() - start
+        return {"pool_seconds": seconds, "pool_warmup_seconds": warm_s, "pool_workers": workers,
+                "pool_devices": pool.worker_devices(), "transitions_mib": sum(a.nbytes for a in transitions) / 2**20,
+                "driver_fetch_seconds": fetch_s}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--tasks", nargs="+", default=["ant_uni", "humanoid_uni"])
+    parser.add_argument("--batch-sizes", nargs="+", type=int, default=[128, 1024, 4096])
+    parser.add_argument("--episode-length", type=int, default=1000)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--workers", type=int, default=0, help="pool workers (0: one per GPU, else 1)")
+    parser.add_argument("--no-pool", action="store_true", help="time the bare rollout only")
+    parser.add_argument("--label", default="", help="free text recorded with each record (e.g. the variant)")
+    parser.add_argument("--out", default=None, help="JSON file: a list of records, one per (task, batch size)")
+    args = parser.parse_args()
+
+    from evaluators.compilation_cache import enable_compilation_cache
+    from evaluators.rollout import EvaluatorConfig
+
+    enable_compilation_cache()
+    if not args.no_pool:
+        from services.ray_runtime import start_local_ray
+
+        start_local_ray(log_to_driver=False)
+    workers = args.workers or max(1, len([d for d in jax.devices() if d.platform == "gpu"]))
+    card, vers = card_name(), versions()
+    records = []
+    for task in args.tasks:
+        for batch_size in args.batch_sizes:
+            config = EvaluatorConfig(task, episode_length=args.episode_length)
+            steps = batch_size * args.episode_length
+            record = {"task": task, "batch_size": batch_size, "episode_length": args.episode_length,
+                      "card": card, "versions": vers, "xla_flags": os.environ.get("XLA_FLAGS", ""),
+                      "label": args.label, "repeats": args.repeats,
+                      "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+            record.update(bench_bare(config, batch_size, args.repeats))
+            record["bare_env_steps_per_s"] = steps / record["bare_seconds"]
+            if not args.no_pool:
+                record.update(bench_pool(config, batch_size, args.repeats, workers))
+                record["pool_env_steps_per_s"] = steps / record["pool_seconds"]
+                record["pool_over_bare"] = record["pool_env_steps_per_s"] / record["bare_env_steps_per_s"]
+            records.append(record)
+            summary = {k: record[k] for k in record if k.endswith(("seconds", "per_s", "over_bare"))}
+            print(json.dumps({"task": task, "batch_size": batch_size, **summary}), flush=True)
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(records, f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
