@@ -65,7 +65,8 @@ def bench_bare(config, batch_size: int, repeats: int) -> dict:
     compile_s = time.perf_counter() - start
     keys = [policy_keys(jax.random.PRNGKey(100 + i), batch_size) for i in range(repeats)]
     seconds = median_seconds(lambda i: jax.block_until_ready(evaluator(genotypes, keys[i])), repeats)
-    return {"bare_seconds": seconds, "bare_compile_seconds": compile_s, "solver": evaluator.task.solver_settings()}
+    return {"bare_seconds": seconds, "bare_compile_seconds": compile_s, "substep_unroll": evaluator.substep_unroll,
+            "solver": evaluator.task.solver_settings()}
 
 
 def bench_pool(config, batch_size: int, repeats: int, workers: int) -> dict:
@@ -101,12 +102,16 @@ def main() -> int:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--workers", type=int, default=0, help="pool workers (0: one per GPU, else 1)")
     parser.add_argument("--no-pool", action="store_true", help="time the bare rollout only")
+    parser.add_argument("--substep-unroll", type=int, default=None,
+                        help="physics steps per loop iteration (default: all on a GPU, 1 on a CPU)")
+    parser.add_argument("--solver", default="newton", choices=["newton", "cg"])
     parser.add_argument("--label", default="", help="free text recorded with each record (e.g. the variant)")
     parser.add_argument("--out", default=None, help="JSON file: a list of records, one per (task, batch size)")
     args = parser.parse_args()
 
     from evaluators.compilation_cache import enable_compilation_cache
     from evaluators.rollout import EvaluatorConfig
+    from evaluators.tasks import SolverSettings
 
     enable_compilation_cache()
     if not args.no_pool:
@@ -118,7 +123,8 @@ def main() -> int:
     records = []
     for task in args.tasks:
         for batch_size in args.batch_sizes:
-            config = EvaluatorConfig(task, episode_length=args.episode_length)
+            config = EvaluatorConfig(task, episode_length=args.episode_length, substep_unroll=args.substep_unroll,
+                                     solver=SolverSettings(solver=args.solver))
             steps = batch_size * args.episode_length
             record = {"task": task, "batch_size": batch_size, "episode_length": args.episode_length,
                       "card": card, "versions": vers, "xla_flags": os.environ.get("XLA_FLAGS", ""),
@@ -133,9 +139,9 @@ def main() -> int:
             records.append(record)
             summary = {k: record[k] for k in record if k.endswith(("seconds", "per_s", "over_bare"))}
             print(json.dumps({"task": task, "batch_size": batch_size, **summary}), flush=True)
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump(records, f, indent=2)
+            if args.out:  # after every record, so a run cut short keeps what it measured
+                with open(args.out, "w") as f:
+                    json.dump(records, f, indent=2)
     return 0
 
 

@@ -55,12 +55,13 @@ class Transitions(NamedTuple):
 RolloutFn = Callable[[jax.Array, jax.Array], tuple[Evaluation, Transitions]]
 
 
-def make_rollout(task: Task, policy: PolicyNetwork, episode_length: int, stochastic: bool = False) -> RolloutFn:
+def make_rollout(task: Task, policy: PolicyNetwork, episode_length: int, stochastic: bool = False,
+                 substep_unroll: int = 1) -> RolloutFn:
     """Jitted `rollout(genotypes [B, G] float32, keys [B, 2] uint32) -> (Evaluation, Transitions)`.
 
     Each policy's episode depends only on its genotype and its key, so results do not depend on how a
     batch is split. `stochastic` samples Gaussian-head actions (SAC policies); otherwise actions are
-    the policy's mean.
+    the policy's mean. `substep_unroll` physics steps run per loop iteration (speed only).
     """
     if episode_length < 1:
         raise ValueError(f"episode_length must be >= 1, got {episode_length}")
@@ -75,7 +76,7 @@ def make_rollout(task: Task, policy: PolicyNetwork, episode_length: int, stochas
             data, obs, alive = carry
             act_key = jax.random.fold_in(action_key, t) if stochastic else None
             action = policy.act(params, obs, act_key)
-            data, out = task.step(data, action)
+            data, out = task.step(data, action, substep_unroll)
             valid = alive
             record = (jnp.where(valid, action, 0.0), jnp.where(valid, out.obs, 0.0),
                       jnp.where(valid, out.reward, 0.0), out.terminated & valid, valid,
@@ -105,7 +106,8 @@ class BatchEvaluator:
     Calls are validated at this edge: genotypes must be a [B, genotype_size] float32 array.
     """
 
-    def __init__(self, task: Task, policy: PolicyNetwork, episode_length: int, stochastic: bool = False):
+    def __init__(self, task: Task, policy: PolicyNetwork, episode_length: int, stochastic: bool = False,
+                 substep_unroll: int = 1):
         if (policy.obs_size, policy.action_size) != (task.obs_size, task.action_size):
             raise ValueError(
                 f"policy sizes (obs {policy.obs_size}, action {policy.action_size}) do not match task "
@@ -113,7 +115,8 @@ class BatchEvaluator:
         self.task = task
         self.policy = policy
         self.episode_length = int(episode_length)
-        self._rollout = make_rollout(task, policy, self.episode_length, stochastic)
+        self.substep_unroll = substep_unroll
+        self._rollout = make_rollout(task, policy, self.episode_length, stochastic, substep_unroll)
 
     @property
     def genotype_size(self) -> int:
@@ -159,6 +162,9 @@ class EvaluatorConfig:
     policy: PolicySpec = PolicySpec()
     stochastic: bool = False
     solver: SolverSettings = SolverSettings()
+    # Physics sub-steps per compiled loop iteration (speed vs compile time; the same results). None: all of
+    # an env step's on a GPU (ant_uni B=128 on an H100: 1.64 s vs 1.79 s), one on a CPU (half the compile).
+    substep_unroll: int | None = None
 
     def __post_init__(self) -> None:
         if self.task not in TASKS:
@@ -171,4 +177,5 @@ def build_evaluator(config: EvaluatorConfig) -> BatchEvaluator:
     """The task's batch evaluator for `config` (loads the model; compiles lazily per batch shape)."""
     task = make_task(config.task, config.solver)
     policy = PolicyNetwork(config.policy, task.obs_size, task.action_size)
-    return BatchEvaluator(task, policy, config.episode_length, config.stochastic)
+    unroll = config.substep_unroll or (task.spec.frame_skip if jax.default_backend() == "gpu" else 1)
+    return BatchEvaluator(task, policy, config.episode_length, config.stochastic, unroll)

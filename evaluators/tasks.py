@@ -202,11 +202,15 @@ class Task:
         data = mjx.make_data(self.model).replace(qpos=qpos, qvel=qvel)
         return mjx.forward(self.model, data)
 
-    def step(self, data: mjx.Data, action: jax.Array) -> tuple[mjx.Data, StepOutput]:
-        """Apply `action` in [-1, 1]^A (rescaled to the actuators' control range) for `frame_skip` steps."""
+    def step(self, data: mjx.Data, action: jax.Array, unroll: int = 1) -> tuple[mjx.Data, StepOutput]:
+        """Apply `action` in [-1, 1]^A (rescaled to the actuators' control range) for `frame_skip` steps.
+
+        `unroll` physics steps are fused into one loop iteration (a compile-time/speed trade-off only).
+        """
         x_before = self._forward_position(data)
         data = data.replace(ctrl=self._ctrl_offset + self._ctrl_scale * action)
-        data = jax.lax.fori_loop(0, self.spec.frame_skip, lambda _, d: mjx.step(self.model, d), data)
+        data = jax.lax.fori_loop(0, self.spec.frame_skip, lambda _, d: mjx.step(self.model, d), data,
+                                 unroll=unroll)
         forward_velocity = (self._forward_position(data) - x_before) / self.dt
         reward = (self.spec.forward_reward_weight * forward_velocity + self.spec.healthy_reward
                   - self.spec.ctrl_cost_weight * jnp.sum(jnp.square(action)))

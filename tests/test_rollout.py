@@ -145,3 +145,14 @@ def test_bad_keys_and_configs_are_refused(ant):
         EvaluatorConfig("ant")
     with pytest.raises(ValueError, match="episode_length must be >= 1"):
         EvaluatorConfig("ant_uni", episode_length=0)
+
+
+def test_unrolled_substeps_give_the_same_episodes(ant):
+    """The GPU default fuses an env step's physics sub-steps into one loop iteration: same numbers."""
+    evaluator, genotypes = ant
+    unrolled = build_evaluator(EvaluatorConfig("ant_uni", episode_length=T, substep_unroll=5))
+    keys = policy_keys(jax.random.PRNGKey(9), B)
+    a, ta = jax.device_get(evaluator(genotypes, keys))
+    b, tb = jax.device_get(unrolled(genotypes, keys))
+    np.testing.assert_allclose(b.fitness, a.fitness, rtol=1e-3, atol=1e-3)
+    np.testing.assert_allclose(tb.obs, ta.obs, rtol=1e-3, atol=1e-3)
