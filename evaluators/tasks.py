@@ -72,6 +72,7 @@ class TaskSpec:
     humanoid_observation: bool = False  # add com inertia, com velocity and actuator forces
     qvel_clip: float | None = None
     uniform_qvel_noise: bool = False  # reset qvel ~ U(-s, s) (humanoid) instead of s * N(0, 1)
+    reward_offset: float = 0.0  # QDax's per-step reward offset: QD-score offset = reward_offset * T
 
     @property
     def terminates(self) -> bool:
@@ -86,29 +87,34 @@ TASKS: dict[str, TaskSpec] = {
             feet=("left_foot_geom", "right_foot_geom", "third_foot_geom", "fourth_foot_geom"),
             frame_skip=5, forward_reward_weight=1.0, ctrl_cost_weight=0.5, reset_noise_scale=0.1,
             healthy_reward=1.0, healthy_z_range=(0.2, 1.0),
+            reward_offset=3.24,
         ),
         TaskSpec(
             name="halfcheetah_uni", model_file="half_cheetah.xml", feet=("bfoot", "ffoot"),
             frame_skip=5, forward_reward_weight=1.0, ctrl_cost_weight=0.1, reset_noise_scale=0.1,
             planar=True,
+            reward_offset=9.231,
         ),
         TaskSpec(
             name="humanoid_uni", model_file="humanoid.xml", feet=("left_foot", "right_foot"),
             frame_skip=5, forward_reward_weight=1.25, ctrl_cost_weight=0.1, reset_noise_scale=1e-2,
             healthy_reward=5.0, healthy_z_range=(1.0, 2.0), com_velocity=True, humanoid_observation=True,
             uniform_qvel_noise=True,
+            reward_offset=0.0,
         ),
         TaskSpec(
             name="walker2d_uni", model_file="walker2d.xml", feet=("foot_geom", "foot_left_geom"),
             frame_skip=4, forward_reward_weight=1.0, ctrl_cost_weight=1e-3, reset_noise_scale=5e-3,
             healthy_reward=1.0, healthy_z_range=(0.8, 2.0), healthy_angle_range=(-1.0, 1.0),
             planar=True, qvel_clip=10.0, uniform_qvel_noise=True,
+            reward_offset=1.413,
         ),
         TaskSpec(
             name="hopper_uni", model_file="hopper.xml", feet=("foot_geom",),
             frame_skip=4, forward_reward_weight=1.0, ctrl_cost_weight=1e-3, reset_noise_scale=5e-3,
             healthy_reward=1.0, healthy_z_range=(0.7, float("inf")), healthy_angle_range=(-0.2, 0.2),
             healthy_state_bound=100.0, planar=True, qvel_clip=10.0, uniform_qvel_noise=True,
+            reward_offset=0.9,
         ),
     )
 }

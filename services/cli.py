@@ -98,6 +98,131 @@ def _evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _archive_serve(args: argparse.Namespace) -> int:
+    import logging
+
+    from archive_store.store import ArchiveStore
+    from archive_store.tessellation import parse_tessellation
+    from services.archive_server import ArchiveServer, create_store, serve_forever
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    if ArchiveStore.exists(args.dir):
+        store = ArchiveStore(args.dir)
+        if store.info.get("task") != args.task:
+            raise SystemExit(f"gacqd: {args.dir} holds an archive for {store.info.get('task')}, not {args.task}")
+        if args.grid or args.cvt:
+            _log("ignoring --grid/--cvt: an existing archive keeps its tessellation")
+        _log(f"recovered {store.archive.num_elites} elites from {args.dir} (seq {store.seq}, "
+             f"{store.replayed} journal records replayed)")
+    else:
+        from evaluators.tasks import make_task
+
+        tessellation = parse_tessellation(args.grid, None if args.grid else (args.cvt or 1024),
+                                          make_task(args.task).descriptor_size, seed=args.seed)
+        store = create_store(args.dir, args.task, tessellation, args.episode_length)
+        _log(f"created an archive for {args.task} in {args.dir} ({tessellation.num_cells} cells, "
+             f"{tessellation.kind})")
+    tls = None
+    if args.tls_cert or args.tls_key:
+        if not (args.tls_cert and args.tls_key):
+            raise SystemExit("gacqd: --tls-cert and --tls-key go together")
+        with open(args.tls_cert, "rb") as c, open(args.tls_key, "rb") as k:
+            tls = (c.read(), k.read())
+    server = ArchiveServer(store, args.host, args.port, token=args.token, tls=tls)
+    _log(f"archive service listening on {server.address} ({'TLS' if tls else 'plaintext'}, "
+         f"{'token required' if args.token else 'no token'}); SIGTERM drains, snapshots and exits")
+    print(f"listening {server.address}", flush=True)
+    serve_forever(server)
+    return 0
+
+
+def _archive_client(args: argparse.Namespace):
+    from services.archive_client import ArchiveClient
+
+    return ArchiveClient(args.address, token=args.token, tls=args.tls_ca or (True if args.tls else None))
+
+
+def _jsonable(obj):
+    import numpy as np
+
+    if isinstance(obj, dict):
+        return {k: _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, float) and obj != obj:
+        return None
+    return obj
+
+
+def _archive_read(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    with _archive_client(args) as client:
+        if args.archive_command == "info":
+            info = client.info()
+            if not args.full and info["tessellation"]["kind"] == "cvt":
+                info["tessellation"] = {**info["tessellation"], "centroids": f"[{info['num_cells']} x "
+                                        f"{info['descriptor_size']}] (--full to print)"}
+            print(json.dumps(_jsonable(info), indent=2))
+        elif args.archive_command == "metrics":
+            print(json.dumps(client.metrics(), indent=2))
+        elif args.archive_command == "query":
+            box = (args.box_low, args.box_high) if args.box_low is not None else None
+            rows = client.query(cells=args.cells, nearest=args.nearest, k=args.k, top=args.top, box=box,
+                                genotypes=args.genotypes, limit=args.limit)
+            print(json.dumps(_jsonable(rows)))
+        elif args.archive_command == "export":
+            rows = client.query(box=_full_box(client.info()))
+            _write_table(rows, client.info(), args.out)
+            _log(f"wrote {len(rows['cells'])} elites to {args.out}")
+        else:
+            from services.archive_plot import plot_archive
+
+            info = client.info()
+            rows = client.query(box=_full_box(info))
+            low, high = info["descriptor_bounds"]
+            plot_archive(np.asarray(rows["descriptors"]), np.asarray(rows["fitness"]), low, high, args.out,
+                         title=f"{info['task']}: {len(rows['cells'])} elites of {info['num_cells']} cells")
+            _log(f"wrote {args.out}")
+    return 0
+
+
+def _full_box(info: dict) -> tuple:
+    return tuple(info["descriptor_bounds"])
+
+
+def _write_table(rows: dict, info: dict, path: str) -> None:
+    import csv
+
+    origins = info["origins"]
+    d = info["descriptor_size"]
+    with open(path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["cell", "id", "fitness", *[f"d{j}" for j in range(d)], "generation", "origin",
+                         "parent_0", "parent_1", "inserted_at"])
+        for i in range(len(rows["cells"])):
+            writer.writerow([int(rows["cells"][i]), int(rows["ids"][i]), float(rows["fitness"][i]),
+                             *[float(x) for x in rows["descriptors"][i]], int(rows["generation"][i]),
+                             origins[int(rows["origin"][i])], int(rows["parents"][i][0]), int(rows["parents"][i][1]),
+                             float(rows["inserted_at"][i])])
+
+
+def _floats(text: str) -> list[float]:
+    try:
+        return [float(x) for x in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be comma-separated numbers, got {text!r}") from None
+
+
+def _ints(text: str) -> list[int]:
+    try:
+        return [int(x) for x in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be comma-separated integers, got {text!r}") from None
+
+
 def _log(message: str) -> None:
     print(message, file=sys.stderr, flush=True)
 
@@ -125,6 +250,47 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_evaluate)
+
+    archive = sub.add_parser("archive", help="the archive service: serve it, or query one").add_subparsers(
+        dest="archive_command", required=True)
+    p = archive.add_parser("serve", help="serve a durable archive over gRPC (SIGTERM drains and snapshots)")
+    p.add_argument("--task", required=True, choices=list(TASKS))
+    p.add_argument("--dir", required=True, help="archive directory (created, or recovered if it exists)")
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on (default: loopback only)")
+    p.add_argument("--port", type=int, default=50051, help="port (0: any free one)")
+    p.add_argument("--token", default=None, help="bearer token clients must send")
+    p.add_argument("--tls-cert", default=None, help="PEM certificate (with --tls-key: serve TLS)")
+    p.add_argument("--tls-key", default=None)
+    shape = p.add_mutually_exclusive_group()
+    shape.add_argument("--grid", default=None, help="cells per dimension, e.g. 10x10x10x10 (or 10 for all)")
+    shape.add_argument("--cvt", type=_positive_int, default=None, help="number of CVT cells (default 1024)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the CVT's k-means")
+    p.add_argument("--episode-length", type=_positive_int, default=1000, help="T, for the QD-score offset")
+    p.set_defaults(func=_archive_serve)
+    for name, help_text in (("info", "the archive's task, sizes, tessellation and policy definition"),
+                            ("metrics", "QD-score, coverage, max and mean fitness, number of elites"),
+                            ("query", "elites by cells, nearest to a descriptor, top-k or in a box (JSON)"),
+                            ("export", "all elites as a CSV table"),
+                            ("plot", "a PNG heatmap of the archive")):
+        p = archive.add_parser(name, help=help_text)
+        p.add_argument("--address", required=True, help="HOST:PORT of the archive service")
+        p.add_argument("--token", default=None)
+        p.add_argument("--tls", action="store_true", help="use TLS with the system's roots")
+        p.add_argument("--tls-ca", default=None, help="use TLS trusting this PEM certificate")
+        p.set_defaults(func=_archive_read)
+        if name == "info":
+            p.add_argument("--full", action="store_true", help="print the CVT centroids too")
+        if name == "query":
+            p.add_argument("--cells", type=_ints, default=None, help="comma-separated cell ids")
+            p.add_argument("--nearest", type=_floats, default=None, help="descriptor d1,d2,... (with --k)")
+            p.add_argument("--k", type=_positive_int, default=1)
+            p.add_argument("--top", type=_positive_int, default=None, help="the k fittest elites")
+            p.add_argument("--box-low", type=_floats, default=None, help="with --box-high: a descriptor box")
+            p.add_argument("--box-high", type=_floats, default=None)
+            p.add_argument("--genotypes", action="store_true")
+            p.add_argument("--limit", type=_positive_int, default=None)
+        if name in ("export", "plot"):
+            p.add_argument("--out", required=True, help="output file (.csv for export, .png for plot)")
     return parser
 
 
@@ -137,7 +303,15 @@ def _positive_int(text: str) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    return args.func(args)
+    try:
+        return args.func(args)
+    except Exception as err:
+        import grpc
+
+        if isinstance(err, grpc.RpcError):  # a remote service's answer: say it in one line
+            print(f"gacqd: {getattr(args, 'address', '')}: {err.code().name}: {err.details()}", file=sys.stderr)
+            return 1
+        raise
 
 
 if __name__ == "__main__":

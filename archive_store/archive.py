@@ -1,0 +1,221 @@
+"""The MAP-Elites archive: one elite per cell, batched vectorized insertion, selection, metrics, export."""
+
+from __future__ import annotations
+
+import enum
+import time
+from typing import Callable
+
+import numpy as np
+
+from archive_store.tessellation import Tessellation
+
+ORIGINS = ("init", "ga", "pg", "actor")
+
+
+class Status(enum.IntEnum):
+    """What happened to one insertion candidate."""
+
+    NEW = 0  # filled an empty cell
+    IMPROVED = 1  # replaced a strictly less fit elite
+    NOT_ADDED = 2  # the cell's elite (or a fitter candidate of the same batch) is at least as fit
+    INVALID = 3  # NaN/inf fitness or descriptor
+
+
+class InsertResult:
+    """Per-candidate statuses, cells and new elite ids (-1 where not added)."""
+
+    def __init__(self, status: np.ndarray, cells: np.ndarray, ids: np.ndarray):
+        self.status, self.cells, self.ids = status, cells, ids
+
+    def count(self, status: Status) -> int:
+        return int(np.sum(self.status == status))
+
+
+def result_of(status: np.ndarray, cells: np.ndarray, effect: dict) -> InsertResult:
+    ids = np.full(len(status), -1, np.int64)
+    ids[status <= Status.IMPROVED] = effect["ids"]
+    return InsertResult(status, cells, ids)
+
+
+def uniform_selector(rng: np.random.Generator, filled_cells: np.ndarray, n: int) -> np.ndarray:
+    """n cells drawn uniformly, with replacement, from the filled ones."""
+    return filled_cells[rng.integers(0, len(filled_cells), n)]
+
+
+class Archive:
+    """Elites stored densely, one row per cell (genotype rows of empty cells are never read).
+
+    `qd_offset` is added per filled cell in the QD-score, so that it grows with every filled cell even for
+    tasks whose fitness can be negative.
+    """
+
+    def __init__(self, tessellation: Tessellation, genotype_size: int, qd_offset: float = 0.0,
+                 selector: Callable[[np.random.Generator, np.ndarray, int], np.ndarray] = uniform_selector):
+        if genotype_size < 1:
+            raise ValueError(f"genotype_size must be >= 1, got {genotype_size}")
+        n, d = tessellation.num_cells, tessellation.descriptor_size
+        self.tessellation = tessellation
+        self.genotype_size = int(genotype_size)
+        self.qd_offset = float(qd_offset)
+        self.selector = selector
+        self.genotypes = np.zeros((n, genotype_size), np.float32)  # calloc'd: untouched rows cost nothing
+        self.fitness = np.full(n, -np.inf, np.float32)
+        self.descriptors = np.zeros((n, d), np.float32)
+        self.ids = np.full(n, -1, np.int64)
+        self.generation = np.full(n, -1, np.int64)
+        self.origin = np.zeros(n, np.uint8)
+        self.parents = np.full((n, 2), -1, np.int64)
+        self.inserted_at = np.zeros(n, np.float64)
+        self.next_id = 0
+
+    # ---- insertion ---------------------------------------------------------------------------
+
+    def check_batch(self, genotypes, fitness, descriptors) -> None:
+        """Raise ValueError unless the shapes agree (values are checked per candidate: INVALID)."""
+        b = len(fitness)
+        if np.shape(fitness) != (b,):
+            raise ValueError(f"fitness must have shape [B], got {list(np.shape(fitness))}")
+        if np.shape(descriptors) != (b, self.tessellation.descriptor_size):
+            raise ValueError(f"descriptors must have shape [{b}, {self.tessellation.descriptor_size}], "
+                             f"got {list(np.shape(descriptors))}")
+        if genotypes is not None and np.shape(genotypes) != (b, self.genotype_size):
+            raise ValueError(f"genotypes must have shape [{b}, {self.genotype_size}], got {list(np.shape(genotypes))}")
+
+    def plan(self, fitness: np.ndarray, descriptors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Statuses and cells of a batch, without changing anything (a pure decision).
+
+        Within the batch the fittest candidate of each cell competes (the first on ties) and replaces the
+        occupant only if strictly fitter.
+        """
+        fitness = np.asarray(fitness, np.float32)
+        descriptors = np.asarray(descriptors, np.float32)
+        valid = np.isfinite(fitness) & np.all(np.isfinite(descriptors), axis=1)
+        cells = np.full(len(fitness), -1, np.int64)
+        cells[valid] = self.tessellation.cells(descriptors[valid])
+        status = np.full(len(fitness), Status.NOT_ADDED, np.int8)
+        status[~valid] = Status.INVALID
+        candidates = np.flatnonzero(valid)
+        if len(candidates):
+            order = candidates[np.lexsort((candidates, -fitness[candidates], cells[candidates]))]
+            first = np.ones(len(order), bool)
+            first[1:] = cells[order][1:] != cells[order][:-1]
+            best = order[first]
+            better = fitness[best] > self.fitness[cells[best]]
+            winners = best[better]
+            status[winners] = np.where(self.ids[cells[winners]] < 0, Status.NEW, Status.IMPROVED)
+        return status, cells
+
+    def effect(self, status: np.ndarray, cells: np.ndarray, genotypes, fitness, descriptors, origin: str = "ga",
+               generation: int = 0, parents=None, now: float | None = None) -> dict[str, np.ndarray]:
+        """The rows a planned insert writes: what the journal records and `apply` replays.
+
+        `genotypes` rows are read only for candidates that are added (others may be absent: None).
+        """
+        if origin not in ORIGINS:
+            raise ValueError(f"origin must be one of {list(ORIGINS)}, got {origin!r}")
+        b = len(status)
+        parents = np.full((b, 2), -1, np.int64) if parents is None else np.asarray(parents, np.int64)
+        if parents.shape != (b, 2):
+            raise ValueError(f"parents must have shape [{b}, 2], got {list(parents.shape)}")
+        added = np.flatnonzero(status <= Status.IMPROVED)
+        n = len(added)
+        return {
+            "cells": cells[added],
+            "ids": self.next_id + np.arange(n, dtype=np.int64),
+            "genotypes": np.asarray(genotypes, np.float32)[added] if n else np.zeros((0, self.genotype_size), np.float32),
+            "fitness": np.asarray(fitness, np.float32)[added],
+            "descriptors": self.tessellation.clip(np.asarray(descriptors, np.float32)[added]),
+            "generation": np.full(n, generation, np.int64),
+            "origin": np.full(n, ORIGINS.index(origin), np.uint8),
+            "parents": parents[added],
+            "inserted_at": np.full(n, time.time() if now is None else now, np.float64),
+        }
+
+    def apply(self, effect: dict[str, np.ndarray]) -> None:
+        """Write the rows of an `effect` (idempotent for the same effect on the same state)."""
+        c = np.asarray(effect["cells"], np.int64)
+        for f in self.STATE_FIELDS:
+            getattr(self, f)[c] = effect[f]
+        if len(c):
+            self.next_id = max(self.next_id, int(np.max(effect["ids"])) + 1)
+
+    def insert(self, genotypes, fitness, descriptors, origin: str = "ga", generation: int = 0,
+               parents=None) -> InsertResult:
+        """Insert a batch: plan, then apply. Returns each candidate's status, cell and new id (or -1)."""
+        fitness = np.asarray(fitness, np.float32)
+        descriptors = np.asarray(descriptors, np.float32)
+        self.check_batch(genotypes, fitness, descriptors)
+        status, cells = self.plan(fitness, descriptors)
+        effect = self.effect(status, cells, genotypes, fitness, descriptors, origin, generation, parents)
+        self.apply(effect)
+        return result_of(status, cells, effect)
+
+    # ---- reading -----------------------------------------------------------------------------
+
+    @property
+    def filled_cells(self) -> np.ndarray:
+        return np.flatnonzero(self.ids >= 0)
+
+    @property
+    def num_elites(self) -> int:
+        return int(np.sum(self.ids >= 0))
+
+    def select(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """n cells chosen by the selector among the filled ones (uniform by default)."""
+        filled = self.filled_cells
+        if len(filled) == 0:
+            raise LookupError("the archive is empty: nothing to select")
+        return self.selector(rng, filled, int(n))
+
+    def metrics(self) -> dict:
+        filled = self.filled_cells
+        fit = self.fitness[filled].astype(np.float64)
+        return {
+            "qd_score": float(np.sum(fit) + self.qd_offset * len(filled)),
+            "coverage": 100.0 * len(filled) / self.tessellation.num_cells,
+            "max_fitness": float(fit.max()) if len(fit) else None,
+            "mean_fitness": float(fit.mean()) if len(fit) else None,
+            "num_elites": len(filled),
+            "num_cells": self.tessellation.num_cells,
+        }
+
+    def rows(self, cells: np.ndarray, genotypes: bool = False) -> dict[str, np.ndarray]:
+        """The elites of `cells` (filled ones) as columns."""
+        cells = np.asarray(cells, np.int64)
+        out = {
+            "cells": cells, "ids": self.ids[cells], "fitness": self.fitness[cells],
+            "descriptors": self.descriptors[cells], "generation": self.generation[cells],
+            "origin": self.origin[cells], "parents": self.parents[cells], "inserted_at": self.inserted_at[cells],
+        }
+        if genotypes:
+            out["genotypes"] = self.genotypes[cells]
+        return out
+
+    def to_table(self) -> list[dict]:
+        """One row per elite: cell, fitness, descriptor columns d0..d{D-1}, metadata."""
+        r = self.rows(self.filled_cells)
+        table = []
+        for i in range(len(r["cells"])):
+            row = {"cell": int(r["cells"][i]), "id": int(r["ids"][i]), "fitness": float(r["fitness"][i])}
+            row.update({f"d{j}": float(v) for j, v in enumerate(r["descriptors"][i])})
+            row.update({"generation": int(r["generation"][i]), "origin": ORIGINS[r["origin"][i]],
+                        "parent_0": int(r["parents"][i, 0]), "parent_1": int(r["parents"][i, 1]),
+                        "inserted_at": float(r["inserted_at"][i])})
+            table.append(row)
+        return table
+
+    # ---- state -------------------------------------------------------------------------------
+
+    STATE_FIELDS = ("genotypes", "fitness", "descriptors", "ids", "generation", "origin", "parents", "inserted_at")
+
+    def state(self) -> dict[str, np.ndarray]:
+        """Arrays that, with the tessellation and `next_id`, are the whole archive (filled rows only)."""
+        filled = self.filled_cells
+        return {"cells": filled, "next_id": np.int64(self.next_id),
+                **{f: getattr(self, f)[filled] for f in self.STATE_FIELDS}}
+
+    def restore(self, state: dict) -> None:
+        """Load a `state()` into this (empty) archive."""
+        self.apply(state)
+        self.next_id = int(state["next_id"])

@@ -1,0 +1,48 @@
+"""msgpack with numpy arrays, as maps `{"dtype": str, "shape": [int], "data": bytes}` (little-endian, C order)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import msgpack
+import numpy as np
+
+ARRAY_KEYS = frozenset(("dtype", "shape", "data"))
+
+
+def encode_array(a: np.ndarray) -> dict:
+    a = np.ascontiguousarray(a)
+    if a.dtype.byteorder == ">":
+        a = a.astype(a.dtype.newbyteorder("<"))
+    return {"dtype": a.dtype.name, "shape": list(a.shape), "data": a.tobytes()}
+
+
+def _default(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        return encode_array(obj)
+    if isinstance(obj, np.generic):
+        return obj.item()
+    raise TypeError(f"cannot serialize {type(obj).__name__}")
+
+
+def pack(obj: Any) -> bytes:
+    """msgpack bytes of `obj`; numpy arrays (at any depth) become array maps."""
+    return msgpack.packb(obj, default=_default, use_bin_type=True)
+
+
+def _decode_arrays(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        if obj.keys() == ARRAY_KEYS:
+            return np.frombuffer(obj["data"], dtype=np.dtype(obj["dtype"]).newbyteorder("<")).reshape(obj["shape"])
+        return {k: _decode_arrays(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_decode_arrays(v) for v in obj]
+    return obj
+
+
+def unpack_trusted(data: bytes) -> Any:
+    """Decode what this program wrote itself (journal, snapshots): array maps become numpy arrays.
+
+    Network input goes through `services.wire`, which validates every field instead.
+    """
+    return _decode_arrays(msgpack.unpackb(data, raw=False))

@@ -1,0 +1,130 @@
+"""Tessellations of the descriptor space: a regular grid and a CVT (centroidal Voronoi tessellation)."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+
+class Tessellation:
+    """Maps descriptors in `[low, high]^D` to cell indices `0 .. num_cells - 1` (out-of-bounds: clipped)."""
+
+    kind: str
+    low: np.ndarray
+    high: np.ndarray
+    centroids: np.ndarray  # [num_cells, D]
+
+    @property
+    def num_cells(self) -> int:
+        return len(self.centroids)
+
+    @property
+    def descriptor_size(self) -> int:
+        return len(self.low)
+
+    def clip(self, descriptors: np.ndarray) -> np.ndarray:
+        return np.clip(descriptors, self.low, self.high)
+
+    def cells(self, descriptors: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def to_dict(self) -> dict:
+        raise NotImplementedError
+
+    @staticmethod
+    def from_dict(d: dict) -> Tessellation:
+        if d["kind"] == "grid":
+            return Grid(d["cells_per_dim"], d["low"], d["high"])
+        if d["kind"] == "cvt":
+            return CVT.from_centroids(np.asarray(d["centroids"], np.float32), d["low"], d["high"], d["seed"])
+        raise ValueError(f"tessellation kind must be 'grid' or 'cvt', got {d['kind']!r}")
+
+
+def _bounds(low, high, descriptor_size: int) -> tuple[np.ndarray, np.ndarray]:
+    low = np.broadcast_to(np.asarray(low, np.float32), (descriptor_size,)).copy()
+    high = np.broadcast_to(np.asarray(high, np.float32), (descriptor_size,)).copy()
+    if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high)) and np.all(high > low)):
+        raise ValueError(f"descriptor bounds must be finite with high > low, got low={low}, high={high}")
+    return low, high
+
+
+class Grid(Tessellation):
+    """`cells_per_dim[d]` equal bins per descriptor dimension; cell index in row-major (C) order."""
+
+    kind = "grid"
+
+    def __init__(self, cells_per_dim, low=0.0, high=1.0):
+        self.cells_per_dim = np.asarray(cells_per_dim, np.int64).reshape(-1)
+        if len(self.cells_per_dim) == 0 or np.any(self.cells_per_dim < 1):
+            raise ValueError(f"cells_per_dim must be positive integers, got {list(cells_per_dim)}")
+        self.low, self.high = _bounds(low, high, len(self.cells_per_dim))
+        axes = [self.low[d] + (np.arange(n) + 0.5) * (self.high[d] - self.low[d]) / n
+                for d, n in enumerate(self.cells_per_dim)]
+        self.centroids = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, len(axes)).astype(np.float32)
+
+    def cells(self, descriptors: np.ndarray) -> np.ndarray:
+        unit = (self.clip(descriptors) - self.low) / (self.high - self.low)
+        bins = np.minimum((unit * self.cells_per_dim).astype(np.int64), self.cells_per_dim - 1)
+        return np.ravel_multi_index(tuple(bins.T), tuple(self.cells_per_dim)).astype(np.int64)
+
+    def to_dict(self) -> dict:
+        return {"kind": "grid", "cells_per_dim": self.cells_per_dim.tolist(), "low": self.low.tolist(),
+                "high": self.high.tolist()}
+
+
+class CVT(Tessellation):
+    """Seeded k-means centroids of uniform samples (computed once, stored with the archive)."""
+
+    kind = "cvt"
+
+    def __init__(self, num_cells: int, descriptor_size: int, low=0.0, high=1.0, seed: int = 0,
+                 samples: int | None = None, iterations: int = 20):
+        if num_cells < 1:
+            raise ValueError(f"num_cells must be >= 1, got {num_cells}")
+        low, high = _bounds(low, high, descriptor_size)
+        rng = np.random.default_rng(seed)
+        points = rng.uniform(low, high, (samples or max(25 * num_cells, 10_000), descriptor_size))
+        centroids = points[rng.choice(len(points), num_cells, replace=False)]
+        for _ in range(iterations):  # Lloyd's algorithm
+            assignment = cKDTree(centroids).query(points)[1]
+            counts = np.bincount(assignment, minlength=num_cells)
+            sums = np.zeros_like(centroids)
+            np.add.at(sums, assignment, points)
+            moved = counts > 0
+            centroids[moved] = sums[moved] / counts[moved, None]
+        self._init(centroids.astype(np.float32), low, high, seed)
+
+    @classmethod
+    def from_centroids(cls, centroids: np.ndarray, low, high, seed: int) -> CVT:
+        cvt = cls.__new__(cls)
+        cvt._init(np.asarray(centroids, np.float32), *_bounds(low, high, centroids.shape[1]), seed)
+        return cvt
+
+    def _init(self, centroids: np.ndarray, low: np.ndarray, high: np.ndarray, seed: int) -> None:
+        self.centroids, self.low, self.high, self.seed = centroids, low, high, seed
+        self._tree = cKDTree(centroids)
+
+    def cells(self, descriptors: np.ndarray) -> np.ndarray:
+        return self._tree.query(self.clip(descriptors))[1].astype(np.int64)
+
+    def to_dict(self) -> dict:
+        return {"kind": "cvt", "centroids": self.centroids, "low": self.low.tolist(), "high": self.high.tolist(),
+                "seed": self.seed}
+
+
+def parse_tessellation(grid: str | None, cvt: int | None, descriptor_size: int, low=0.0, high=1.0,
+                       seed: int = 0) -> Tessellation:
+    """From CLI-style arguments: `grid="10x10x10x10"` or `cvt=1024` (exactly one)."""
+    if (grid is None) == (cvt is None):
+        raise ValueError("give exactly one of grid (e.g. '10x10x10x10') or cvt (number of cells)")
+    if cvt is not None:
+        return CVT(int(cvt), descriptor_size, low, high, seed)
+    try:
+        cells = [int(n) for n in grid.lower().split("x")]
+    except ValueError:
+        raise ValueError(f"grid must look like '10x10x10x10', got {grid!r}") from None
+    if len(cells) == 1:
+        cells = cells * descriptor_size
+    if len(cells) != descriptor_size:
+        raise ValueError(f"grid {grid!r} has {len(cells)} dimensions, the descriptor has {descriptor_size}")
+    return Grid(cells, low, high)

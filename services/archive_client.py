@@ -1,0 +1,230 @@
+"""`ArchiveClient`: the archive service from Python, with deadlines, safe retries and less traffic.
+
+Genotypes travel only when needed: a candidate that cannot be added (its cell's elite, as last seen, is
+at least as fit; elites only get fitter, so the check is safe) or that another candidate of the batch
+beats is answered locally without sending its genotype, and `select` does not bring back genotypes of
+elites this client already holds.
+"""
+
+from __future__ import annotations
+
+import collections
+import time
+import uuid
+from typing import Iterator
+
+import grpc
+import numpy as np
+
+from archive_store.archive import ORIGINS, Status
+from archive_store.serialization import unpack_trusted
+from archive_store.tessellation import Tessellation
+from services.archive_server import DEFAULT_MAX_MESSAGE_BYTES, HEALTH_SERVICE, SERVICE
+from services.wire import encode
+
+RETRYABLE = (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED)
+
+
+class ArchiveClient:
+    """Client of `gacqd.archive.v1.Archive` at `address` ("host:port").
+
+    `tls`: None (plain), True (system roots) or the PEM bytes / path of the CA certificate to trust.
+    """
+
+    def __init__(self, address: str, token: str | None = None, tls: bool | bytes | str | None = None,
+                 timeout: float = 30.0, retries: int = 3, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+                 genotype_cache: int | None = None):
+        options = [("grpc.max_receive_message_length", max_message_bytes),
+                   ("grpc.max_send_message_length", max_message_bytes)]
+        if tls is None:
+            self._channel = grpc.insecure_channel(address, options=options)
+        else:
+            roots = None
+            if isinstance(tls, str):
+                with open(tls, "rb") as f:
+                    roots = f.read()
+            elif isinstance(tls, bytes):
+                roots = tls
+            self._channel = grpc.secure_channel(address, grpc.ssl_channel_credentials(roots), options=options)
+        self.address = address
+        self.timeout = timeout
+        self.retries = retries
+        self._metadata = (("authorization", f"Bearer {token}"),) if token else ()
+        self._info: dict | None = None
+        self._tessellation: Tessellation | None = None
+        self._thresholds: np.ndarray | None = None  # last seen elite fitness per cell (a lower bound)
+        self._genotypes: collections.OrderedDict[int, np.ndarray] = collections.OrderedDict()
+        self._genotype_cache = genotype_cache
+
+    # ---- transport ---------------------------------------------------------------------------
+
+    def _call(self, method: str, request: dict, retry: bool = True, timeout: float | None = None) -> dict:
+        rpc = self._channel.unary_unary(f"/{SERVICE}/{method}")
+        body = encode(request)
+        attempts = 1 + (self.retries if retry else 0)
+        for attempt in range(attempts):
+            try:
+                reply = rpc(body, timeout=timeout or self.timeout, metadata=self._metadata)
+                return unpack_trusted(reply)
+            except grpc.RpcError as err:
+                if err.code() not in RETRYABLE or attempt == attempts - 1:
+                    raise
+                time.sleep(min(2.0, 0.1 * 2**attempt))
+        raise AssertionError("unreachable")
+
+    def close(self) -> None:
+        self._channel.close()
+
+    def __enter__(self) -> ArchiveClient:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ---- methods -----------------------------------------------------------------------------
+
+    def info(self) -> dict:
+        """Task, genotype and descriptor sizes, bounds, cells, tessellation, policy definition, ..."""
+        if self._info is None:
+            self._info = self._call("Info", {})
+            self._tessellation = Tessellation.from_dict(self._info["tessellation"])
+            self._thresholds = np.full(self._info["num_cells"], -np.inf, np.float32)
+            self._cell_ids = np.full(self._info["num_cells"], -1, np.int64)  # last seen elite id per cell
+        return self._info
+
+    def health(self) -> str:
+        """'SERVING' or 'NOT_SERVING' (standard grpc.health.v1 Check)."""
+        reply = self._channel.unary_unary(f"/{HEALTH_SERVICE}/Check")(b"", timeout=self.timeout)
+        return {b"\x08\x01": "SERVING", b"\x08\x02": "NOT_SERVING"}.get(reply, "UNKNOWN")
+
+    def insert(self, genotypes, fitness, descriptors, origin: str = "ga", metadata: dict | None = None,
+               request_id: str | None = None) -> dict:
+        """Insert a batch; returns `status` (archive_store.Status values), `cells` and `ids` per candidate.
+
+        `metadata` may hold `generation` (int) and `parents` ([B, 2] int64 ids, -1 for none). Retried on
+        transport errors with the same request id, so it is applied once.
+        """
+        info = self.info()
+        if origin not in ORIGINS:
+            raise ValueError(f"origin must be one of {list(ORIGINS)}, got {origin!r}")
+        fitness = np.asarray(fitness, np.float32).reshape(-1)
+        b = len(fitness)
+        descriptors = np.asarray(descriptors, np.float32).reshape(b, info["descriptor_size"])
+        genotypes = np.asarray(genotypes, np.float32)
+        if genotypes.shape != (b, info["genotype_size"]):
+            raise ValueError(f"genotypes must have shape [{b}, {info['genotype_size']}], got {list(genotypes.shape)}")
+        metadata = metadata or {}
+        parents = metadata.get("parents")
+        parents = None if parents is None else np.asarray(parents, np.int64).reshape(b, 2)
+
+        status = np.full(b, Status.NOT_ADDED, np.int8)
+        cells = np.full(b, -1, np.int64)
+        ids = np.full(b, -1, np.int64)
+        valid = np.isfinite(fitness) & np.all(np.isfinite(descriptors), axis=1) & np.all(np.isfinite(genotypes), axis=1)
+        status[~valid] = Status.INVALID
+        cells[valid] = self._tessellation.cells(descriptors[valid])
+        send = self._may_be_added(np.flatnonzero(valid), fitness, cells)
+        if len(send):
+            request = {"request_id": request_id or uuid.uuid4().hex, "genotypes": genotypes[send],
+                       "fitness": fitness[send], "descriptors": descriptors[send], "origin": origin,
+                       "generation": int(metadata.get("generation", 0))}
+            if parents is not None:
+                request["parents"] = parents[send]
+            reply = self._call("Insert", request)
+            status[send], cells[send], ids[send] = reply["status"], reply["cells"], reply["ids"]
+            np.maximum.at(self._thresholds, reply["cells"], reply["cell_fitness"])
+            for i in send[ids[send] >= 0]:
+                self._remember(int(cells[i]), int(ids[i]), genotypes[i])
+        return {"status": status, "cells": cells, "ids": ids, "sent": len(send)}
+
+    def _may_be_added(self, candidates: np.ndarray, fitness: np.ndarray, cells: np.ndarray) -> np.ndarray:
+        """The candidates that could still be added: each cell's fittest, if above the last seen elite."""
+        if not len(candidates):
+            return candidates
+        order = candidates[np.lexsort((candidates, -fitness[candidates], cells[candidates]))]
+        first = np.ones(len(order), bool)
+        first[1:] = cells[order][1:] != cells[order][:-1]
+        best = order[first]
+        return np.sort(best[fitness[best] > self._thresholds[cells[best]]])
+
+    def _remember(self, cell: int, elite_id: int, genotype: np.ndarray | None = None) -> None:
+        """Track the elite of `cell`; a replaced elite's genotype is dropped from the cache."""
+        previous = int(self._cell_ids[cell])
+        if previous != elite_id:
+            self._genotypes.pop(previous, None)
+            self._cell_ids[cell] = elite_id
+        if genotype is None:
+            return
+        self._genotypes[elite_id] = genotype
+        limit = self._genotype_cache or self.info()["num_cells"]
+        while len(self._genotypes) > limit:
+            self._genotypes.popitem(last=False)
+
+    def select(self, n: int, seed: int | None = None, genotypes: bool = True) -> dict:
+        """n elites chosen uniformly among the filled cells (seedable): cells, ids, fitness, descriptors,
+        metadata and, with `genotypes`, a [n, G] array (fetched only for elites not held here)."""
+        request = {"n": int(n), "genotypes": genotypes}
+        if seed is not None:
+            request["seed"] = int(seed)
+        if genotypes:
+            request["known_ids"] = np.fromiter(self._genotypes, np.int64, len(self._genotypes))
+        reply = self._call("Select", request)
+        self._see(reply)
+        if genotypes:
+            rows = np.empty((len(reply["ids"]), self.info()["genotype_size"]), np.float32)
+            fetched = np.zeros(len(rows), bool)
+            fetched[reply["genotype_index"]] = True
+            rows[reply["genotype_index"]] = reply["genotypes"]
+            for i in np.flatnonzero(~fetched):
+                rows[i] = self._genotypes[int(reply["ids"][i])]
+            for i in reply["genotype_index"]:
+                self._remember(int(reply["cells"][i]), int(reply["ids"][i]), rows[i])
+            reply["genotypes"] = rows
+            reply["genotypes_fetched"] = len(reply.pop("genotype_index"))
+        return reply
+
+    def _see(self, rows: dict) -> None:
+        self.info()
+        if len(rows["cells"]):
+            np.maximum.at(self._thresholds, rows["cells"], rows["fitness"])
+        for cell, elite_id in zip(rows["cells"], rows["ids"]):
+            self._remember(int(cell), int(elite_id))
+
+    def metrics(self) -> dict:
+        """qd_score, coverage (% of cells), max_fitness, mean_fitness, num_elites, num_cells, seq."""
+        return self._call("Metrics", {})
+
+    def query(self, cells=None, nearest=None, k: int | None = None, top: int | None = None, box=None,
+              genotypes: bool = False, limit: int | None = None) -> dict:
+        """Elites by cell ids, the k nearest to a descriptor (`nearest=d, k=`), the `top` k by fitness, or in
+        a descriptor `box=(low, high)`. Exactly one selector; genotypes only if asked."""
+        chosen = [x is not None for x in (cells, nearest, top, box)]
+        if sum(chosen) != 1:
+            raise ValueError("give exactly one of cells, nearest (with k), top or box")
+        request: dict = {"genotypes": genotypes}
+        if limit is not None:
+            request["limit"] = int(limit)
+        if cells is not None:
+            request.update(by="cells", cells=np.asarray(cells, np.int64).reshape(-1))
+        elif nearest is not None:
+            request.update(by="nearest", descriptor=np.asarray(nearest, np.float32).reshape(-1), k=int(k or 1))
+        elif top is not None:
+            request.update(by="top", k=int(top))
+        else:
+            low, high = box
+            request.update(by="box", low=np.asarray(low, np.float32).reshape(-1),
+                           high=np.asarray(high, np.float32).reshape(-1))
+        reply = self._call("Query", request)
+        self._see(reply)
+        return reply
+
+    def snapshot(self) -> dict:
+        """Ask the server to snapshot now (and compact its journal)."""
+        return self._call("Snapshot", {}, timeout=max(self.timeout, 300.0))
+
+    def watch(self, metrics_every_s: float = 5.0, timeout: float | None = None) -> Iterator[dict]:
+        """Insert events and periodic metrics as they happen (a server-streaming call)."""
+        rpc = self._channel.unary_stream(f"/{SERVICE}/Watch")
+        for message in rpc(encode({"metrics_every_s": metrics_every_s}), timeout=timeout,
+                           metadata=self._metadata):
+            yield unpack_trusted(message)

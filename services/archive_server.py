@@ -1,0 +1,301 @@
+"""The archive service: an `ArchiveStore` behind gRPC generic handlers with msgpack payloads.
+
+Service `gacqd.archive.v1.Archive` (see docs/archive-protocol.md) plus standard health checking
+(`grpc.health.v1.Health/Check`). Bad requests are answered with INVALID_ARGUMENT naming the field and
+change nothing; a missing or wrong bearer token gets UNAUTHENTICATED.
+"""
+
+from __future__ import annotations
+
+import hmac
+import logging
+import queue
+import signal
+import threading
+import time
+from concurrent import futures
+from typing import Callable, Iterator
+
+import grpc
+import numpy as np
+
+from archive_store.archive import ORIGINS, Status
+from archive_store.store import ArchiveStore
+from archive_store.tessellation import Tessellation
+from services.wire import Message, WireError, decode, encode
+
+SERVICE = "gacqd.archive.v1.Archive"
+HEALTH_SERVICE = "grpc.health.v1.Health"
+DEFAULT_MAX_MESSAGE_BYTES = 256 * 2**20
+MAX_SELECT = 65_536
+MAX_QUERY = 100_000
+log = logging.getLogger("gacqd.archive")
+
+
+def create_store(directory: str, task: str, tessellation: Tessellation, episode_length: int = 1000,
+                 policy: dict | None = None) -> ArchiveStore:
+    """A new store for `task`: genotype size from the task's policy network, QD offset from its rewards."""
+    from evaluators.tasks import make_task
+    from learner.networks import PolicyNetwork, PolicySpec
+
+    spec = PolicySpec.from_dict(policy) if policy else PolicySpec()
+    t = make_task(task)
+    network = PolicyNetwork(spec, t.obs_size, t.action_size)
+    if tessellation.descriptor_size != t.descriptor_size:
+        raise ValueError(f"task {task} has {t.descriptor_size} descriptor dimensions, the tessellation "
+                         f"{tessellation.descriptor_size}")
+    info = {"task": task, "episode_length": episode_length, "policy": spec.to_dict(), "obs_size": t.obs_size,
+            "action_size": t.action_size, "reward_offset": t.spec.reward_offset}
+    return ArchiveStore.create(directory, tessellation, network.genotype_size,
+                               qd_offset=t.spec.reward_offset * episode_length, info=info)
+
+
+class ArchiveService:
+    """The RPC handlers over one store. Each handler decodes, validates fully, then acts."""
+
+    def __init__(self, store: ArchiveStore, token: str | None = None):
+        self.store = store
+        self.token = token
+        self.stopping = threading.Event()
+        self._watchers: list[queue.Queue] = []
+        self._watchers_lock = threading.Lock()
+        self._rng = np.random.default_rng()
+
+    # ---- plumbing ----------------------------------------------------------------------------
+
+    def handlers(self) -> list[grpc.GenericRpcHandler]:
+        unary = {name: grpc.unary_unary_rpc_method_handler(self._unary(fn)) for name, fn in (
+            ("Info", self.info), ("Insert", self.insert), ("Select", self.select), ("Metrics", self.metrics),
+            ("Query", self.query), ("Snapshot", self.snapshot))}
+        unary["Watch"] = grpc.unary_stream_rpc_method_handler(self._stream(self.watch))
+        health = {"Check": grpc.unary_unary_rpc_method_handler(self.health_check)}
+        return [grpc.method_handlers_generic_handler(SERVICE, unary),
+                grpc.method_handlers_generic_handler(HEALTH_SERVICE, health)]
+
+    def _authorize(self, context: grpc.ServicerContext) -> None:
+        if self.token is None:
+            return
+        metadata = dict(context.invocation_metadata())
+        given = metadata.get("authorization", "")
+        if not hmac.compare_digest(given.encode(), f"Bearer {self.token}".encode()):
+            context.abort(grpc.StatusCode.UNAUTHENTICATED, "missing or wrong bearer token")
+
+    def _request(self, body: bytes, context: grpc.ServicerContext, method: str) -> Message:
+        self._authorize(context)
+        try:
+            return decode(body, method)
+        except WireError as err:
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(err))
+
+    def _unary(self, fn: Callable[[Message], dict]) -> Callable[[bytes, grpc.ServicerContext], bytes]:
+        method = fn.__name__.capitalize()
+
+        def handler(body: bytes, context: grpc.ServicerContext) -> bytes:
+            request = self._request(body, context, method)
+            try:
+                return encode(fn(request))
+            except (WireError, ValueError) as err:
+                context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(err))
+            except LookupError as err:
+                context.abort(grpc.StatusCode.FAILED_PRECONDITION, str(err))
+
+        return handler
+
+    def _stream(self, fn: Callable[[Message, grpc.ServicerContext], Iterator[dict]]):
+        def handler(body: bytes, context: grpc.ServicerContext) -> Iterator[bytes]:
+            request = self._request(body, context, "Watch")
+            try:
+                events = fn(request, context)
+                first = next(events, None)  # validation happens before the first event
+            except (WireError, ValueError) as err:
+                context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(err))
+            if first is not None:
+                yield encode(first)
+                for event in events:
+                    yield encode(event)
+
+        return handler
+
+    # ---- methods -----------------------------------------------------------------------------
+
+    def info(self, req: Message) -> dict:
+        req.done()
+        store, archive = self.store, self.store.archive
+        t = archive.tessellation
+        return {**store.info, "genotype_size": archive.genotype_size, "descriptor_size": t.descriptor_size,
+                "descriptor_bounds": [t.low.tolist(), t.high.tolist()], "num_cells": t.num_cells,
+                "tessellation": t.to_dict(), "qd_offset": archive.qd_offset, "seq": store.seq,
+                "num_elites": archive.num_elites, "origins": list(ORIGINS)}
+
+    def insert(self, req: Message) -> dict:
+        archive = self.store.archive
+        request_id = req.str("request_id", max_length=128)
+        fitness = req.array("fitness", "float32", [None], finite=True)
+        b = len(fitness)
+        descriptors = req.array("descriptors", "float32", [b, archive.tessellation.descriptor_size], finite=True)
+        genotypes = req.array("genotypes", "float32", [b, archive.genotype_size], finite=True)
+        origin = req.str("origin", ORIGINS, default="ga")
+        generation = req.int("generation", default=0, low=0, high=2**62)
+        parents = req.array("parents", "int64", [b, 2], required=False)
+        req.done()
+        result, duplicate = self.store.insert(request_id, genotypes, fitness, descriptors, origin, generation, parents)
+        cell_fitness = np.where(result.cells >= 0, archive.fitness[np.maximum(result.cells, 0)], -np.inf)
+        if not duplicate:
+            self._publish(result)
+        return {"status": result.status, "cells": result.cells, "ids": result.ids,
+                "cell_fitness": cell_fitness.astype(np.float32), "duplicate": duplicate, "seq": self.store.seq}
+
+    def select(self, req: Message) -> dict:
+        archive = self.store.archive
+        n = req.int("n", low=1, high=MAX_SELECT)
+        seed = req.int("seed", default=-1, low=-1, high=2**63 - 1)
+        with_genotypes = req.bool("genotypes", False)
+        known = req.array("known_ids", "int64", [None], required=False)
+        req.done()
+        rng = np.random.default_rng(seed) if seed >= 0 else self._rng
+        with self.store.lock:
+            cells = archive.select(n, rng)
+            out = archive.rows(cells)
+            if with_genotypes:
+                need = np.flatnonzero(~np.isin(out["ids"], known)) if known is not None else np.arange(n)
+                out["genotype_index"] = need
+                out["genotypes"] = archive.genotypes[cells[need]]
+        return out
+
+    def metrics(self, req: Message) -> dict:
+        req.done()
+        with self.store.lock:
+            return {**self.store.archive.metrics(), "seq": self.store.seq}
+
+    def query(self, req: Message) -> dict:
+        archive = self.store.archive
+        d = archive.tessellation.descriptor_size
+        by = req.str("by", ("cells", "nearest", "top", "box"))
+        with_genotypes = req.bool("genotypes", False)
+        limit = req.int("limit", default=MAX_QUERY, low=1, high=MAX_QUERY)
+        with self.store.lock:
+            filled = archive.filled_cells
+            if by == "cells":
+                cells = req.array("cells", "int64", [None])
+                if len(cells) and (cells.min() < 0 or cells.max() >= archive.tessellation.num_cells):
+                    raise WireError("cells", f"must be in [0, {archive.tessellation.num_cells - 1}]")
+                cells = cells[archive.ids[cells] >= 0]
+            elif by == "nearest":
+                target = req.array("descriptor", "float32", [d], finite=True)
+                k = req.int("k", low=1, high=MAX_QUERY)
+                dist = np.linalg.norm(archive.descriptors[filled] - target, axis=1)
+                cells = filled[np.argsort(dist, kind="stable")[:k]]
+            elif by == "top":
+                k = req.int("k", low=1, high=MAX_QUERY)
+                cells = filled[np.argsort(-archive.fitness[filled], kind="stable")[:k]]
+            else:
+                low = req.array("low", "float32", [d], finite=True)
+                high = req.array("high", "float32", [d], finite=True)
+                inside = np.all((archive.descriptors[filled] >= low) & (archive.descriptors[filled] <= high), axis=1)
+                cells = filled[inside]
+            req.done()
+            return archive.rows(cells[:limit], genotypes=with_genotypes)
+
+    def snapshot(self, req: Message) -> dict:
+        req.done()
+        return self.store.snapshot()
+
+    def watch(self, req: Message, context: grpc.ServicerContext) -> Iterator[dict]:
+        every = req.float("metrics_every_s", 5.0, 0.05, 3600.0)
+        req.done()
+        events: queue.Queue = queue.Queue(maxsize=1024)
+        with self._watchers_lock:
+            self._watchers.append(events)
+        try:
+            yield {"event": "metrics", **self.store.archive.metrics(), "seq": self.store.seq}
+            while context.is_active() and not self.stopping.is_set():
+                try:
+                    yield events.get(timeout=every)
+                except queue.Empty:
+                    yield {"event": "metrics", **self.store.archive.metrics(), "seq": self.store.seq}
+        finally:
+            with self._watchers_lock:
+                self._watchers.remove(events)
+
+    def _publish(self, result) -> None:
+        event = {"event": "insert", "seq": self.store.seq, **{s.name.lower(): result.count(s) for s in Status},
+                 **self.store.archive.metrics()}
+        with self._watchers_lock:
+            for events in self._watchers:
+                try:
+                    events.put_nowait(event)
+                except queue.Full:  # a slow watcher loses its oldest event, never blocks inserts
+                    events.get_nowait()
+                    events.put_nowait(event)
+
+    def health_check(self, body: bytes, context: grpc.ServicerContext) -> bytes:
+        """grpc.health.v1 Check, hand-encoded: request field 1 = service name; response field 1 = status."""
+        service = _protobuf_string_field_1(body)
+        if service is None:
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, "malformed HealthCheckRequest")
+        if service not in ("", SERVICE):
+            context.abort(grpc.StatusCode.NOT_FOUND, f"unknown service {service!r}")
+        return b"\x08\x02" if self.stopping.is_set() else b"\x08\x01"  # NOT_SERVING / SERVING
+
+
+def _protobuf_string_field_1(body: bytes) -> str | None:
+    if not body:
+        return ""
+    if body[0] != 0x0A:
+        return None
+    length, shift, i = 0, 0, 1
+    while i < len(body):
+        byte = body[i]
+        length |= (byte & 0x7F) << shift
+        i += 1
+        if not byte & 0x80:
+            break
+        shift += 7
+    try:
+        return body[i:i + length].decode() if i + length == len(body) else None
+    except UnicodeDecodeError:
+        return None
+
+
+class ArchiveServer:
+    """A running archive server: gRPC on `host:port` (port 0 picks one), optional token and TLS."""
+
+    def __init__(self, store: ArchiveStore, host: str = "127.0.0.1", port: int = 0, token: str | None = None,
+                 tls: tuple[bytes, bytes] | None = None, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+                 max_workers: int = 16):
+        self.service = ArchiveService(store, token)
+        options = [("grpc.max_receive_message_length", max_message_bytes),
+                   ("grpc.max_send_message_length", max_message_bytes), ("grpc.so_reuseport", 0)]
+        self.server = grpc.server(futures.ThreadPoolExecutor(max_workers=max_workers), options=options,
+                                  handlers=self.service.handlers())
+        address = f"{host}:{port}"
+        if tls is None:
+            self.port = self.server.add_insecure_port(address)
+        else:
+            cert, key = tls
+            self.port = self.server.add_secure_port(address, grpc.ssl_server_credentials([(key, cert)]))
+        if self.port == 0:
+            raise OSError(f"could not bind {address}")
+        self.address = f"{host}:{self.port}"
+        self.server.start()
+
+    def stop(self, grace: float = 10.0) -> dict:
+        """Drain: refuse new calls, let in-flight ones finish (up to `grace` s), snapshot, close."""
+        self.service.stopping.set()
+        self.server.stop(grace).wait()
+        snapshot = self.service.store.snapshot()
+        self.service.store.close()
+        return snapshot
+
+
+def serve_forever(server: ArchiveServer, grace: float = 10.0) -> None:
+    """Block until SIGTERM or SIGINT, then drain, snapshot and return."""
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    while not stop.wait(1.0):
+        pass
+    started = time.perf_counter()
+    snapshot = server.stop(grace)
+    log.warning("archive server stopped in %.2f s; snapshot seq %d with %d elites", time.perf_counter() - started,
+                snapshot["seq"], snapshot["num_elites"])

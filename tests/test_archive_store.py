@@ -1,0 +1,211 @@
+"""archive_store: insertion against a loop-based reference, tessellations, selection, metrics, durability."""
+
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from archive_store.archive import Archive, Status
+from archive_store.journal import Journal, read_records
+from archive_store.store import ArchiveStore
+from archive_store.tessellation import CVT, Grid, parse_tessellation
+
+G = 3  # genotype size of the small archives here
+
+
+def reference_insert(occupant_fitness: dict, batch_cells, batch_fitness) -> list[Status]:
+    """One candidate at a time: per cell, the batch's fittest (first on ties) must beat the occupant."""
+    status = []
+    best_in_batch = {}
+    for i, (c, f) in enumerate(zip(batch_cells, batch_fitness)):
+        if c is None:
+            continue
+        if c not in best_in_batch or f > batch_fitness[best_in_batch[c]]:
+            best_in_batch[c] = i
+    for i, (c, f) in enumerate(zip(batch_cells, batch_fitness)):
+        if c is None:
+            status.append(Status.INVALID)
+        elif best_in_batch[c] == i and f > occupant_fitness.get(c, -np.inf):
+            status.append(Status.IMPROVED if c in occupant_fitness else Status.NEW)
+        else:
+            status.append(Status.NOT_ADDED)
+    for c, i in best_in_batch.items():
+        if status[i] in (Status.NEW, Status.IMPROVED):
+            occupant_fitness[c] = batch_fitness[i]
+    return status
+
+
+values = st.one_of(st.floats(-3, 3, width=32), st.sampled_from([0.0, 1.0, 1.0, float("nan"), float("inf")]))
+descriptor = st.lists(st.one_of(st.floats(-0.5, 1.5, width=32), st.just(float("nan"))), min_size=2, max_size=2)
+batch = st.lists(st.tuples(values, descriptor), min_size=1, max_size=12)
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(batch, min_size=1, max_size=5))
+def test_insert_matches_the_loop_reference(batches):
+    grid = Grid([3, 3])
+    archive = Archive(grid, G)
+    occupants: dict = {}
+    for b in batches:
+        fitness = np.array([f for f, _ in b], np.float32)
+        descriptors = np.array([d for _, d in b], np.float32)
+        genotypes = np.arange(len(b) * G, dtype=np.float32).reshape(len(b), G)
+        valid = np.isfinite(fitness) & np.isfinite(descriptors).all(1)
+        cells = [int(grid.cells(descriptors[i:i + 1])[0]) if valid[i] else None for i in range(len(b))]
+        expected = reference_insert(occupants, cells, fitness)
+        result = archive.insert(genotypes, fitness, descriptors)
+        assert [Status(s) for s in result.status] == expected
+        added = result.status <= Status.IMPROVED
+        np.testing.assert_array_equal(archive.genotypes[result.cells[added]], genotypes[added])
+        assert (result.ids[added] >= 0).all() and (result.ids[~added] == -1).all()
+    assert {int(c): float(archive.fitness[c]) for c in archive.filled_cells} == pytest.approx(occupants)
+    assert archive.num_elites == len(occupants)
+
+
+def test_descriptors_outside_the_bounds_are_clipped():
+    archive = Archive(Grid([4, 4]), G)
+    result = archive.insert(np.zeros((2, G), np.float32), [1.0, 2.0], [[-1.0, 0.5], [2.0, 9.0]])
+    assert list(result.cells) == [Grid([4, 4]).cells(np.array([[0.0, 0.5]]))[0], 15]
+    np.testing.assert_array_equal(archive.descriptors[result.cells], [[0.0, 0.5], [1.0, 1.0]])
+
+
+def test_grid_cells_by_arithmetic_and_cvt_cells_by_brute_force():
+    rng = np.random.default_rng(0)
+    grid = Grid([10, 5, 2, 3], low=[0, -1, 0, 0], high=[1, 1, 2, 3])
+    x = rng.uniform([0, -1, 0, 0], [1, 1, 2, 3], (1000, 4)).astype(np.float32)
+    bins = np.floor((x - grid.low) / (grid.high - grid.low) * grid.cells_per_dim).astype(int)
+    expected = ((bins[:, 0] * 5 + bins[:, 1]) * 2 + bins[:, 2]) * 3 + bins[:, 3]
+    np.testing.assert_array_equal(grid.cells(x), expected)
+    np.testing.assert_array_equal(grid.cells(grid.centroids), np.arange(grid.num_cells))
+
+    cvt = CVT(10_000, 4, seed=1, samples=50_000, iterations=5)
+    queries = rng.uniform(0, 1, (20_000, 4)).astype(np.float32)
+    start = time.perf_counter()
+    cells = cvt.cells(queries)
+    assert time.perf_counter() - start < 1.0, "nearest-cell lookup must stay fast at 10,000 cells"
+    d2 = ((queries[:500, None, :] - cvt.centroids[None]) ** 2).sum(-1)
+    np.testing.assert_array_equal(cells[:500], d2.argmin(1))
+    again = CVT(10_000, 4, seed=1, samples=50_000, iterations=5)
+    np.testing.assert_array_equal(again.centroids, cvt.centroids)  # seeded: computed once, reproducible
+
+
+def test_parse_tessellation_messages():
+    assert parse_tessellation("10x10x10x10", None, 4).num_cells == 10_000
+    assert parse_tessellation("5", None, 2).num_cells == 25
+    with pytest.raises(ValueError, match="3 dimensions, the descriptor has 4"):
+        parse_tessellation("3x3x3", None, 4)
+    with pytest.raises(ValueError, match="exactly one"):
+        parse_tessellation("3x3", 64, 2)
+    with pytest.raises(ValueError, match="high > low"):
+        Grid([2, 2], low=1.0, high=0.0)
+
+
+def test_metrics_selection_and_table():
+    archive = Archive(Grid([2, 2]), G, qd_offset=10.0)
+    with pytest.raises(LookupError, match="empty"):
+        archive.select(1, np.random.default_rng(0))
+    archive.insert(np.ones((3, G), np.float32), [1.0, -2.0, 4.0], [[0.1, 0.1], [0.9, 0.1], [0.9, 0.9]],
+                   origin="pg", generation=7, parents=[[1, -1], [2, 3], [-1, -1]])
+    m = archive.metrics()
+    assert m["qd_score"] == pytest.approx(1.0 - 2.0 + 4.0 + 3 * 10.0)
+    assert m["coverage"] == 75.0 and m["num_elites"] == 3
+    assert m["max_fitness"] == 4.0 and m["mean_fitness"] == pytest.approx(1.0)
+    picks = archive.select(3000, np.random.default_rng(1))
+    counts = np.bincount(picks, minlength=4)
+    assert counts[archive.filled_cells].min() > 900 and counts[1] == 0  # uniform over filled cells only
+    np.testing.assert_array_equal(picks, archive.select(3000, np.random.default_rng(1)))
+    table = archive.to_table()
+    assert [r["fitness"] for r in table] == [1.0, -2.0, 4.0]
+    assert table[1]["origin"] == "pg" and table[1]["generation"] == 7
+    assert (table[1]["parent_0"], table[1]["parent_1"]) == (2, 3) and set(table[0]) >= {"d0", "d1", "cell"}
+
+
+# ---- durability ------------------------------------------------------------------------------
+
+
+def _batch(rng, n=16, shift=0.0):
+    return (rng.normal(size=(n, G)).astype(np.float32), (rng.normal(size=n) + shift).astype(np.float32),
+            rng.uniform(size=(n, 2)).astype(np.float32))
+
+
+def _same_state(a: Archive, b: Archive) -> None:
+    for field in Archive.STATE_FIELDS:
+        np.testing.assert_array_equal(getattr(a, field), getattr(b, field), err_msg=field)
+    assert a.next_id == b.next_id
+
+
+def test_journal_drops_a_torn_tail_and_a_corrupt_record(tmp_path):
+    path = str(tmp_path / "j.log")
+    journal = Journal(path)
+    for i in range(5):
+        journal.append(f"record {i}".encode())
+    journal.close()
+    size = os.path.getsize(path)
+    with open(path, "r+b") as f:
+        f.truncate(size - 3)  # a crash in the middle of the last append
+    records, valid = read_records(path)
+    assert records == [f"record {i}".encode() for i in range(4)]
+    journal = Journal(path)  # drops the torn tail so new records follow intact ones
+    assert os.path.getsize(path) == valid
+    journal.append(b"after")
+    journal.close()
+    assert read_records(path)[0][-1] == b"after"
+    with open(path, "r+b") as f:
+        f.seek(8 + 3)  # inside the first record's payload
+        f.write(b"X")
+    assert read_records(path)[0] == []
+
+
+def test_store_recovers_from_snapshot_and_journal(tmp_path):
+    rng = np.random.default_rng(0)
+    store = ArchiveStore.create(str(tmp_path), Grid([4, 4]), G, qd_offset=1.0, info={"task": "test"})
+    reference = Archive(Grid([4, 4]), G, qd_offset=1.0)
+    for i in range(6):
+        batch = _batch(rng, shift=i * 0.3)
+        result, duplicate = store.insert(f"req-{i}", *batch, origin="ga", generation=i)
+        assert not duplicate
+        expected = reference.insert(*batch, generation=i)
+        np.testing.assert_array_equal(result.status, expected.status)
+        if i == 2:
+            assert store.snapshot()["seq"] == 3
+            assert os.path.getsize(tmp_path / ArchiveStore.JOURNAL) == 0  # compacted
+    store.close()
+    reopened = ArchiveStore(str(tmp_path))
+    assert reopened.seq == 6 and reopened.replayed == 3 and reopened.info == {"task": "test"}
+    for field in ("genotypes", "fitness", "descriptors", "ids", "generation", "origin", "parents"):
+        np.testing.assert_array_equal(getattr(reopened.archive, field), getattr(reference, field))
+    # A retried request is applied once, also across restarts (from the journal and from the snapshot).
+    again, duplicate = reopened.insert("req-4", *_batch(rng, shift=10.0))
+    assert duplicate and reopened.seq == 6
+    again, duplicate = reopened.insert("req-1", *_batch(rng, shift=10.0))
+    assert duplicate and reopened.seq == 6
+    reopened.close()
+
+
+def test_crash_between_snapshot_and_journal_reset_replays_nothing_twice(tmp_path):
+    rng = np.random.default_rng(1)
+    store = ArchiveStore.create(str(tmp_path), Grid([4, 4]), G)
+    for i in range(3):
+        store.insert(f"r{i}", *_batch(rng))
+    journal = (tmp_path / ArchiveStore.JOURNAL).read_bytes()
+    store.snapshot()
+    store.close()
+    (tmp_path / ArchiveStore.JOURNAL).write_bytes(journal)  # as if the reset had not happened
+    reopened = ArchiveStore(str(tmp_path))
+    assert reopened.replayed == 0 and reopened.seq == 3
+    _same_state(reopened.archive, store.archive)
+
+
+def test_a_rejected_insert_changes_nothing(tmp_path):
+    store = ArchiveStore.create(str(tmp_path), Grid([4, 4]), G)
+    with pytest.raises(ValueError, match="genotypes must have shape \\[2, 3\\]"):
+        store.insert("bad", np.zeros((2, 4), np.float32), [1.0, 2.0], [[0.1, 0.1], [0.2, 0.2]])
+    with pytest.raises(ValueError, match="origin must be one of"):
+        store.insert("bad2", np.zeros((1, G), np.float32), [1.0], [[0.1, 0.1]], origin="mutation")
+    assert store.seq == 0 and store.archive.num_elites == 0
+    assert os.path.getsize(tmp_path / ArchiveStore.JOURNAL) == 0
