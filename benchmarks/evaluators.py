@@ -109,7 +109,7 @@ def main() -> int:
     parser.add_argument("--out", default=None, help="JSON file: a list of records, one per (task, batch size)")
     args = parser.parse_args()
 
-    from evaluators.compilation_cache import enable_compilation_cache
+    from learner.compilation_cache import enable_compilation_cache
     from evaluators.rollout import EvaluatorConfig
     from evaluators.tasks import SolverSettings
 

@@ -16,7 +16,7 @@ import jax
 import numpy as np
 import ray
 
-from evaluators.compilation_cache import enable_compilation_cache
+from learner.compilation_cache import enable_compilation_cache
 from evaluators.rollout import Evaluation, EvaluatorConfig, Transitions, build_evaluator, policy_keys
 
 

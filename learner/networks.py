@@ -117,3 +117,41 @@ class PolicyNetwork:
         if key is None:
             return jnp.tanh(mean)
         return jnp.tanh(mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape))
+
+
+class CriticMLP(nn.Module):
+    """Q(s, a): MLP on [obs, action]; DroQ puts dropout then layer normalization before each activation."""
+
+    hidden_sizes: tuple[int, ...] = (256, 256)
+    dropout_rate: float = 0.0
+    layer_norm: bool = False
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, action: jax.Array, deterministic: bool = True) -> jax.Array:
+        h = jnp.concatenate([obs, action], axis=-1)
+        for size in self.hidden_sizes:
+            h = nn.Dense(size)(h)
+            if self.dropout_rate > 0:
+                h = nn.Dropout(self.dropout_rate, deterministic=deterministic)(h)
+            if self.layer_norm:
+                h = nn.LayerNorm()(h)
+            h = jax.nn.relu(h)
+        return nn.Dense(1)(h)[..., 0]
+
+
+class TwinCritic(nn.Module):
+    """`num_critics` critics fused into one batched network (a leading critic axis on every parameter).
+
+    Returns [num_critics, ...] Q-values; one fused network runs faster than separate ones on a GPU.
+    """
+
+    hidden_sizes: tuple[int, ...] = (256, 256)
+    dropout_rate: float = 0.0
+    layer_norm: bool = False
+    num_critics: int = 2
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, action: jax.Array, deterministic: bool = True) -> jax.Array:
+        ensemble = nn.vmap(CriticMLP, variable_axes={"params": 0}, split_rngs={"params": True, "dropout": True},
+                           in_axes=None, out_axes=0, axis_size=self.num_critics)
+        return ensemble(self.hidden_sizes, self.dropout_rate, self.layer_norm)(obs, action, deterministic)

@@ -6,7 +6,7 @@ import os
 
 import pytest
 
-from evaluators.compilation_cache import enable_compilation_cache
+from learner.compilation_cache import enable_compilation_cache
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CACHE_DIR = os.environ.setdefault("GACQD_JAX_CACHE", os.path.join(REPO, ".cache", "jax"))

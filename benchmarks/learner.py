@@ -1,0 +1,95 @@
+"""Learner throughput at the paper's sizes: critic steps/s, vary(64 parents x 100 steps), train() at several G.
+
+    python -m benchmarks.learner --out benchmarks/results/learner.json
+
+Per algorithm (td3, sac, droq) and task (ant_uni, humanoid_uni observation and action sizes): critics
+[256, 256], policy [64, 64], transition batch 256, a 1e6-row replay buffer holding 200k random rows.
+`critic_steps_per_s`: critic updates alone (scan of 10 per loop). `vary_64x100_ms`: 64 parents x 100 PG
+steps, vmapped. `train_ms`: one `train()` call of G loops x (G_critic=2, G_actor=1). Times are medians
+of 3 after a warm-up (train at G=25,000: one run).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+
+import jax
+import numpy as np
+
+from benchmarks.evaluators import card_name, versions
+from learner.algorithm import ActorCriticConfig
+from learner.compilation_cache import enable_compilation_cache
+from learner.gac import Learner, LearnerConfig
+from learner.replay import Batch
+
+SIZES = {"ant_uni": (27, 8), "humanoid_uni": (276, 17)}
+
+
+def timed(fn, repeats: int) -> float:
+    fn()  # warm-up / compile
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def bench(algorithm: str, task: str, unroll: int, rows: int, repeats: int, loops: int = 500) -> dict:
+    obs_size, action_size = SIZES[task]
+    learner = Learner(LearnerConfig(ActorCriticConfig(algorithm), unroll=unroll), obs_size, action_size)
+    holder = {"state": learner.init(jax.random.PRNGKey(0))}
+    rng = np.random.default_rng(0)
+    batch = Batch(rng.normal(size=(rows, obs_size)).astype(np.float32),
+                  rng.uniform(-1, 1, (rows, action_size)).astype(np.float32), rng.normal(size=rows).astype(np.float32),
+                  rng.normal(size=(rows, obs_size)).astype(np.float32), np.zeros(rows, np.float32))
+    holder["state"] = learner.add(holder["state"], batch, np.ones(rows, bool))
+
+    def train(loops, critic_steps=2, actor_steps=1):
+        holder["state"], metrics = learner.train(holder["state"], loops, critic_steps=critic_steps,
+                                                 actor_steps=actor_steps)
+        jax.block_until_ready(metrics)
+
+    critic_s = timed(lambda: train(loops, critic_steps=10, actor_steps=0), repeats)
+    parents = learner.policy.init_genotypes(jax.random.PRNGKey(1), 64)
+    vary_s = timed(lambda: jax.block_until_ready(learner.vary(holder["state"], parents, jax.random.PRNGKey(2))),
+                   repeats)
+    train_ms = {}
+    for g in (150, 2500, 25000):
+        train_ms[str(g)] = 1e3 * timed(lambda g=g: train(g), 1 if g >= 25000 else repeats)
+    return {"algorithm": algorithm, "task": task, "card": card_name(), "critic_steps_per_s": loops * 10 / critic_s,
+            "vary_64x100_ms": 1e3 * vary_s, "train_ms": train_ms, "unroll": unroll, "batch_size": 256,
+            "critic_hidden": [256, 256], "replay_rows": rows, "versions": versions(),
+            "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--algorithms", nargs="+", default=["td3", "sac", "droq"])
+    parser.add_argument("--tasks", nargs="+", default=list(SIZES), choices=list(SIZES))
+    parser.add_argument("--unroll", type=int, default=1, help="unrolling of the critic-step scan")
+    parser.add_argument("--rows", type=int, default=200_000, help="random transitions in the replay buffer")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--critic-loops", type=int, default=500, help="x 10 critic steps for critic_steps_per_s")
+    parser.add_argument("--out", default=None)
+    args = parser.parse_args()
+    enable_compilation_cache()
+    records = []
+    for task in args.tasks:
+        for algorithm in args.algorithms:
+            record = bench(algorithm, task, args.unroll, args.rows, args.repeats, args.critic_loops)
+            print(json.dumps({k: record[k] for k in ("algorithm", "task", "critic_steps_per_s", "vary_64x100_ms",
+                                                     "train_ms")}), flush=True)
+            records.append(record)
+            if args.out:
+                with open(args.out, "w") as f:
+                    json.dump(records, f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,139 @@
+"""The Generalized Actor-Critic learner: replay + an actor-critic + the framework's knobs, as pure jitted calls.
+
+    train():  G loops of (G_critic critic steps, then G_actor actor steps)   -- one jitted call
+    vary():   G_PG policy-gradient steps on every parent at once (vmapped), a fresh Adam per offspring
+    actor():  the greedy actor as a genotype (actor injection)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from jax.flatten_util import ravel_pytree
+
+from learner.algorithm import ActorCritic, ActorCriticConfig, make_actor_critic
+from learner.replay import Batch, FIFOReplay, ReplayState
+
+
+@dataclasses.dataclass(frozen=True)
+class LearnerConfig:
+    """The learner's part of the paper's hyperparameter table; G=150, G_critic=2 recovers PGA-ME's 300."""
+
+    actor_critic: ActorCriticConfig = ActorCriticConfig()
+    num_loops: int = 150  # G
+    critic_steps: int = 2  # G_critic
+    actor_steps: int = 1  # G_actor
+    pg_steps: int = 100  # G_PG
+    pg_lr: float = 1e-3
+    batch_size: int = 256  # transitions per update
+    replay_capacity: int = 1_000_000
+    unroll: int = 1  # unrolling of the critic-step scan (speed only)
+
+    def __post_init__(self) -> None:
+        for name in ("num_loops", "critic_steps", "actor_steps", "pg_steps"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.batch_size < 1 or self.replay_capacity < 1:
+            raise ValueError("batch_size and replay_capacity must be >= 1")
+
+
+class LearnerState(NamedTuple):
+    ac: Any  # the actor-critic's state
+    replay: ReplayState
+    key: jax.Array
+
+
+class Learner:
+    """Jitted learner functions for one actor-critic and one observation/action size."""
+
+    def __init__(self, config: LearnerConfig, obs_size: int, action_size: int):
+        self.config = config
+        self.algorithm: ActorCritic = make_actor_critic(config.actor_critic, obs_size, action_size)
+        self.policy = self.algorithm.policy
+        self.replay = FIFOReplay(config.replay_capacity)
+        self.add = jax.jit(self._add, donate_argnums=0)
+        self.train = jax.jit(self._train, static_argnames=("critic_steps", "actor_steps"), donate_argnums=0)
+        self.vary = jax.jit(self._vary, static_argnames="pg_steps")
+
+    def init(self, key: jax.Array) -> LearnerState:
+        k_ac, k_state = jax.random.split(key)
+        replay = self.replay.init(self.policy.obs_size, self.policy.action_size)
+        return LearnerState(self.algorithm.init(k_ac), replay, k_state)
+
+    def _add(self, state: LearnerState, batch: Batch, valid: jax.Array) -> LearnerState:
+        return state._replace(replay=self.replay.add(state.replay, batch, valid))
+
+    def _sample(self, replay: ReplayState, key: jax.Array) -> Batch:
+        return self.replay.sample(replay, key, self.config.batch_size)
+
+    def _critic_step(self, replay: ReplayState):
+        def step(ac, key):
+            k_batch, k_update = jax.random.split(key)
+            return self.algorithm.update_critic(ac, self._sample(replay, k_batch), k_update)
+        return step
+
+    def _actor_step(self, replay: ReplayState):
+        def step(ac, key):
+            k_batch, k_update = jax.random.split(key)
+            return self.algorithm.update_actor(ac, self._sample(replay, k_batch), k_update)
+        return step
+
+    def _train(self, state: LearnerState, num_loops: jax.Array | int | None = None, critic_steps: int | None = None,
+               actor_steps: int | None = None) -> tuple[LearnerState, dict]:
+        """G loops of G_critic critic steps then G_actor actor steps; returns the mean losses.
+
+        `num_loops` (G) is a run-time value: one compilation serves every G.
+        """
+        c = self.config
+        num_loops = c.num_loops if num_loops is None else num_loops
+        critic_steps = c.critic_steps if critic_steps is None else critic_steps
+        actor_steps = c.actor_steps if actor_steps is None else actor_steps
+        critic_step, actor_step = self._critic_step(state.replay), self._actor_step(state.replay)
+
+        def loop(ac, key):
+            k_critic, k_actor = jax.random.split(key)
+            ac, critic_metrics = jax.lax.scan(critic_step, ac, jax.random.split(k_critic, critic_steps),
+                                              unroll=c.unroll)
+            ac, actor_metrics = jax.lax.scan(actor_step, ac, jax.random.split(k_actor, actor_steps))
+            return ac, {k: jnp.mean(v) for k, v in {**critic_metrics, **actor_metrics}.items()}
+
+        key, k_loops = jax.random.split(state.key)
+
+        def body(i, carry):
+            ac, totals = carry
+            ac, metrics = loop(ac, jax.random.fold_in(k_loops, i))
+            return ac, jax.tree.map(jnp.add, totals, metrics)
+
+        shapes = jax.eval_shape(loop, state.ac, k_loops)[1]
+        zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+        ac, totals = jax.lax.fori_loop(0, num_loops, body, (state.ac, zeros))
+        metrics = jax.tree.map(lambda t: t / jnp.maximum(num_loops, 1), totals)
+        return state._replace(ac=ac, key=key), metrics
+
+    def _vary(self, state: LearnerState, parents: jax.Array, key: jax.Array, pg_steps: int | None = None) -> jax.Array:
+        """Offspring genotypes [P, G]: `pg_steps` Adam steps (lr pg_lr) on the actor loss from each parent."""
+        steps = self.config.pg_steps if pg_steps is None else pg_steps
+        tx = optax.adam(self.config.pg_lr)
+
+        def offspring(genotype, key):
+            params = self.policy.unravel(genotype)
+
+            def step(carry, k):
+                params, opt_state = carry
+                k_batch, k_loss = jax.random.split(k)
+                grads = jax.grad(self.algorithm.pg_loss)(params, state.ac, self._sample(state.replay, k_batch), k_loss)
+                updates, opt_state = tx.update(grads, opt_state)
+                return (optax.apply_updates(params, updates), opt_state), None
+
+            (params, _), _ = jax.lax.scan(step, (params, tx.init(params)), jax.random.split(key, steps))
+            return ravel_pytree(params)[0]
+
+        return jax.vmap(offspring)(parents, jax.random.split(key, parents.shape[0]))
+
+    def actor_genotype(self, state: LearnerState) -> jax.Array:
+        """The greedy actor as a flat genotype (actor injection)."""
+        return ravel_pytree(state.ac.actor)[0]

@@ -1,0 +1,96 @@
+"""The learner service: a Ray actor holding the GAC learner's state and replay buffer on its device.
+
+Each method is one jitted call. `add` takes the evaluator pool's transitions as Ray object references,
+so they go from the object store to the learner's device without passing through the coordinator.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from typing import Any
+
+import jax
+import numpy as np
+
+from learner.compilation_cache import enable_compilation_cache
+from learner.gac import Learner, LearnerConfig, LearnerState
+from learner.replay import batch_from_transitions
+
+
+class LearnerService:
+    """`add(transitions)`, `train()`, `vary(parents, key)`, `actor()`, `state()` / `restore(state)`."""
+
+    def __init__(self, config: LearnerConfig, obs_size: int, action_size: int, seed: int = 0,
+                 cache_dir: str | None = None):
+        enable_compilation_cache(cache_dir)
+        self.learner = Learner(config, obs_size, action_size)
+        self.state: LearnerState = self.learner.init(jax.random.PRNGKey(seed))
+        self.transitions_added = 0
+
+    def add(self, transitions: list[Any]) -> int:
+        """Add evaluator `Transitions` (objects or Ray object references); returns the valid rows added."""
+        import ray
+
+        parts = [ray.get(t) if isinstance(t, ray.ObjectRef) else t for t in transitions]
+        added = 0
+        for part in parts:
+            batch, valid = batch_from_transitions(jax.device_put(part))
+            self.state = self.learner.add(self.state, batch, valid)
+            added += int(np.sum(part.valid))
+        self.transitions_added += added
+        return added
+
+    def train(self, num_loops: int | None = None) -> dict[str, float]:
+        """G loops of critic and actor steps; the mean losses, the replay size and the seconds taken."""
+        start = time.perf_counter()
+        self.state, metrics = self.learner.train(self.state, num_loops)
+        metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
+        metrics["replay_size"] = int(self.state.replay.size)
+        metrics["train_seconds"] = time.perf_counter() - start
+        return metrics
+
+    def vary(self, parents: np.ndarray, key: np.ndarray) -> np.ndarray:
+        """PG offspring of a [P, genotype_size] float32 batch of parents."""
+        expected = self.learner.policy.genotype_size
+        if parents.dtype != np.float32 or parents.ndim != 2 or parents.shape[1] != expected:
+            raise ValueError(f"parents must be float32 of shape [P, {expected}], got {parents.dtype} "
+                             f"{list(parents.shape)}")
+        return np.asarray(self.learner.vary(self.state, parents, key))
+
+    def actor(self) -> np.ndarray:
+        """The greedy actor's genotype."""
+        return np.asarray(self.learner.actor_genotype(self.state))
+
+    def state_dict(self, include_replay: bool = True) -> dict:
+        """Host copy of the networks, optimizer states, RNG and (optionally) the replay buffer."""
+        state = self.state if include_replay else self.state._replace(replay=None)
+        return {"state": jax.device_get(state), "transitions_added": self.transitions_added}
+
+    def restore(self, saved: dict) -> None:
+        """Load a `state_dict()`; without a saved replay buffer, the current one is kept."""
+        state = saved["state"]
+        if state.replay is None:
+            state = state._replace(replay=self.state.replay)
+        self.state = jax.device_put(state)
+        self.transitions_added = saved["transitions_added"]
+
+    def device(self) -> str:
+        return str(jax.devices()[0])
+
+    def pid(self) -> int:
+        return os.getpid()
+
+
+def start_learner(config: LearnerConfig, obs_size: int, action_size: int, seed: int = 0,
+                  num_gpus: float | None = None, cache_dir: str | None = None):
+    """The learner as a Ray actor, on a GPU when the cluster has one (`num_gpus=None`)."""
+    import ray
+
+    if num_gpus is None:
+        num_gpus = 1.0 if ray.cluster_resources().get("GPU", 0) >= 1 else 0.0
+    env_vars = {"XLA_PYTHON_CLIENT_PREALLOCATE": "false"}
+    if num_gpus == 0:
+        env_vars["JAX_PLATFORMS"] = "cpu"
+    actor = ray.remote(LearnerService).options(num_cpus=1, num_gpus=num_gpus, runtime_env={"env_vars": env_vars})
+    return actor.remote(config, obs_size, action_size, seed, cache_dir)

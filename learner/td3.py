@@ -1,0 +1,79 @@
+"""TD3 (Fujimoto et al. 2018) as a GAC actor-critic: the paper's "TD3 critic and policy update".
+
+Critic (clipped double Q with target policy smoothing):
+    a' = clip(pi_targ(s') + clip(eps, -c, c), -1, 1),  eps ~ N(0, sigma^2)
+    y  = r + gamma * (1 - done) * min_i Q_targ_i(s', a')
+    L_critic = sum_i mean_batch (Q_i(s, a) - y)^2
+Actor (and PG variation):  L_actor = -mean_batch Q_1(s, pi(s))
+Targets: theta_targ <- tau * theta + (1 - tau) * theta_targ after each actor update.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import optax
+
+from learner.algorithm import ActorCritic, ActorCriticConfig
+from learner.networks import PolicyNetwork, TwinCritic
+from learner.replay import Batch
+
+
+@flax.struct.dataclass
+class TD3State:
+    actor: Any
+    critic: Any
+    target_actor: Any
+    target_critic: Any
+    actor_opt: Any
+    critic_opt: Any
+
+
+def make_td3(config: ActorCriticConfig, obs_size: int, action_size: int) -> ActorCritic:
+    policy = PolicyNetwork(config.policy_spec, obs_size, action_size)
+    critic = TwinCritic(config.critic_hidden)
+    actor_tx, critic_tx = optax.adam(config.actor_lr), optax.adam(config.critic_lr)
+
+    def init(key: jax.Array) -> TD3State:
+        k_actor, k_critic = jax.random.split(key)
+        actor = policy.init(k_actor)
+        critic_params = critic.init(k_critic, jnp.zeros((1, obs_size)), jnp.zeros((1, action_size)))
+        copy = lambda tree: jax.tree.map(jnp.copy, tree)  # noqa: E731  (targets own their buffers: donation)
+        return TD3State(actor, critic_params, copy(actor), copy(critic_params), actor_tx.init(actor),
+                        critic_tx.init(critic_params))
+
+    def critic_loss(critic_params, state: TD3State, batch: Batch, key: jax.Array) -> jax.Array:
+        noise = jnp.clip(config.policy_noise * jax.random.normal(key, batch.actions.shape),
+                         -config.noise_clip, config.noise_clip)
+        next_actions = jnp.clip(policy.act(state.target_actor, batch.next_obs) + noise, -1.0, 1.0)
+        next_q = jnp.min(critic.apply(state.target_critic, batch.next_obs, next_actions), axis=0)
+        target = jax.lax.stop_gradient(batch.rewards + config.discount * (1.0 - batch.terminations) * next_q)
+        q = critic.apply(critic_params, batch.obs, batch.actions)  # [2, N]
+        return jnp.sum(jnp.mean(jnp.square(q - target), axis=1))
+
+    def update_critic(state: TD3State, batch: Batch, key: jax.Array) -> tuple[TD3State, dict]:
+        loss, grads = jax.value_and_grad(critic_loss)(state.critic, state, batch, key)
+        updates, critic_opt = critic_tx.update(grads, state.critic_opt)
+        return state.replace(critic=optax.apply_updates(state.critic, updates), critic_opt=critic_opt), {
+            "critic_loss": loss}
+
+    def pg_loss(actor_params, state: TD3State, batch: Batch, key: jax.Array | None = None) -> jax.Array:
+        return -jnp.mean(critic.apply(state.critic, batch.obs, policy.act(actor_params, batch.obs))[0])
+
+    def update_actor(state: TD3State, batch: Batch, key: jax.Array) -> tuple[TD3State, dict]:
+        loss, grads = jax.value_and_grad(pg_loss)(state.actor, state, batch)
+        updates, actor_opt = actor_tx.update(grads, state.actor_opt)
+        actor = optax.apply_updates(state.actor, updates)
+        return state.replace(
+            actor=actor, actor_opt=actor_opt,
+            target_actor=optax.incremental_update(actor, state.target_actor, config.tau),
+            target_critic=optax.incremental_update(state.critic, state.target_critic, config.tau),
+        ), {"actor_loss": loss}
+
+    def q_values(state: TD3State, obs: jax.Array, actions: jax.Array) -> jax.Array:
+        return critic.apply(state.critic, obs, actions)
+
+    return ActorCritic("td3", policy, init, update_critic, update_actor, pg_loss, q_values)
