@@ -38,6 +38,16 @@ def result_of(status: np.ndarray, cells: np.ndarray, effect: dict) -> InsertResu
     return InsertResult(status, cells, ids)
 
 
+def best_per_cell(candidates: np.ndarray, fitness: np.ndarray, cells: np.ndarray) -> np.ndarray:
+    """Among `candidates` (indices), the fittest of each cell, the first on ties; in cell order."""
+    if not len(candidates):
+        return candidates
+    order = candidates[np.lexsort((candidates, -fitness[candidates], cells[candidates]))]
+    first = np.ones(len(order), bool)
+    first[1:] = cells[order][1:] != cells[order][:-1]
+    return order[first]
+
+
 def uniform_selector(rng: np.random.Generator, filled_cells: np.ndarray, n: int) -> np.ndarray:
     """n cells drawn uniformly, with replacement, from the filled ones."""
     return filled_cells[rng.integers(0, len(filled_cells), n)]
@@ -95,12 +105,8 @@ class Archive:
         cells[valid] = self.tessellation.cells(descriptors[valid])
         status = np.full(len(fitness), Status.NOT_ADDED, np.int8)
         status[~valid] = Status.INVALID
-        candidates = np.flatnonzero(valid)
-        if len(candidates):
-            order = candidates[np.lexsort((candidates, -fitness[candidates], cells[candidates]))]
-            first = np.ones(len(order), bool)
-            first[1:] = cells[order][1:] != cells[order][:-1]
-            best = order[first]
+        best = best_per_cell(np.flatnonzero(valid), fitness, cells)
+        if len(best):
             better = fitness[best] > self.fitness[cells[best]]
             winners = best[better]
             status[winners] = np.where(self.ids[cells[winners]] < 0, Status.NEW, Status.IMPROVED)

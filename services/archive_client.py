@@ -16,7 +16,7 @@ from typing import Iterator
 import grpc
 import numpy as np
 
-from archive_store.archive import ORIGINS, Status
+from archive_store.archive import ORIGINS, Status, best_per_cell
 from archive_store.serialization import unpack_trusted
 from archive_store.tessellation import Tessellation
 from services.archive_server import DEFAULT_MAX_MESSAGE_BYTES, HEALTH_SERVICE, SERVICE
@@ -139,12 +139,7 @@ class ArchiveClient:
 
     def _may_be_added(self, candidates: np.ndarray, fitness: np.ndarray, cells: np.ndarray) -> np.ndarray:
         """The candidates that could still be added: each cell's fittest, if above the last seen elite."""
-        if not len(candidates):
-            return candidates
-        order = candidates[np.lexsort((candidates, -fitness[candidates], cells[candidates]))]
-        first = np.ones(len(order), bool)
-        first[1:] = cells[order][1:] != cells[order][:-1]
-        best = order[first]
+        best = best_per_cell(candidates, fitness, cells)
         return np.sort(best[fitness[best] > self._thresholds[cells[best]]])
 
     def _remember(self, cell: int, elite_id: int, genotype: np.ndarray | None = None) -> None:
