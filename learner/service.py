@@ -25,7 +25,7 @@ class LearnerService:
                  cache_dir: str | None = None):
         enable_compilation_cache(cache_dir)
         self.learner = Learner(config, obs_size, action_size)
-        self.state: LearnerState = self.learner.init(jax.random.PRNGKey(seed))
+        self._state: LearnerState = self.learner.init(jax.random.PRNGKey(seed))
         self.transitions_added = 0
 
     def add(self, transitions: list[Any]) -> int:
@@ -36,7 +36,7 @@ class LearnerService:
         added = 0
         for part in parts:
             batch, valid = batch_from_transitions(jax.device_put(part))
-            self.state = self.learner.add(self.state, batch, valid)
+            self._state = self.learner.add(self._state, batch, valid)
             added += int(np.sum(part.valid))
         self.transitions_added += added
         return added
@@ -44,9 +44,9 @@ class LearnerService:
     def train(self, num_loops: int | None = None) -> dict[str, float]:
         """G loops of critic and actor steps; the mean losses, the replay size and the seconds taken."""
         start = time.perf_counter()
-        self.state, metrics = self.learner.train(self.state, num_loops)
+        self._state, metrics = self.learner.train(self._state, num_loops)
         metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
-        metrics["replay_size"] = int(self.state.replay.size)
+        metrics["replay_size"] = int(self._state.replay.size)
         metrics["train_seconds"] = time.perf_counter() - start
         return metrics
 
@@ -56,23 +56,23 @@ class LearnerService:
         if parents.dtype != np.float32 or parents.ndim != 2 or parents.shape[1] != expected:
             raise ValueError(f"parents must be float32 of shape [P, {expected}], got {parents.dtype} "
                              f"{list(parents.shape)}")
-        return np.asarray(self.learner.vary(self.state, parents, key))
+        return np.asarray(self.learner.vary(self._state, parents, key))
 
     def actor(self) -> np.ndarray:
         """The greedy actor's genotype."""
-        return np.asarray(self.learner.actor_genotype(self.state))
+        return np.asarray(self.learner.actor_genotype(self._state))
 
-    def state_dict(self, include_replay: bool = True) -> dict:
+    def state(self, include_replay: bool = True) -> dict:
         """Host copy of the networks, optimizer states, RNG and (optionally) the replay buffer."""
-        state = self.state if include_replay else self.state._replace(replay=None)
+        state = self._state if include_replay else self._state._replace(replay=None)
         return {"state": jax.device_get(state), "transitions_added": self.transitions_added}
 
     def restore(self, saved: dict) -> None:
-        """Load a `state_dict()`; without a saved replay buffer, the current one is kept."""
+        """Load a `state()`; without a saved replay buffer, the current one is kept."""
         state = saved["state"]
         if state.replay is None:
-            state = state._replace(replay=self.state.replay)
-        self.state = jax.device_put(state)
+            state = state._replace(replay=self._state.replay)
+        self._state = jax.device_put(state)
         self.transitions_added = saved["transitions_added"]
 
     def device(self) -> str:

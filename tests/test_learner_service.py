@@ -38,11 +38,13 @@ def test_learner_service_adds_trains_varies_and_restores(pool, ray_session):
     actor = ray.get(learner.actor.remote())
     assert actor.shape == (pool.genotype_size,) and actor.dtype == np.float32
 
-    saved = ray.get(learner.state_dict.remote())
+    saved = ray.get(learner.state.remote())
     ray.get(learner.train.remote())
     assert not np.array_equal(ray.get(learner.actor.remote()), actor)
     ray.get(learner.restore.remote(saved))
     np.testing.assert_array_equal(ray.get(learner.actor.remote()), actor)
+    without_replay = ray.get(learner.state.remote(include_replay=False))
+    assert without_replay["state"].replay is None and without_replay["transitions_added"] == valid_steps
     with pytest.raises(ray.exceptions.RayTaskError, match="parents must be float32 of shape"):
         ray.get(learner.vary.remote(genotypes[:, :10], np.asarray(jax.random.PRNGKey(2))))
     ray.kill(learner)
