@@ -63,6 +63,7 @@ def bench(algorithm: str, task: str, unroll: int, rows: int, repeats: int, loops
         train_ms[str(g)] = 1e3 * timed(lambda g=g: train(g), 1 if g >= 25000 else repeats)
     return {"algorithm": algorithm, "task": task, "card": card_name(), "critic_steps_per_s": loops * 10 / critic_s,
             "vary_64x100_ms": 1e3 * vary_s, "train_ms": train_ms, "unroll": unroll, "batch_size": 256,
+            "prng": jax.config.jax_default_prng_impl,
             "critic_hidden": [256, 256], "replay_rows": rows, "versions": versions(),
             "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
 
@@ -75,8 +76,11 @@ def main() -> int:
     parser.add_argument("--rows", type=int, default=200_000, help="random transitions in the replay buffer")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--critic-loops", type=int, default=500, help="x 10 critic steps for critic_steps_per_s")
+    parser.add_argument("--prng", default="threefry2x32", choices=["threefry2x32", "rbg", "unsafe_rbg"],
+                        help="JAX's PRNG implementation (a speed variant; rbg is cheaper on GPUs)")
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
+    jax.config.update("jax_default_prng_impl", args.prng)
     enable_compilation_cache()
     records = []
     for task in args.tasks:
