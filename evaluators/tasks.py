@@ -16,8 +16,9 @@ import contextlib
 import dataclasses
 import functools
 import importlib.util
+import io
+import logging
 import os
-import sys
 from typing import Literal, NamedTuple
 
 import jax
@@ -25,8 +26,9 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-with contextlib.redirect_stdout(sys.stderr):  # MJX's optional Warp backend prints its import failure
-    from mujoco import mjx
+with contextlib.redirect_stdout(io.StringIO()) as _mjx_import_output:  # its optional Warp backend prints
+    from mujoco import mjx  # "Failed to import warp" when Warp is not installed; we use the JAX backend
+logging.getLogger(__name__).debug("mujoco.mjx import: %s", _mjx_import_output.getvalue().strip())
 
 
 @dataclasses.dataclass(frozen=True)
