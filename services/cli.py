@@ -47,6 +47,9 @@ def _tasks(args: argparse.Namespace) -> int:
 def _evaluate(args: argparse.Namespace) -> int:
     from services.ray_runtime import connect_ray, start_local_ray
 
+    if args.stochastic and args.policy_head != "gaussian":
+        raise SystemExit("gacqd evaluate: --stochastic samples Gaussian-head actions: add --policy-head gaussian")
+
     if args.address:
         connect_ray(args.address, log_to_driver=not args.json)
     else:
@@ -65,7 +68,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     genotypes_key, eval_key = jax.random.split(jax.random.PRNGKey(args.seed))
     genotypes = np.asarray(pool.evaluator.policy.init_genotypes(genotypes_key, args.batch_size))
     _log(f"compiling the {args.task} rollout for {args.batch_size} policies x {args.episode_length} steps "
-               f"on {args.workers} worker(s) (cached after the first time)...")
+         f"on {args.workers} worker(s) (cached after the first time)...")
     compile_s = max(pool.warmup(args.batch_size))
     start = time.perf_counter()
     result = pool.evaluate(genotypes, eval_key)
