@@ -236,14 +236,21 @@ def test_retried_insert_is_applied_once(server, client):
 
 def test_watch_streams_insert_events_and_metrics(server, client):
     events = []
-    stream = client.watch(metrics_every_s=0.2, timeout=20)
-    reader = threading.Thread(target=lambda: [events.append(e) for e, _ in zip(stream, range(4))])
+
+    def read():
+        for event in client.watch(metrics_every_s=0.2, timeout=20):
+            events.append(event)
+            if event["event"] == "insert" or len(events) > 200:
+                return
+
+    reader = threading.Thread(target=read)
     reader.start()
     time.sleep(0.5)
     client.insert(*_batch(np.random.default_rng(3), client.info()))
     reader.join(timeout=20)
     inserts = [e for e in events if e["event"] == "insert"]
     assert events[0]["event"] == "metrics" and len(inserts) == 1
+    assert any(e["event"] == "metrics" for e in events[1:-1]), "periodic metrics between inserts"
     assert inserts[0]["new"] > 0 and inserts[0]["num_elites"] == inserts[0]["new"] and inserts[0]["seq"] == 1
 
 
