@@ -32,6 +32,20 @@ class InsertResult:
         return int(np.sum(self.status == status))
 
 
+def table_of(rows: dict) -> list[dict]:
+    """Elite rows (as `Archive.rows` or a remote query gives them) as records: cell, id, fitness, d0..,
+    generation, origin, parent_0, parent_1, inserted_at."""
+    table = []
+    for i in range(len(rows["cells"])):
+        record = {"cell": int(rows["cells"][i]), "id": int(rows["ids"][i]), "fitness": float(rows["fitness"][i])}
+        record.update({f"d{j}": float(v) for j, v in enumerate(rows["descriptors"][i])})
+        record.update({"generation": int(rows["generation"][i]), "origin": ORIGINS[int(rows["origin"][i])],
+                       "parent_0": int(rows["parents"][i][0]), "parent_1": int(rows["parents"][i][1]),
+                       "inserted_at": float(rows["inserted_at"][i])})
+        table.append(record)
+    return table
+
+
 def result_of(status: np.ndarray, cells: np.ndarray, effect: dict) -> InsertResult:
     ids = np.full(len(status), -1, np.int64)
     ids[status <= Status.IMPROVED] = effect["ids"]
@@ -200,16 +214,7 @@ class Archive:
 
     def to_table(self) -> list[dict]:
         """One row per elite: cell, fitness, descriptor columns d0..d{D-1}, metadata."""
-        r = self.rows(self.filled_cells)
-        table = []
-        for i in range(len(r["cells"])):
-            row = {"cell": int(r["cells"][i]), "id": int(r["ids"][i]), "fitness": float(r["fitness"][i])}
-            row.update({f"d{j}": float(v) for j, v in enumerate(r["descriptors"][i])})
-            row.update({"generation": int(r["generation"][i]), "origin": ORIGINS[r["origin"][i]],
-                        "parent_0": int(r["parents"][i, 0]), "parent_1": int(r["parents"][i, 1]),
-                        "inserted_at": float(r["inserted_at"][i])})
-            table.append(row)
-        return table
+        return table_of(self.rows(self.filled_cells))
 
     # ---- state -------------------------------------------------------------------------------
 

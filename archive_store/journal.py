@@ -66,9 +66,6 @@ class Journal:
         self._file.flush()
         os.fsync(self._file.fileno())
 
-    def size(self) -> int:
-        return os.path.getsize(self.path)
-
     def reset(self) -> None:
         """Empty the journal (after a snapshot holds everything it had)."""
         self._file.close()

@@ -24,6 +24,7 @@ import uuid
 import numpy as np
 
 from archive_store.serialization import pack
+from benchmarks.common import write_records
 from services.archive_client import ArchiveClient
 
 TASKS = {"ant": "ant_uni", "humanoid": "humanoid_uni"}
@@ -97,9 +98,7 @@ def main() -> int:
         record = run(kind, args.generations, args.warmup, args.batch_size)
         print(json.dumps(record), flush=True)
         records.append(record)
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump(records, f, indent=2)
+        write_records(args.out, records)
     return 0
 
 

@@ -14,35 +14,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
-import subprocess
 import sys
 import time
-from importlib import metadata
 
 import jax
 import numpy as np
 
-
-def card_name() -> str:
-    try:
-        out = subprocess.run(["nvidia-smi", "--query-gpu=name", "--format=csv,noheader"], capture_output=True,
-                             text=True, timeout=30, check=True).stdout.strip().splitlines()
-        return out[0] if out else jax.devices()[0].device_kind
-    except (OSError, subprocess.SubprocessError):
-        return f"cpu ({platform.processor() or platform.machine()}, {os.cpu_count()} cores)"
-
-
-def versions() -> dict[str, str]:
-    names = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "ray", "flax")
-    found = {}
-    for name in names:
-        try:
-            found[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            found[name] = "missing"
-    return {"python": platform.python_version(), **found}
+from benchmarks.common import card_name, versions, write_records
 
 
 def median_seconds(fn, repeats: int) -> float:
@@ -139,9 +118,7 @@ def main() -> int:
             records.append(record)
             summary = {k: record[k] for k in record if k.endswith(("seconds", "per_s", "over_bare"))}
             print(json.dumps({"task": task, "batch_size": batch_size, **summary}), flush=True)
-            if args.out:  # after every record, so a run cut short keeps what it measured
-                with open(args.out, "w") as f:
-                    json.dump(records, f, indent=2)
+            write_records(args.out, records)  # after every record: a run cut short keeps what it measured
     return 0
 
 

@@ -20,7 +20,7 @@ import time
 import jax
 import numpy as np
 
-from benchmarks.evaluators import card_name, versions
+from benchmarks.common import card_name, versions, write_records
 from learner.algorithm import ActorCriticConfig
 from learner.compilation_cache import enable_compilation_cache
 from learner.gac import Learner, LearnerConfig
@@ -89,9 +89,7 @@ def main() -> int:
             print(json.dumps({k: record[k] for k in ("algorithm", "task", "critic_steps_per_s", "vary_64x100_ms",
                                                      "train_ms")}), flush=True)
             records.append(record)
-            if args.out:
-                with open(args.out, "w") as f:
-                    json.dump(records, f, indent=2)
+            write_records(args.out, records)
     return 0
 
 

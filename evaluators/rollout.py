@@ -33,24 +33,6 @@ class Transitions(NamedTuple):
     truncations: np.ndarray  # [B, T] bool: the episode was cut at T while alive
     valid: np.ndarray  # [B, T] bool: the step happened (no termination before it)
 
-    @property
-    def num_steps(self) -> int:
-        """Number of real (valid) environment steps."""
-        return int(np.sum(self.valid))
-
-    def flat(self) -> dict[str, np.ndarray]:
-        """The valid transitions as rows: obs, actions, rewards, next_obs, terminations, truncations."""
-        valid = np.asarray(self.valid)
-        obs = np.asarray(self.obs)
-        return {
-            "obs": obs[:, :-1][valid],
-            "actions": np.asarray(self.actions)[valid],
-            "rewards": np.asarray(self.rewards)[valid],
-            "next_obs": obs[:, 1:][valid],
-            "terminations": np.asarray(self.terminations)[valid],
-            "truncations": np.asarray(self.truncations)[valid],
-        }
-
 
 RolloutFn = Callable[[jax.Array, jax.Array], tuple[Evaluation, Transitions]]
 

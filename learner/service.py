@@ -6,7 +6,6 @@ so they go from the object store to the learner's device without passing through
 
 from __future__ import annotations
 
-import os
 import time
 from typing import Any
 
@@ -74,12 +73,6 @@ class LearnerService:
             state = state._replace(replay=self._state.replay)
         self._state = jax.device_put(state)
         self.transitions_added = saved["transitions_added"]
-
-    def device(self) -> str:
-        return str(jax.devices()[0])
-
-    def pid(self) -> int:
-        return os.getpid()
 
 
 def start_learner(config: LearnerConfig, obs_size: int, action_size: int, seed: int = 0,

@@ -199,17 +199,14 @@ def _full_box(info: dict) -> tuple:
 def _write_table(rows: dict, info: dict, path: str) -> None:
     import csv
 
-    origins = info["origins"]
-    d = info["descriptor_size"]
+    from archive_store.archive import table_of
+
+    columns = ["cell", "id", "fitness", *[f"d{j}" for j in range(info["descriptor_size"])], "generation",
+               "origin", "parent_0", "parent_1", "inserted_at"]
     with open(path, "w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow(["cell", "id", "fitness", *[f"d{j}" for j in range(d)], "generation", "origin",
-                         "parent_0", "parent_1", "inserted_at"])
-        for i in range(len(rows["cells"])):
-            writer.writerow([int(rows["cells"][i]), int(rows["ids"][i]), float(rows["fitness"][i]),
-                             *[float(x) for x in rows["descriptors"][i]], int(rows["generation"][i]),
-                             origins[int(rows["origin"][i])], int(rows["parents"][i][0]), int(rows["parents"][i][1]),
-                             float(rows["inserted_at"][i])])
+        writer = csv.DictWriter(f, fieldnames=columns)
+        writer.writeheader()
+        writer.writerows(table_of(rows))
 
 
 def _floats(text: str) -> list[float]:

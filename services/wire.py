@@ -60,9 +60,6 @@ class Message:
         if extra:
             raise WireError(extra[0], f"is not a field of {self.method}")
 
-    def has(self, name: str) -> bool:
-        return self.fields.get(name) is not None
-
     def array(self, name: str, dtype: str, shape: Sequence[int | None], required: bool = True,
               finite: bool = False) -> np.ndarray | None:
         """A `{dtype, shape, data}` array of exactly `dtype` whose shape matches (None: any size)."""

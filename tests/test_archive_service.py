@@ -17,8 +17,8 @@ import msgpack
 import numpy as np
 import pytest
 
-from archive_store.archive import Archive, Status
-from archive_store.serialization import encode_array, pack, unpack_trusted
+from archive_store.archive import Archive
+from archive_store.serialization import pack, unpack_trusted
 from archive_store.tessellation import CVT, Tessellation
 from services.archive_client import ArchiveClient
 from services.archive_server import SERVICE, ArchiveServer, create_store
@@ -291,7 +291,7 @@ def test_sigkill_during_inserts_loses_no_acknowledged_insert(tmp_path):
     info = client.info()
     rng = np.random.default_rng(5)
     batches = [_batch(rng, info, n=64, shift=i * 0.05) for i in range(400)]
-    acked, in_flight, stop = [], [], threading.Event()
+    acked, in_flight = [], []
 
     def stream():
         for i, batch in enumerate(batches):

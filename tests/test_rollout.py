@@ -12,6 +12,7 @@ import pytest
 from evaluators.rollout import BatchEvaluator, EvaluatorConfig, build_evaluator, policy_keys
 from evaluators.tasks import TASKS, Task
 from learner.networks import PolicyNetwork, PolicySpec
+from learner.replay import batch_from_transitions
 
 T = 12
 B = 4
@@ -79,20 +80,20 @@ def test_fitness_and_descriptor_by_hand(which, request):
     assert ((evaluation.descriptors >= 0) & (evaluation.descriptors <= 1)).all()
 
 
-def test_transitions_layout_and_flat_rows(falling_ant):
+def test_transitions_layout_and_replay_rows(falling_ant):
     evaluator, genotypes = falling_ant
     _, tr = evaluator.evaluate(genotypes, jax.random.PRNGKey(3))
     task = evaluator.task
     assert tr.obs.shape == (B, T + 1, task.obs_size) and tr.obs.dtype == np.float32
     assert tr.actions.shape == (B, T, task.action_size) and np.abs(tr.actions).max() <= 1
     assert tr.rewards.shape == tr.valid.shape == tr.terminations.shape == tr.truncations.shape == (B, T)
-    rows = tr.flat()
-    n = tr.num_steps
-    assert all(len(v) == n for v in rows.values())
+    batch, valid = batch_from_transitions(tr)  # the rows the learner's replay buffer takes
+    valid = np.asarray(valid)
+    assert all(len(v) == B * T for v in batch) and valid.sum() == tr.valid.sum()
     b, t = np.nonzero(tr.valid)
-    np.testing.assert_array_equal(rows["next_obs"], tr.obs[b, t + 1])
-    np.testing.assert_array_equal(rows["obs"], tr.obs[b, t])
-    assert rows["terminations"].sum() == B  # one terminal transition per (falling) episode
+    np.testing.assert_array_equal(np.asarray(batch.next_obs)[valid], tr.obs[b, t + 1])
+    np.testing.assert_array_equal(np.asarray(batch.obs)[valid], tr.obs[b, t])
+    assert np.asarray(batch.terminations)[valid].sum() == B  # one terminal transition per (falling) episode
 
 
 def test_same_key_same_result_and_keys_matter(ant):

@@ -1,0 +1,38 @@
+"""What every benchmark records: the card, the package versions, the records file."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+from importlib import metadata
+
+import jax
+
+
+def card_name() -> str:
+    try:
+        out = subprocess.run(["nvidia-smi", "--query-gpu=name", "--format=csv,noheader"], capture_output=True,
+                             text=True, timeout=30, check=True).stdout.strip().splitlines()
+        return out[0] if out else jax.devices()[0].device_kind
+    except (OSError, subprocess.SubprocessError):
+        return f"cpu ({platform.processor() or platform.machine()}, {os.cpu_count()} cores)"
+
+
+def versions() -> dict[str, str]:
+    names = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "ray", "flax")
+    found = {}
+    for name in names:
+        try:
+            found[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            found[name] = "missing"
+    return {"python": platform.python_version(), **found}
+
+
+def write_records(path: str | None, records: list[dict]) -> None:
+    """Write the records as a JSON list (no-op without a path)."""
+    if path:
+        with open(path, "w") as f:
+            json.dump(records, f, indent=2)
