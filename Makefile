@@ -16,8 +16,11 @@ $(STAMP): pyproject.toml requirements.lock
 	$(BIN)/python -m pip install --quiet --constraint requirements.lock --editable ".[test]"
 	@touch $@
 
+# The main job: PGA-ME (TD3) on ant_uni, short episodes and a small batch (minutes on a 2-core CPU).
+RUN_DIR ?= runs/make-run-$(shell date +%Y%m%d-%H%M%S)
 run: $(STAMP)
-	$(BIN)/gacqd evaluate --task ant_uni --batch-size 8 --episode-length 50 --seed 0
+	$(BIN)/gacqd run --preset pga-me-td3 --task ant_uni --generations 30 \
+		--set task.episode_length=100 --set batch_size=32 --run-dir $(RUN_DIR)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest

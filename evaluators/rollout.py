@@ -18,6 +18,7 @@ class Evaluation(NamedTuple):
 
     fitness: np.ndarray  # [B] float32
     descriptors: np.ndarray  # [B, D] float32 in [0, 1]
+    episode_lengths: np.ndarray  # [B] int32: the steps taken (T, or fewer after a fall)
 
 
 class Transitions(NamedTuple):
@@ -71,6 +72,7 @@ def make_rollout(task: Task, policy: PolicyNetwork, episode_length: int, stochas
         evaluation = Evaluation(
             fitness=jnp.sum(rewards),
             descriptors=jnp.sum(contacts, axis=0, dtype=jnp.float32) / steps,
+            episode_lengths=jnp.sum(valid, dtype=jnp.int32),
         )
         truncations = jnp.zeros((episode_length,), bool).at[-1].set(alive_at_end)
         transitions = Transitions(

@@ -35,7 +35,7 @@ class DataOrganizer(Protocol):
 
     def add(self, state: ReplayState, transitions: Batch, valid: jax.Array) -> ReplayState: ...
 
-    def sample(self, state: ReplayState, key: jax.Array, batch_size: int) -> Batch: ...
+    def sample(self, state: ReplayState, key: jax.Array, batch_size: int, num_batches: int | None = None) -> Batch: ...
 
 
 class FIFOReplay:
@@ -64,9 +64,11 @@ class FIFOReplay:
         data = jax.tree.map(lambda buf, x: buf.at[rows].set(x.astype(buf.dtype), mode="drop"), state.data, transitions)
         return ReplayState(data, (state.position + n) % self.capacity, jnp.minimum(state.size + n, self.capacity))
 
-    def sample(self, state: ReplayState, key: jax.Array, batch_size: int) -> Batch:
-        """`batch_size` rows drawn uniformly (with replacement) from the filled ones."""
-        idx = jax.random.randint(key, (batch_size,), 0, jnp.maximum(state.size, 1))
+    def sample(self, state: ReplayState, key: jax.Array, batch_size: int, num_batches: int | None = None) -> Batch:
+        """`batch_size` rows drawn uniformly (with replacement) from the filled ones; with `num_batches`,
+        that many batches at once (leading axis), in one gather."""
+        shape = (batch_size,) if num_batches is None else (num_batches, batch_size)
+        idx = jax.random.randint(key, shape, 0, jnp.maximum(state.size, 1))
         return jax.tree.map(lambda x: x[idx], state.data)
 
 

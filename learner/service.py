@@ -46,6 +46,8 @@ class LearnerService:
         self._state, metrics = self.learner.train(self._state, num_loops)
         metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
         metrics["replay_size"] = int(self._state.replay.size)
+        c = self.learner.config
+        metrics["critic_steps"] = (c.num_loops if num_loops is None else num_loops) * c.critic_steps
         metrics["train_seconds"] = time.perf_counter() - start
         return metrics
 

@@ -223,6 +223,61 @@ def _ints(text: str) -> list[int]:
         raise argparse.ArgumentTypeError(f"must be comma-separated integers, got {text!r}") from None
 
 
+def _run(args: argparse.Namespace) -> int:
+    from services import config as cfg
+
+    if args.list_presets:
+        for name in cfg.preset_names():
+            print(f"{name:24s} {cfg.load_preset(name).description}")
+        return 0
+    if not args.preset:
+        raise SystemExit("gacqd run: give --preset (see --list-presets)")
+    overrides = list(args.set)
+    for flag, key in (("generations", "budget.generations"), ("evaluations", "budget.evaluations"),
+                      ("time_limit", "budget.time_limit"), ("seed", "seed")):
+        value = getattr(args, flag)
+        if value is not None:
+            overrides.append(f"{key}={value}" if flag != "time_limit" else f'{key}="{value}"')
+    if args.generations is not None and args.evaluations is None:
+        overrides.append("budget.evaluations=0")  # --generations alone: exactly that many
+    if args.deterministic:
+        overrides.append("evaluation.stochastic=false")
+    try:
+        config = cfg.resolve(args.preset, overrides, task=args.task)
+    except cfg.ConfigError as err:
+        raise SystemExit(f"gacqd run: {err}") from None
+    if args.show_config:
+        print(cfg.to_toml(config), end="")
+        return 0
+    from services.run import default_run_dir, execute
+
+    run_dir = args.run_dir or default_run_dir(config)
+    _log(f"gacqd run: {config.preset} on {config.task.name} (T={config.task.episode_length}, B={config.batch_size})"
+         f" -> {run_dir}")
+    return _report(execute(config, run_dir, address=args.address, archive=args.archive, token=args.token,
+                           quiet=args.quiet))
+
+
+def _resume(args: argparse.Namespace) -> int:
+    from services.coordinator import RunDirectory
+    from services.run import execute
+
+    config, _ = RunDirectory(args.run_dir).open()
+    _log(f"gacqd resume: {config.preset} on {config.task.name} <- {args.run_dir}")
+    return _report(execute(config, args.run_dir, resume=True, address=args.address, archive=args.archive,
+                           token=args.token, quiet=args.quiet))
+
+
+def _report(summary: dict) -> int:
+    best = summary["max_fitness"]
+    print(f"done ({summary['stopped_by']}): {summary['generations']} generations, {summary['evaluations']:,} "
+          f"evaluations, QD-score {summary['qd_score']:,.1f}, coverage {summary['coverage']:.1f}%, max fitness "
+          f"{'-' if best is None else f'{best:.2f}'}")
+    print(f"results: {summary['run_dir']}  (metrics: {summary['metrics']})")
+    print("plots:   " + "\n         ".join(summary["plots"]))
+    return 0
+
+
 def _log(message: str) -> None:
     print(message, file=sys.stderr, flush=True)
 
@@ -291,7 +346,44 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--limit", type=_positive_int, default=None)
         if name in ("export", "plot"):
             p.add_argument("--out", required=True, help="output file (.csv for export, .png for plot)")
+
+    p = sub.add_parser("run", help="a QD-RL run of a preset (local Ray and archive unless given addresses)")
+    p.add_argument("--preset", default=None, help="see --list-presets")
+    p.add_argument("--list-presets", action="store_true", help="list the presets and exit")
+    p.add_argument("--task", default=None, choices=list(TASKS))
+    budget = p.add_argument_group("budget (the first limit reached stops the run)")
+    budget.add_argument("--generations", type=_positive_int, default=None)
+    budget.add_argument("--evaluations", type=_positive_int, default=None)
+    budget.add_argument("--time-limit", default=None, help="wall-clock limit, e.g. 21h, 90m, 1h30m")
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config field by its dotted name, e.g. task.episode_length=10 (repeatable)")
+    p.add_argument("--deterministic", action="store_true",
+                   help="evaluate Gaussian-head (SAC, DroQ) policies by their mean action")
+    p.add_argument("--show-config", action="store_true", help="print the resolved config as TOML and exit")
+    p.add_argument("--run-dir", default=None, help="where results go (default: runs/PRESET_TASK_sSEED_TIME)")
+    _service_arguments(p)
+    p.set_defaults(func=_run)
+
+    p = sub.add_parser("resume", help="continue a run from its last checkpoint, with the same config")
+    p.add_argument("run_dir", metavar="RUN_DIR")
+    _service_arguments(p)
+    p.set_defaults(func=_resume)
+
+    from services.compare import add_parser as add_compare_parser
+    from services.replay import add_parser as add_replay_parser
+
+    add_compare_parser(sub)
+    add_replay_parser(sub)
     return parser
+
+
+def _service_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray)")
+    p.add_argument("--archive", default=None, metavar="HOST:PORT",
+                   help="a running archive service (default: one embedded in the run directory)")
+    p.add_argument("--token", default=None, help="bearer token of the archive service")
+    p.add_argument("--quiet", action="store_true", help="plain log lines instead of the live progress line")
 
 
 def _positive_int(text: str) -> int:

@@ -216,7 +216,7 @@ def test_single_policy_training_improves_point_reach_returns(algorithm):
     env = PointReach()
     learner = Learner(LearnerConfig(ActorCriticConfig(algorithm, critic_hidden=(64, 64)), batch_size=128,
                                     replay_capacity=50_000), env.obs_size, env.action_size)
-    trainer = SinglePolicyTrainer(env, learner, SinglePolicyConfig(num_envs=8, episode_length=20, warmup_steps=50))
+    trainer = SinglePolicyTrainer(env, learner, SinglePolicyConfig(warmup_steps=50, policy_delay=2 if algorithm == "td3" else 1), num_envs=8, episode_length=20)
     for seed in (0, 1):
         state = trainer.init(jax.random.PRNGKey(seed))
         before = float(trainer.evaluate(state, jax.random.PRNGKey(100), num_episodes=32))

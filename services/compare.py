@@ -1,0 +1,328 @@
+"""`gacqd compare`: statistics of final values, Wilcoxon rank-sum tests and learning curves over replications.
+
+A replication is one run directory (`config.toml` + `metrics.jsonl`, as the coordinator writes them);
+replications are grouped by (preset, task). As in Lim, Flageat and Cully, *Understanding the Synergies
+between Quality-Diversity and Deep Reinforcement Learning*: medians and interquartile ranges over seeds,
+and Wilcoxon rank-sum tests on the final values with a Bonferroni correction.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import math
+import os
+import re
+import sys
+import tomllib
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from scipy import stats  # noqa: E402
+
+DEFAULT_METRICS = ("qd_score", "coverage", "max_fitness")
+X_AXES = ("evaluations", "time")  # the curves' two x axes
+GRID_POINTS = 200
+_REQUIRED = ("generation", "evaluations", "time")  # numbers on every line
+_NULLABLE = ("qd_score", "coverage", "max_fitness", "mean_fitness")  # numbers or null on every line
+
+Groups = dict[tuple[str, str], list["Run"]]
+
+
+@dataclass
+class Run:
+    """One replication: where it is, what it ran, and its metrics (one float array per key, NaN for null)."""
+
+    path: str
+    preset: str
+    task: str
+    seed: int
+    rows: dict[str, np.ndarray]
+
+    def column(self, metric: str) -> np.ndarray:
+        """The metric over the generations, or a ValueError naming the run if it has no such metric."""
+        if metric not in self.rows:
+            raise ValueError(f"{os.path.join(self.path, 'metrics.jsonl')}: no numeric metric {metric!r} "
+                             f"(has {', '.join(sorted(self.rows))})")
+        return self.rows[metric]
+
+    def final(self, metric: str) -> float:
+        """The metric's value at the last generation."""
+        return float(self.column(metric)[-1])
+
+
+def load_run(run_dir: str | os.PathLike) -> Run:
+    """Read a run directory; a ValueError names the file and what is wrong with it."""
+    path = os.fspath(run_dir)
+    if not os.path.isdir(path):
+        raise ValueError(f"{path}: not a directory")
+    preset, task, seed = _read_config(os.path.join(path, "config.toml"))
+    return Run(path, preset, task, seed, _read_metrics(os.path.join(path, "metrics.jsonl")))
+
+
+def _read_config(file: str) -> tuple[str, str, int]:
+    try:
+        with open(file, "rb") as f:
+            config = tomllib.load(f)
+    except FileNotFoundError:
+        raise ValueError(f"{file}: missing (not a run directory?)") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ValueError(f"{file}: not valid TOML: {err}") from None
+    preset, task, seed = config.get("preset"), config.get("task"), config.get("seed")
+    if not isinstance(preset, str):
+        raise ValueError(f"{file}: 'preset' must be a string, got {preset!r}")
+    if not isinstance(task, dict) or not isinstance(task.get("name"), str):
+        raise ValueError(f"{file}: needs a [task] table with a string 'name'")
+    if not isinstance(seed, int) or isinstance(seed, bool):
+        raise ValueError(f"{file}: 'seed' must be an integer, got {seed!r}")
+    return preset, task["name"], seed
+
+
+def _is_number(value: object) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _read_metrics(file: str) -> dict[str, np.ndarray]:
+    try:
+        with open(file, encoding="utf-8") as f:
+            lines = f.read().splitlines()
+    except FileNotFoundError:
+        raise ValueError(f"{file}: missing (the run recorded no metrics)") from None
+    records, numbers = [], []
+    for number, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        where = f"{file}:{number}"
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError as err:
+            raise ValueError(f"{where}: not valid JSON ({err.msg} at column {err.colno})") from None
+        if not isinstance(record, dict):
+            raise ValueError(f"{where}: expected a JSON object, got {type(record).__name__}")
+        for key in _REQUIRED + _NULLABLE:
+            if key not in record:
+                raise ValueError(f"{where}: missing key {key!r}")
+            value = record[key]
+            if key in _REQUIRED and not (_is_number(value) and math.isfinite(value)):
+                raise ValueError(f"{where}: {key!r} must be a finite number, got {value!r}")
+            if key in _NULLABLE and not (value is None or _is_number(value)):
+                raise ValueError(f"{where}: {key!r} must be a number or null, got {value!r}")
+        records.append(record)
+        numbers.append(number)
+    if not records:
+        raise ValueError(f"{file}: empty (no generations recorded)")
+    keys = [k for k in dict.fromkeys(k for r in records for k in r)  # unknown non-numeric keys are dropped
+            if all(r.get(k) is None or _is_number(r[k]) for r in records)]
+    rows = {k: np.array([np.nan if r.get(k) is None else r[k] for r in records], dtype=float) for k in keys}
+    for key, strictly in (("generation", True), ("evaluations", False), ("time", False)):
+        steps = np.diff(rows[key])
+        bad = np.flatnonzero(steps <= 0 if strictly else steps < 0)
+        if len(bad):
+            raise ValueError(f"{file}:{numbers[bad[0] + 1]}: {key!r} goes from {rows[key][bad[0]]:g} to "
+                             f"{rows[key][bad[0] + 1]:g}; it must {'increase' if strictly else 'not decrease'}")
+    return rows
+
+
+def group_runs(runs: Iterable[Run]) -> Groups:
+    """Replications by (preset, task), sorted by task then preset, each list by seed.
+
+    Two runs of the same preset, task and seed are refused: they are not independent replications.
+    """
+    groups: Groups = {}
+    seen: dict[tuple[str, str, int], str] = {}
+    for run in runs:
+        ident = (run.preset, run.task, run.seed)
+        if ident in seen:
+            raise ValueError(f"{seen[ident]} and {run.path} are both {run.preset} on {run.task} with seed "
+                             f"{run.seed}: one replication given twice?")
+        seen[ident] = run.path
+        groups.setdefault((run.preset, run.task), []).append(run)
+    return {key: sorted(groups[key], key=lambda r: r.seed) for key in sorted(groups, key=lambda k: (k[1], k[0]))}
+
+
+def _by_task(groups: Groups) -> dict[str, list[tuple[str, list[Run]]]]:
+    tasks: dict[str, list[tuple[str, list[Run]]]] = {}
+    for (preset, task), runs in groups.items():
+        tasks.setdefault(task, []).append((preset, runs))
+    return tasks
+
+
+def _finals(runs: Sequence[Run], metric: str) -> np.ndarray:
+    return np.array([run.final(metric) for run in runs])
+
+
+def summary(groups: Groups, metrics: Sequence[str] = DEFAULT_METRICS) -> list[dict]:
+    """Per task, metric and preset: n, seeds, median, q1, q3 of the final values and the median final evaluations."""
+    rows = []
+    for task, members in _by_task(groups).items():
+        for metric in metrics:
+            for preset, runs in members:
+                finals = _finals(runs, metric)
+                q1, q3 = np.percentile(finals, [25, 75])
+                rows.append({"task": task, "metric": metric, "preset": preset, "n": len(runs),
+                             "seeds": [run.seed for run in runs], "median": float(np.median(finals)),
+                             "q1": float(q1), "q3": float(q3),
+                             "evaluations_median": float(np.median(_finals(runs, "evaluations")))})
+    return rows
+
+
+def pairwise_tests(groups: Groups, metrics: Sequence[str] = DEFAULT_METRICS) -> list[dict]:
+    """Wilcoxon rank-sum tests of the final values for every pair of presets of a task, per metric.
+
+    `statistic` > 0 means `a` tends higher than `b`. `p_bonferroni` is `p` times `comparisons` (the number of
+    pairs of that task and metric), capped at 1.
+    """
+    rows = []
+    for task, members in _by_task(groups).items():
+        pairs = list(itertools.combinations(members, 2))
+        for metric in metrics:
+            for (a, runs_a), (b, runs_b) in pairs:
+                x, y = _finals(runs_a, metric), _finals(runs_b, metric)
+                result = stats.ranksums(x, y)
+                p = float(result.pvalue)
+                rows.append({"task": task, "metric": metric, "a": a, "b": b, "n_a": len(x), "n_b": len(y),
+                             "median_a": float(np.median(x)), "median_b": float(np.median(y)),
+                             "statistic": float(result.statistic), "p": p, "comparisons": len(pairs),
+                             "p_bonferroni": float(np.minimum(1.0, p * len(pairs)))})  # NaN stays NaN
+    return rows
+
+
+def curve(runs: Sequence[Run], metric: str, x: str, points: int = GRID_POINTS
+          ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(grid, median, q1, q3) of `metric` against `x` ("evaluations" or "time") over the runs.
+
+    Each run is interpolated onto a grid from 0 to the smallest final x of the runs, so every point of the
+    band is over all of them; before a run's first row it has no value, and the band there is NaN.
+    """
+    grid = np.linspace(0.0, min(run.final(x) for run in runs), points)
+    values = np.stack([np.interp(grid, run.column(x), run.column(metric), left=np.nan) for run in runs])
+    q1, median, q3 = np.percentile(values, [25, 50, 75], axis=0)
+    return grid, median, q1, q3
+
+
+def plot_curves(groups: Groups, out_dir: str, metrics: Sequence[str] = DEFAULT_METRICS) -> list[str]:
+    """One PNG per task and metric, `{task}_{metric}.png`: median and interquartile band per preset,
+    against evaluations (left) and wall-clock time (right). Returns the paths."""
+    os.makedirs(out_dir, exist_ok=True)
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    paths = []
+    for task, members in _by_task(groups).items():
+        for metric in metrics:
+            fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
+            for color, (preset, runs) in zip(itertools.cycle(colors), members):
+                for ax, x in zip(axes, X_AXES):
+                    grid, median, q1, q3 = curve(runs, metric, x)
+                    ax.plot(grid, median, color=color, label=f"{preset} (n={len(runs)})")
+                    ax.fill_between(grid, q1, q3, color=color, alpha=0.25, linewidth=0)
+            axes[0].set_xlabel("evaluations")
+            axes[1].set_xlabel("wall-clock time (s)")
+            axes[0].set_ylabel(metric + (" (%)" if metric == "coverage" else ""))
+            axes[0].legend(fontsize="small")
+            for ax in axes:
+                ax.set_xlim(left=0)
+                ax.grid(alpha=0.3)
+            fig.suptitle(f"{task}: {metric} (median and interquartile range over seeds)")
+            path = os.path.join(out_dir, f"{_safe(task)}_{_safe(metric)}.png")
+            fig.savefig(path, dpi=100, bbox_inches="tight")
+            plt.close(fig)
+            paths.append(path)
+    return paths
+
+
+def _safe(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]", "_", name)
+
+
+def _number(value: float, spec: str) -> str:
+    return "-" if math.isnan(value) else format(value, spec)
+
+
+def _fixed_width(headers: Sequence[str], rows: list[list[str]], text_columns: int) -> str:
+    """Columns padded to their widest cell: the first `text_columns` left-aligned, the rest right-aligned."""
+    widths = [max(len(cell) for cell in column) for column in zip(headers, *rows)]
+    lines = []
+    for cells in [list(headers), ["-" * w for w in widths], *rows]:
+        lines.append("  ".join(cell.ljust(w) if i < text_columns else cell.rjust(w)
+                               for i, (cell, w) in enumerate(zip(cells, widths))))
+    return "\n".join(lines)
+
+
+def format_table(summary_rows: list[dict], test_rows: list[dict]) -> str:
+    """The summary and the tests as plain fixed-width tables for a terminal."""
+    text = "Final values over seeds (median, quartiles; evaluations: median final count)\n" + _fixed_width(
+        ["task", "metric", "preset", "n", "median", "q1", "q3", "evaluations"],
+        [[r["task"], r["metric"], r["preset"], str(r["n"]), _number(r["median"], ".2f"), _number(r["q1"], ".2f"),
+          _number(r["q3"], ".2f"), _number(r["evaluations_median"], ".0f")] for r in summary_rows], 3)
+    if test_rows:
+        text += ("\n\nWilcoxon rank-sum tests on final values (z > 0: a higher; p_bonf = p x pairs of the task)\n"
+                 + _fixed_width(["task", "metric", "a", "b", "n_a", "n_b", "z", "p", "p_bonf"],
+                                [[r["task"], r["metric"], r["a"], r["b"], str(r["n_a"]), str(r["n_b"]),
+                                  _number(r["statistic"], "+.3f"), _number(r["p"], ".3g"),
+                                  _number(r["p_bonferroni"], ".3g")] for r in test_rows], 4))
+    return text
+
+
+def _jsonable(obj: object) -> object:
+    if isinstance(obj, dict):
+        return {k: _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def compare(run_dirs: Sequence[str | os.PathLike], out_dir: str,
+            metrics: Sequence[str] = DEFAULT_METRICS) -> dict:
+    """Load, group, summarize, test and plot; also writes `out_dir/compare.json` (NaN as null).
+
+    Returns {"summary": summary rows, "tests": test rows, "plots": PNG paths}.
+    """
+    if not run_dirs:
+        raise ValueError("no run directories given")
+    metrics = tuple(dict.fromkeys(metrics))
+    groups = group_runs(load_run(d) for d in run_dirs)
+    result = {"summary": summary(groups, metrics), "tests": pairwise_tests(groups, metrics)}
+    result["plots"] = plot_curves(groups, out_dir, metrics)
+    with open(os.path.join(out_dir, "compare.json"), "w", encoding="utf-8") as f:
+        json.dump(_jsonable(result), f, indent=2, allow_nan=False)
+    return result
+
+
+def _compare_command(args: argparse.Namespace) -> int:
+    try:
+        result = compare(args.run_dirs, args.out, args.metrics)
+    except (ValueError, OSError) as err:
+        print(f"gacqd compare: {err}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(_jsonable(result), indent=2, allow_nan=False))
+        return 0
+    print(format_table(result["summary"], result["tests"]))
+    print(f"\nwrote {os.path.join(args.out, 'compare.json')} and {len(result['plots'])} plot(s):")
+    for path in result["plots"]:
+        print(f"  {path}")
+    return 0
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Register `compare RUN_DIR... [--out DIR] [--metrics M...] [--json]`; its handler returns an exit code."""
+    p = subparsers.add_parser(
+        "compare", help="compare runs: final-value statistics, rank-sum tests and learning curves",
+        description="Group run directories by (preset, task); report the median and quartiles of the final "
+                    "values, Wilcoxon rank-sum tests between the presets of each task (Bonferroni-corrected), "
+                    "and plot median/interquartile curves against evaluations and wall-clock time.")
+    p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run directories (config.toml + metrics.jsonl)")
+    p.add_argument("--out", default="compare", help="directory for the PNGs and compare.json (default: ./compare)")
+    p.add_argument("--metrics", nargs="+", default=list(DEFAULT_METRICS), metavar="METRIC",
+                   help=f"metrics.jsonl keys to compare (default: {' '.join(DEFAULT_METRICS)}); "
+                        "give it after the run directories")
+    p.add_argument("--json", action="store_true", help="print the result as JSON instead of tables")
+    p.set_defaults(func=_compare_command)
+    return p

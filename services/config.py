@@ -1,0 +1,328 @@
+"""Run configuration: typed dataclasses, TOML presets, and `--set key=value` overrides.
+
+A run's whole configuration is one `RunConfig`. The learner's and the single-policy trainer's own config
+dataclasses are nested as they are (no field copying), so every key is a dotted field name:
+
+    batch_size=8   task.episode_length=10   learner.critic_steps=20   learner.actor_critic.algorithm=sac
+
+Presets (`services/presets/*.toml`) set the fields where an algorithm of the paper differs from the
+defaults, which are the paper's hyperparameter table.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.resources
+import math
+import re
+import tomllib
+import types
+import typing
+from typing import Any, Literal
+
+from learner.gac import LearnerConfig
+from learner.single_policy import SinglePolicyConfig
+
+
+class ConfigError(ValueError):
+    """A configuration key or value that cannot be used; the message names the key."""
+
+
+# ---- durations ----------------------------------------------------------------------------------
+
+_DURATION = re.compile(r"(\d+(?:\.\d+)?)([hms])")
+
+
+def parse_duration(text: str) -> float:
+    """Seconds in "21h", "90m", "45s" or "1h30m"; "" is no limit (inf)."""
+    if text == "":
+        return math.inf
+    parts = _DURATION.findall(text)
+    if not parts or "".join(n + u for n, u in parts) != text.replace(" ", ""):
+        raise ValueError(f"time_limit must look like '21h', '90m', '3600s' or '1h30m', got {text!r}")
+    return sum(float(n) * {"h": 3600, "m": 60, "s": 1}[u] for n, u in parts)
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskConfig:
+    name: str = "ant_uni"
+    episode_length: int = 1000  # T
+
+    def __post_init__(self) -> None:
+        if self.episode_length < 1:
+            raise ValueError(f"episode_length must be >= 1, got {self.episode_length}")
+
+
+@dataclasses.dataclass(frozen=True)
+class ArchiveConfig:
+    cvt_cells: int = 1024  # a CVT of this many cells over the descriptor space ...
+    grid: str = ""  # ... unless a grid is given, e.g. "32x32" (or "10" for 10 per dimension)
+    cvt_seed: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class VariationConfig:
+    p_pg: float = 0.5  # share of the batch varied by policy gradient; the rest by GA
+    iso_sigma: float = 0.01  # GA iso+line: x + iso_sigma * N(0, I) + line_sigma * N(0, 1) * (y - x)
+    line_sigma: float = 0.1
+    actor_injection: bool = True  # the learner's greedy actor is one offspring of each generation
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.p_pg <= 1.0:
+            raise ValueError(f"p_pg must be in [0, 1], got {self.p_pg}")
+        if self.iso_sigma < 0 or self.line_sigma < 0:
+            raise ValueError("iso_sigma and line_sigma must be >= 0")
+
+
+@dataclasses.dataclass(frozen=True)
+class EvaluationConfig:
+    num_workers: int = 1  # evaluator actors; a generation's batch is split over them
+    stochastic: bool = True  # Gaussian-head (SAC, DroQ) policies sample actions, as in the paper
+    gpus_per_worker: float = -1.0  # -1: placed automatically (see services.coordinator.placement)
+
+    def __post_init__(self) -> None:
+        if self.num_workers < 1:
+            raise ValueError(f"num_workers must be >= 1, got {self.num_workers}")
+
+
+@dataclasses.dataclass(frozen=True)
+class CheckpointConfig:
+    every: int = 1  # generations between checkpoints of the networks, optimizers, RNG and counters
+    replay_every: int = 0  # generations between checkpoints that include the replay buffer (0: never)
+    archive_snapshot_every: int = 50  # generations between archive snapshots (the journal covers the rest)
+
+    def __post_init__(self) -> None:
+        if self.every < 1:
+            raise ValueError(f"every must be >= 1, got {self.every}")
+
+
+@dataclasses.dataclass(frozen=True)
+class BudgetConfig:
+    """When the run stops: the first limit reached (0 / "" = no limit of that kind)."""
+
+    generations: int = 0
+    evaluations: int = 1_000_000
+    time_limit: str = ""  # e.g. "21h", "90m", "3600s", "1h30m"
+
+    def __post_init__(self) -> None:
+        parse_duration(self.time_limit)
+        if self.generations < 0 or self.evaluations < 0:
+            raise ValueError("generations and evaluations must be >= 0")
+
+    @property
+    def seconds(self) -> float:
+        return parse_duration(self.time_limit)
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    preset: str = "pga-me-td3"
+    description: str = ""
+    mode: Literal["gac", "single-policy"] = "gac"
+    seed: int = 0
+    batch_size: int = 128  # B: offspring per generation (single-policy: parallel environments)
+    pipeline: Literal["sync"] = "sync"
+    task: TaskConfig = TaskConfig()
+    archive: ArchiveConfig = ArchiveConfig()
+    variation: VariationConfig = VariationConfig()
+    learner: LearnerConfig = LearnerConfig()
+    single_policy: SinglePolicyConfig = SinglePolicyConfig()
+    evaluation: EvaluationConfig = EvaluationConfig()
+    checkpoint: CheckpointConfig = CheckpointConfig()
+    budget: BudgetConfig = BudgetConfig()
+
+    def __post_init__(self) -> None:
+        if self.batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
+        if self.mode == "gac" and self.batch_size < 2 and self.needs_learner:
+            raise ValueError("batch_size must be >= 2 with a learner (one slot is the greedy actor)")
+
+    @property
+    def needs_learner(self) -> bool:
+        """MAP-Elites (no PG variation, no actor injection) runs without a learner."""
+        return self.mode == "single-policy" or self.variation.p_pg > 0 or self.variation.actor_injection
+
+    @property
+    def policy_spec(self):
+        return self.learner.actor_critic.policy_spec
+
+
+# ---- presets -------------------------------------------------------------------------------------
+
+def preset_names() -> list[str]:
+    return sorted(p.name[:-5] for p in importlib.resources.files("services.presets").iterdir()
+                  if p.name.endswith(".toml"))
+
+
+def load_preset(name: str) -> RunConfig:
+    """The preset's config (its TOML over the defaults)."""
+    names = preset_names()
+    if name not in names:
+        raise ConfigError(f"unknown preset {name!r}; presets: {', '.join(names)}")
+    text = importlib.resources.files("services.presets").joinpath(f"{name}.toml").read_text()
+    return from_dict(RunConfig, {**tomllib.loads(text), "preset": name})
+
+
+def resolve(preset: str, overrides: list[str] = (), task: str | None = None) -> RunConfig:
+    """A preset, then `--task`, then each `key=value` override in order."""
+    config = load_preset(preset)
+    if task is not None:
+        config = override(config, "task.name", task)
+    for item in overrides:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"--set expects key=value, got {item!r}")
+        config = override(config, key.strip(), value.strip())
+    return config
+
+
+# ---- overrides and (de)serialization -------------------------------------------------------------
+
+def parse_value(text: str) -> Any:
+    """A TOML value (`10`, `0.5`, `true`, `[256, 256]`, `"x"`), else the text itself as a string."""
+    try:
+        return tomllib.loads(f"value = {text}")["value"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def override(config, key: str, text: str):
+    """`config` with the field at dotted `key` set to the parsed `text`."""
+    return _set(config, key.split("."), text, key)
+
+
+def _set(obj, path: list[str], text: str, key: str):
+    fields = {f.name for f in dataclasses.fields(obj)}
+    name = path[0]
+    if name not in fields:
+        raise ConfigError(f"unknown key {key!r}: {type(obj).__name__} has no field {name!r} "
+                          f"(fields: {', '.join(sorted(fields))})")
+    current = getattr(obj, name)
+    if len(path) == 1:
+        if dataclasses.is_dataclass(current):
+            raise ConfigError(f"{key!r} is a section; set one of its fields, e.g. {key}.{dataclasses.fields(current)[0].name}")
+        value = coerce(parse_value(text), typing.get_type_hints(type(obj))[name], key)
+    elif not dataclasses.is_dataclass(current):
+        raise ConfigError(f"unknown key {key!r}: {'.'.join(key.split('.')[:-len(path) + 1])} is not a section")
+    else:
+        value = _set(current, path[1:], text, key)
+    try:
+        return dataclasses.replace(obj, **{name: value})
+    except (ValueError, TypeError) as error:
+        raise ConfigError(f"{key}: {error}") from None
+
+
+def coerce(value: Any, hint: Any, key: str) -> Any:
+    """`value` checked against (and converted to) the field type `hint`."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is Literal:
+        if value not in args:
+            raise ConfigError(f"{key} must be one of {list(args)}, got {value!r}")
+        return value
+    if origin in (typing.Union, types.UnionType):
+        if value in (None, "none") and type(None) in args:
+            return None
+        (inner,) = [a for a in args if a is not type(None)]
+        return coerce(value, inner, key)
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{key} must be a list like [256, 256], got {value!r}")
+        return tuple(coerce(v, args[0], key) for v in value)
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key} must be true or false, got {value!r}")
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            if isinstance(value, float) and value.is_integer():
+                return int(value)
+            raise ConfigError(f"{key} must be an integer, got {value!r}")
+        return value
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{key} must be a number, got {value!r}")
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{key} must be a string, got {value!r}")
+        return value
+    raise ConfigError(f"{key}: unsupported field type {hint!r}")
+
+
+def from_dict(cls, data: dict, prefix: str = ""):
+    """A `cls` from nested dicts (TOML), rejecting unknown keys; missing fields keep their defaults."""
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    values = {}
+    for name, value in data.items():
+        key = prefix + name
+        if name not in fields:
+            raise ConfigError(f"unknown key {key!r}: {cls.__name__} has no field {name!r} "
+                              f"(fields: {', '.join(sorted(fields))})")
+        if dataclasses.is_dataclass(hints[name]):
+            if not isinstance(value, dict):
+                raise ConfigError(f"{key!r} is a section ([{key}]), got {value!r}")
+            values[name] = from_dict(hints[name], value, key + ".")
+        else:
+            values[name] = coerce(value, hints[name], key)
+    try:
+        return cls(**values)
+    except (ValueError, TypeError) as error:
+        raise ConfigError(f"{prefix.rstrip('.') or cls.__name__}: {error}") from None
+
+
+def to_dict(config) -> dict:
+    """Nested dicts of the config's fields (None fields left out, as TOML has no null)."""
+    out = {}
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        if dataclasses.is_dataclass(value):
+            out[f.name] = to_dict(value)
+        elif value is not None:
+            out[f.name] = list(value) if isinstance(value, tuple) else value
+    return out
+
+
+def to_toml(config) -> str:
+    """The config as TOML: scalars first, then one table per section."""
+    def scalar(v) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        if isinstance(v, float):
+            return repr(v) if math.isfinite(v) else ("inf" if v > 0 else "-inf" if v < 0 else "nan")
+        if isinstance(v, list):
+            return "[" + ", ".join(scalar(x) for x in v) + "]"
+        return str(v)
+
+    def table(d: dict, name: str) -> list[str]:
+        lines = [f"{k} = {scalar(v)}" for k, v in d.items() if not isinstance(v, dict)]
+        if name and lines:
+            lines.insert(0, f"[{name}]")
+        for k, v in d.items():
+            if isinstance(v, dict):
+                sub = table(v, f"{name}.{k}" if name else k)
+                lines += ([""] if lines else []) + sub
+        return lines
+
+    return "\n".join(table(to_dict(config), "")) + "\n"
+
+
+def load_toml(path: str) -> RunConfig:
+    """A run directory's `config.toml` back into a `RunConfig`."""
+    with open(path, "rb") as f:
+        return from_dict(RunConfig, tomllib.load(f))
+
+
+def keys(config=RunConfig()) -> list[tuple[str, Any]]:
+    """Every settable dotted key with its value in `config` (for docs and `--show-config`)."""
+    out = []
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        if dataclasses.is_dataclass(value):
+            out += [(f"{f.name}.{k}", v) for k, v in keys(value)]
+        else:
+            out.append((f.name, value))
+    return out
+

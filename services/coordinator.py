@@ -1,0 +1,367 @@
+"""The coordinator: the paper's Algorithm "Generalized Actor-Critic QD-RL" over the real services.
+
+One generation (`sync` pipeline, the paper's order; reproducible for a seed):
+
+    select    2 * n_ga + n_pg parents from the archive service (uniform over filled cells)
+    vary      GA iso+line on n_ga pairs (here), PG variation of n_pg parents (learner), the greedy actor
+    evaluate  all B offspring on the evaluator pool (transitions stay in Ray's object store)
+    insert    into the archive service, one request per origin (ga, pg, actor), each with a request id
+    learn     the pool's transition references to the learner, then train(): G loops of G_critic / G_actor
+
+Generation 0 evaluates B random policies. Single-policy runs (`mode = "single-policy"`) instead train
+one actor for T steps of B parallel environments per generation and insert the greedy actor.
+
+The run directory holds `config.toml`, `run.json`, `metrics.jsonl` / `metrics.csv` (one row per
+generation), `archive/` (the embedded archive's snapshot and journal), `checkpoints/` and `plots/`.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+import os
+import time
+import uuid
+from typing import Any, Callable
+
+import jax
+import numpy as np
+
+from archive_store.archive import Status
+from archive_store.journal import atomic_write
+from archive_store.serialization import pack, unpack_trusted
+from learner.replay import Batch, ReplayState
+from services.archive_client import ArchiveClient
+from services.config import RunConfig, load_toml, to_toml
+
+log = logging.getLogger("gacqd.run")
+
+METRICS_COLUMNS = (
+    "generation", "evaluations", "time", "qd_score", "coverage", "max_fitness", "mean_fitness", "num_elites",
+    "offspring_init", "offspring_ga", "offspring_pg", "offspring_actor",
+    "added_init", "added_ga", "added_pg", "added_actor",
+    "time_select", "time_vary", "time_train", "time_evaluate", "time_insert", "time_learn", "time_checkpoint",
+    "time_generation", "env_steps", "env_steps_per_s", "learner_steps_per_s",
+    "critic_loss", "actor_loss", "alpha", "train_return", "replay_size",
+)
+CHECKPOINT = "checkpoint.msgpack"
+REPLAY_CHECKPOINT = "replay.msgpack"
+REPLAY_TREE = jax.tree.structure(ReplayState(Batch(*[0] * 5), 0, 0))
+
+
+def batch_split(config: RunConfig) -> dict[str, int]:
+    """Offspring per origin for one generation (after the first): the actor takes one of the PG slots."""
+    b = config.batch_size
+    n_ga = int(round((1.0 - config.variation.p_pg) * b))
+    n_actor = 1 if config.variation.actor_injection and b - n_ga > 0 else 0
+    return {"ga": n_ga, "pg": b - n_ga - n_actor, "actor": n_actor}
+
+
+def placement(cluster_gpus: float, num_workers: int) -> tuple[float, float]:
+    """(learner GPUs, GPUs per evaluator worker): share one GPU half and half; with several GPUs the
+    learner takes GPU 0 and the workers share the others (whole GPUs each where there are enough)."""
+    if cluster_gpus <= 0:
+        return 0.0, 0.0
+    if cluster_gpus < 2:
+        return cluster_gpus / 2, cluster_gpus / 2 / num_workers
+    per_worker = (cluster_gpus - 1) / num_workers
+    return 1.0, float(math.floor(per_worker)) if per_worker >= 1 else per_worker
+
+
+def ga_iso_line(x: np.ndarray, y: np.ndarray, iso_sigma: float, line_sigma: float,
+                rng: np.random.Generator) -> np.ndarray:
+    """Iso+line variation (Vassiliades & Mouret 2018): x + iso_sigma * N(0, I) + line_sigma * N(0, 1) * (y - x)."""
+    iso = rng.standard_normal(x.shape, np.float32) * iso_sigma
+    line = rng.standard_normal((len(x), 1), np.float32) * line_sigma
+    return (x + iso + line * (y - x)).astype(np.float32)
+
+
+class RunDirectory:
+    """The files of one run; metrics rows are appended as each generation ends."""
+
+    def __init__(self, path: str):
+        self.path = os.path.abspath(path)
+        self.checkpoints = os.path.join(self.path, "checkpoints")
+        self.plots = os.path.join(self.path, "plots")
+        self.archive = os.path.join(self.path, "archive")
+        self.metrics_jsonl = os.path.join(self.path, "metrics.jsonl")
+        self.metrics_csv = os.path.join(self.path, "metrics.csv")
+
+    def create(self, config: RunConfig) -> dict:
+        if os.path.exists(os.path.join(self.path, "config.toml")):
+            raise FileExistsError(f"{self.path} already holds a run: resume it with `gacqd resume {self.path}` "
+                                  "or choose another --run-dir")
+        for d in (self.path, self.checkpoints, self.plots):
+            os.makedirs(d, exist_ok=True)
+        atomic_write(os.path.join(self.path, "config.toml"), to_toml(config).encode())
+        info = {"run_id": uuid.uuid4().hex, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                "preset": config.preset, "task": config.task.name}
+        atomic_write(os.path.join(self.path, "run.json"), json.dumps(info, indent=2).encode())
+        self.write_rows([])
+        return info
+
+    def open(self) -> tuple[RunConfig, dict]:
+        config_path = os.path.join(self.path, "config.toml")
+        if not os.path.exists(config_path):
+            raise FileNotFoundError(f"{self.path} is not a run directory (no config.toml)")
+        with open(os.path.join(self.path, "run.json")) as f:
+            return load_toml(config_path), json.load(f)
+
+    def rows(self) -> list[dict]:
+        if not os.path.exists(self.metrics_jsonl):
+            return []
+        with open(self.metrics_jsonl) as f:
+            return [json.loads(line) for line in f if line.strip()]
+
+    def write_rows(self, rows: list[dict]) -> None:
+        """Rewrite both metrics files with exactly `rows` (used on create and on resume)."""
+        atomic_write(self.metrics_jsonl, "".join(json.dumps(r) + "\n" for r in rows).encode())
+        with open(self.metrics_csv + ".tmp", "w", newline="") as f:
+            writer = csv.DictWriter(f, METRICS_COLUMNS, extrasaction="ignore")
+            writer.writeheader()
+            writer.writerows(rows)
+        os.replace(self.metrics_csv + ".tmp", self.metrics_csv)
+
+    def append_row(self, row: dict) -> None:
+        with open(self.metrics_jsonl, "a") as f:
+            f.write(json.dumps(row) + "\n")
+        with open(self.metrics_csv, "a", newline="") as f:
+            csv.DictWriter(f, METRICS_COLUMNS, extrasaction="ignore").writerow(row)
+
+    def save_checkpoint(self, checkpoint: dict, replay: Any | None) -> None:
+        if replay is not None:  # first, so a checkpoint never points at a newer replay than it saw
+            atomic_write(os.path.join(self.checkpoints, REPLAY_CHECKPOINT),
+                         pack({"generation": checkpoint["generation"], "leaves": jax.tree.leaves(replay)}))
+        atomic_write(os.path.join(self.checkpoints, CHECKPOINT), pack(checkpoint))
+
+    def load_checkpoint(self) -> tuple[dict | None, dict | None]:
+        def read(name):
+            path = os.path.join(self.checkpoints, name)
+            if not os.path.exists(path):
+                return None
+            with open(path, "rb") as f:
+                return unpack_trusted(f.read())
+        return read(CHECKPOINT), read(REPLAY_CHECKPOINT)
+
+
+class Coordinator:
+    """Runs generations over connected services: an archive client, an evaluator pool, a learner actor."""
+
+    def __init__(self, config: RunConfig, run: RunDirectory, run_info: dict, archive: ArchiveClient, pool,
+                 learner=None, trainer=None, on_generation: Callable[[dict], None] | None = None):
+        self.config, self.run, self.run_id = config, run, run_info["run_id"]
+        self.archive, self.pool, self.learner, self.trainer = archive, pool, learner, trainer
+        self.on_generation = on_generation or (lambda row: None)
+        self.generation = 0  # generations completed
+        self.evaluations = 0
+        self.elapsed = 0.0  # wall-clock seconds over every session of the run
+        self._base_key = jax.random.PRNGKey(config.seed)
+        self._network = pool.evaluator.policy
+
+    # ---- randomness: a pure function of (seed, generation), so a resumed run needs no RNG state ----
+
+    def _keys(self, generation: int) -> tuple[jax.Array, jax.Array, jax.Array]:
+        return tuple(jax.random.split(jax.random.fold_in(self._base_key, generation), 3))
+
+    def _rng(self, generation: int) -> np.random.Generator:
+        return np.random.default_rng([self.config.seed, generation])
+
+    # ---- one generation ----------------------------------------------------------------------------
+
+    def step(self) -> dict:
+        """Run one generation; returns its metrics row."""
+        g = self.generation
+        times: dict[str, float] = {}
+        clock = time.perf_counter()
+
+        def lap(name: str) -> None:
+            nonlocal clock
+            now = time.perf_counter()
+            times[f"time_{name}"] = now - clock
+            clock = now
+
+        start = clock
+        if self.config.mode == "single-policy":
+            row = self._single_policy_generation(g, lap)
+        else:
+            row = self._qd_generation(g, lap)
+        self.generation += 1
+        self.evaluations += self.config.batch_size
+        metrics = self.archive.metrics()
+        self.elapsed += time.perf_counter() - start
+        env_seconds = times["time_train" if self.config.mode == "single-policy" else "time_evaluate"]
+        row["env_steps_per_s"] = row["env_steps"] / env_seconds if env_seconds > 0 else None
+        row.update({"generation": g, "evaluations": self.evaluations,
+                    **{k: metrics[k] for k in ("qd_score", "coverage", "max_fitness", "mean_fitness", "num_elites")},
+                    **times})
+        if self.generation % self.config.checkpoint.every == 0:
+            self.checkpoint()
+            lap("checkpoint")
+        row["time_checkpoint"] = times.get("time_checkpoint", 0.0)
+        row["time_generation"] = time.perf_counter() - start
+        self.elapsed += row["time_checkpoint"]
+        row["time"] = self.elapsed
+        self.run.append_row(row)
+        self.on_generation(row)
+        return row
+
+    def _qd_generation(self, g: int, lap: Callable[[str], None]) -> dict:
+        import ray
+
+        c = self.config
+        k_init, k_vary, k_eval = self._keys(g)
+        if g == 0:
+            groups = {"init": np.asarray(self._network.init_genotypes(k_init, c.batch_size))}
+            parent_ids = {"init": np.full((c.batch_size, 2), -1, np.int64)}
+            lap("select")
+            lap("vary")
+        else:
+            split = batch_split(c)
+            n_ga, n_pg = split["ga"], split["pg"]
+            n_parents = 2 * n_ga + n_pg
+            selected = self.archive.select(n_parents, seed=int(self._rng(g).integers(2**62))) if n_parents else None
+            lap("select")
+            pg_ref = actor_ref = None
+            if n_pg:
+                pg_ref = self.learner.vary.remote(selected["genotypes"][2 * n_ga:], np.asarray(k_vary))
+            if split["actor"]:
+                actor_ref = self.learner.actor.remote()
+            groups, parent_ids = {}, {}
+            if n_ga:
+                x, y = selected["genotypes"][:n_ga], selected["genotypes"][n_ga:2 * n_ga]
+                groups["ga"] = ga_iso_line(x, y, c.variation.iso_sigma, c.variation.line_sigma, self._rng(g))
+                parent_ids["ga"] = np.stack([selected["ids"][:n_ga], selected["ids"][n_ga:2 * n_ga]], axis=1)
+            if n_pg:
+                groups["pg"] = ray.get(pg_ref)
+                parent_ids["pg"] = np.stack([selected["ids"][2 * n_ga:], np.full(n_pg, -1)], axis=1)
+            if actor_ref is not None:
+                groups["actor"] = ray.get(actor_ref)[None]
+                parent_ids["actor"] = np.full((1, 2), -1, np.int64)
+            lap("vary")
+        genotypes = np.concatenate(list(groups.values())).astype(np.float32)
+        result = self.pool.evaluate(genotypes, k_eval)
+        lap("evaluate")
+        row = self._insert(g, groups, parent_ids, result.evaluation)
+        lap("insert")
+        row["env_steps"] = int(np.sum(result.evaluation.episode_lengths))
+        if self.learner is not None:
+            self.learner.add.remote(result.transitions)
+            row.update(self._learner_row(ray.get(self.learner.train.remote())))
+        lap("learn")
+        return row
+
+    def _insert(self, g: int, groups: dict, parent_ids: dict, evaluation) -> dict:
+        row, lo = {}, 0
+        for origin, genotypes in groups.items():
+            hi = lo + len(genotypes)
+            reply = self.archive.insert(genotypes, evaluation.fitness[lo:hi], evaluation.descriptors[lo:hi], origin,
+                                        metadata={"generation": g, "parents": parent_ids[origin]},
+                                        request_id=f"{self.run_id}:{g}:{origin}")
+            row[f"offspring_{origin}"] = len(genotypes)
+            row[f"added_{origin}"] = int(np.sum(reply["status"] <= Status.IMPROVED))
+            lo = hi
+        return row
+
+    @staticmethod
+    def _learner_row(metrics: dict) -> dict:
+        row = {k: metrics[k] for k in ("critic_loss", "actor_loss", "alpha", "replay_size") if k in metrics}
+        if metrics.get("train_seconds"):
+            row["learner_steps_per_s"] = metrics["critic_steps"] / metrics["train_seconds"]
+        return row
+
+    def _single_policy_generation(self, g: int, lap: Callable[[str], None]) -> dict:
+        import ray
+
+        _, _, k_eval = self._keys(g)
+        trained = ray.get(self.trainer.train.remote())
+        actor = ray.get(self.trainer.actor.remote())[None]
+        lap("train")
+        result = self.pool.evaluate(actor, k_eval)  # the greedy actor, measured (not counted as evaluations)
+        lap("evaluate")
+        row = self._insert(g, {"actor": actor}, {"actor": np.full((1, 2), -1, np.int64)}, result.evaluation)
+        lap("insert")
+        row.update(self._learner_row(trained))
+        row["train_return"] = trained["mean_return"]
+        row["env_steps"] = trained["env_steps"]
+        return row
+
+    # ---- checkpoints -------------------------------------------------------------------------------
+
+    def checkpoint(self) -> None:
+        """Counters and the learner's networks and optimizers (+ the replay buffer every `replay_every`)."""
+        import ray
+
+        c = self.config.checkpoint
+        checkpoint = {"generation": self.generation, "evaluations": self.evaluations, "elapsed": self.elapsed,
+                      "run_id": self.run_id, "time": time.time()}
+        replay = None
+        service = self.learner or self.trainer
+        if service is not None:
+            with_replay = c.replay_every > 0 and self.generation % c.replay_every == 0
+            saved = ray.get(service.state.remote(include_replay=with_replay))
+            checkpoint["learner"] = {**saved, "state": jax.tree.leaves(saved["state"])}
+            replay = saved["state"].replay if with_replay else None
+        if self.generation % self.config.checkpoint.archive_snapshot_every == 0:
+            self.archive.snapshot()
+        self.run.save_checkpoint(checkpoint, replay)
+
+    def restore(self) -> int:
+        """Continue from the last checkpoint (if any); returns the generation it resumes at."""
+        import ray
+
+        checkpoint, replay = self.run.load_checkpoint()
+        if checkpoint is None:
+            return 0
+        self.generation, self.evaluations = checkpoint["generation"], checkpoint["evaluations"]
+        self.elapsed = checkpoint["elapsed"]
+        service = self.learner or self.trainer
+        if service is not None and "learner" in checkpoint:
+            template = ray.get(service.state.remote(include_replay=False))
+            treedef = jax.tree.structure(template["state"])
+            leaves = checkpoint["learner"]["state"]
+            if treedef.num_leaves != len(leaves):
+                raise ValueError(f"the checkpoint's learner state has {len(leaves)} arrays, this config's "
+                                 f"{treedef.num_leaves}: the config changed since the checkpoint")
+            state = jax.tree.unflatten(treedef, leaves)
+            if replay is not None:
+                state = state._replace(replay=jax.tree.unflatten(REPLAY_TREE, replay["leaves"]))
+                log.info("replay buffer restored from generation %d", replay["generation"])
+            ray.get(service.restore.remote({**checkpoint["learner"], "state": state}))
+        return self.generation
+
+    # ---- the loop ----------------------------------------------------------------------------------
+
+    def done(self) -> str | None:
+        """Why the run stops now (a budget reached), or None."""
+        b = self.config.budget
+        if b.generations and self.generation >= b.generations:
+            return f"{b.generations} generations"
+        if b.evaluations and self.evaluations >= b.evaluations:
+            return f"{b.evaluations} evaluations"
+        if self.elapsed >= b.seconds:
+            return f"time limit {b.time_limit}"
+        return None
+
+    def loop(self) -> str:
+        while (reason := self.done()) is None:
+            self.step()
+        if self.generation % self.config.checkpoint.every:
+            self.checkpoint()
+        return reason
+
+
+def eta_seconds(config: RunConfig, row: dict) -> float | None:
+    """Seconds until the first budget limit, from the run's mean pace so far."""
+    b, done = config.budget, row["generation"] + 1
+    per_generation = row["time"] / done
+    left = []
+    if b.generations:
+        left.append((b.generations - done) * per_generation)
+    if b.evaluations:
+        left.append((b.evaluations - row["evaluations"]) / max(row["evaluations"], 1) * row["time"])
+    if math.isfinite(b.seconds):
+        left.append(b.seconds - row["time"])
+    return max(0.0, min(left)) if left else None
+

@@ -1,0 +1,217 @@
+"""`gacqd run` / `gacqd resume`: start or join the services, run the coordinator, show progress, plot.
+
+With no addresses everything is local: an embedded Ray (loopback only) and an archive server on
+127.0.0.1 serving the run directory's own durable archive. `--address` joins a Ray cluster and
+`--archive host:port` uses a remote archive service instead.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+import sys
+import time
+from typing import TextIO
+
+import numpy as np
+
+from services.config import RunConfig
+from services.coordinator import Coordinator, RunDirectory, eta_seconds, placement
+
+log = logging.getLogger("gacqd.run")
+
+
+def default_run_dir(config: RunConfig) -> str:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    return os.path.join("runs", f"{config.preset}_{config.task.name}_s{config.seed}_{stamp}")
+
+
+class Progress:
+    """One line per generation: rewritten in place on a terminal, appended otherwise (or with quiet)."""
+
+    def __init__(self, config: RunConfig, quiet: bool = False, stream: TextIO = sys.stdout):
+        self.config, self.stream = config, stream
+        self.live = stream.isatty() and not quiet
+
+    def __call__(self, row: dict) -> None:
+        eta = eta_seconds(self.config, row)
+        best = row["max_fitness"]
+        text = (f"gen {row['generation']:>5}  evals {row['evaluations']:>9,}  QD {row['qd_score']:>12,.1f}  "
+                f"cov {row['coverage']:5.1f}%  max {'-' if best is None else f'{best:9.2f}'}  "
+                f"{row['time_generation']:6.2f} s/gen  {row['env_steps_per_s'] or 0:>9,.0f} env steps/s  "
+                f"ETA {format_seconds(eta)}")
+        if self.live:
+            self.stream.write("\r\033[K" + text)
+        else:
+            self.stream.write(text + "\n")
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self.live:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+def format_seconds(seconds: float | None) -> str:
+    if seconds is None:
+        return "-"
+    seconds = int(round(seconds))
+    h, rest = divmod(seconds, 3600)
+    m, s = divmod(rest, 60)
+    return f"{h}h{m:02d}m" if h else f"{m}m{s:02d}s" if m else f"{s}s"
+
+
+class Services:
+    """The processes one run uses, started (or joined) together and stopped together."""
+
+    def __init__(self, config: RunConfig, run: RunDirectory, address: str | None = None,
+                 archive: str | None = None, token: str | None = None):
+        import ray
+
+        from evaluators.pool import EvaluatorPool
+        from evaluators.rollout import EvaluatorConfig
+        from services.archive_client import ArchiveClient
+        from services.ray_runtime import connect_ray, start_local_ray
+
+        self.started_ray = not ray.is_initialized()
+        if address:
+            connect_ray(address, log_to_driver=False)
+        else:
+            start_local_ray(log_to_driver=False)
+        self.server = None
+        self.pool = self.learner = self.trainer = None
+        try:
+            if archive:
+                self.archive = ArchiveClient(archive, token=token)
+            else:
+                self.server = self._embedded_archive(config, run)
+                self.archive = ArchiveClient(self.server.address)
+            self._check_archive(config)
+            cluster_gpus = ray.cluster_resources().get("GPU", 0.0)
+            learner_gpus, worker_gpus = placement(cluster_gpus, config.evaluation.num_workers)
+            if config.evaluation.gpus_per_worker >= 0:
+                worker_gpus = config.evaluation.gpus_per_worker
+            spec = config.policy_spec
+            evaluator = EvaluatorConfig(config.task.name, config.task.episode_length, spec,
+                                        stochastic=config.evaluation.stochastic and spec.head == "gaussian")
+            self.pool = EvaluatorPool(evaluator, config.evaluation.num_workers, worker_gpus)
+            obs_size, action_size = self.pool.evaluator.policy.obs_size, self.pool.evaluator.policy.action_size
+            if config.mode == "single-policy":
+                self.trainer = self._single_policy_actor(config, learner_gpus)
+            elif config.needs_learner:
+                from learner.service import start_learner
+
+                self.learner = start_learner(config.learner, obs_size, action_size, config.seed, learner_gpus)
+            log.info("placement: learner %.2f GPU, %d evaluator workers x %.2f GPU (cluster: %.1f GPUs)",
+                     learner_gpus, config.evaluation.num_workers, worker_gpus, cluster_gpus)
+        except BaseException:
+            self.close()
+            raise
+
+    @staticmethod
+    def _embedded_archive(config: RunConfig, run: RunDirectory):
+        from archive_store.store import ArchiveStore
+        from archive_store.tessellation import parse_tessellation
+        from evaluators.tasks import make_task
+        from services.archive_server import ArchiveServer, create_store
+
+        if ArchiveStore.exists(run.archive):
+            store = ArchiveStore(run.archive)
+        else:
+            dims = make_task(config.task.name).descriptor_size
+            a = config.archive
+            tessellation = parse_tessellation(a.grid or None, None if a.grid else a.cvt_cells, dims, seed=a.cvt_seed)
+            store = create_store(run.archive, config.task.name, tessellation, config.task.episode_length,
+                                 config.policy_spec.to_dict())
+        return ArchiveServer(store, host="127.0.0.1", port=0)
+
+    def _check_archive(self, config: RunConfig) -> None:
+        info = self.archive.info()
+        expected = {"task": config.task.name, "episode_length": config.task.episode_length,
+                    "policy": config.policy_spec.to_dict()}
+        for key, value in expected.items():
+            if info.get(key) != value:
+                raise ValueError(f"the archive at {self.archive.address} holds {key}={info.get(key)!r}, this run "
+                                 f"needs {value!r}")
+
+    @staticmethod
+    def _single_policy_actor(config: RunConfig, num_gpus: float):
+        import ray
+
+        from services.single_policy_service import SinglePolicyService
+
+        env_vars = {"XLA_PYTHON_CLIENT_PREALLOCATE": "false"}
+        if num_gpus == 0:
+            env_vars["JAX_PLATFORMS"] = "cpu"
+        actor = ray.remote(SinglePolicyService).options(num_cpus=1, num_gpus=num_gpus,
+                                                        runtime_env={"env_vars": env_vars})
+        return actor.remote(config)
+
+    def close(self) -> None:
+        import ray
+
+        if self.pool is not None:
+            self.pool.shutdown()
+        for actor in (self.learner, self.trainer):
+            if actor is not None:
+                ray.kill(actor)
+        if self.server is not None:
+            self.server.stop()
+        if self.started_ray:
+            ray.shutdown()
+
+
+def execute(config: RunConfig, run_dir: str, resume: bool = False, address: str | None = None,
+            archive: str | None = None, token: str | None = None, quiet: bool = False) -> dict:
+    """Run (or resume) to the budget; returns a summary with the paths of the results."""
+    run = RunDirectory(run_dir)
+    info = run.open()[1] if resume else run.create(config)
+    services = Services(config, run, address, archive, token)
+    progress = Progress(config, quiet)
+    try:
+        coordinator = Coordinator(config, run, info, services.archive, services.pool, services.learner,
+                                  services.trainer, on_generation=progress)
+        if resume:
+            start = coordinator.restore()
+            run.write_rows([r for r in run.rows() if r["generation"] < start])  # drop a row past the checkpoint
+            log.warning("resuming %s at generation %d (%d evaluations)", run.path, start, coordinator.evaluations)
+        try:
+            reason = coordinator.loop()
+        except KeyboardInterrupt:
+            coordinator.checkpoint()
+            progress.close()
+            print(f"interrupted: checkpoint written; continue with `gacqd resume {run.path}`")
+            raise
+        progress.close()
+        plots = write_plots(run, config, services.archive)
+    finally:
+        services.close()
+    last = run.rows()[-1]
+    return {"run_dir": run.path, "stopped_by": reason, "generations": coordinator.generation,
+            "evaluations": coordinator.evaluations, "qd_score": last["qd_score"], "coverage": last["coverage"],
+            "max_fitness": last["max_fitness"], "metrics": run.metrics_csv, "plots": plots}
+
+
+def write_plots(run: RunDirectory, config: RunConfig, archive) -> list[str]:
+    """Progress curves (QD-score, coverage, max fitness vs evaluations and wall-clock) and the archive."""
+    from services.archive_plot import plot_archive
+    from services.compare import load_run, plot_curves
+
+    os.makedirs(run.plots, exist_ok=True)
+    paths = plot_curves({(config.preset, config.task.name): [load_run(run.path)]}, run.plots,
+                        ("qd_score", "coverage", "max_fitness"))
+    info = archive.info()
+    elites = archive.query(top=max(info["num_elites"], 1))
+    low, high = info["descriptor_bounds"]
+    paths.append(plot_archive(np.asarray(elites["descriptors"]), np.asarray(elites["fitness"]), low, high,
+                              os.path.join(run.plots, "archive.png"),
+                              title=f"{config.preset} on {config.task.name}: {info['num_elites']} elites"))
+    return paths
+
+
+def describe(config: RunConfig) -> dict:
+    """The few settings a person checks before a long run."""
+    c = dataclasses.asdict(config)
+    return {"preset": config.preset, "task": config.task.name, "T": config.task.episode_length,
+            "B": config.batch_size, "algorithm": c["learner"]["actor_critic"]["algorithm"]}

@@ -1,0 +1,96 @@
+"""Run configuration: presets, dotted overrides with typed values and precise errors, TOML round trip."""
+
+from __future__ import annotations
+
+import tomllib
+
+import pytest
+
+from services import config as cfg
+from services.coordinator import batch_split, placement
+
+
+def test_presets_are_the_papers_algorithms_with_its_defaults():
+    assert cfg.preset_names() == ["droq", "map-elites", "pga-me-droq-reg", "pga-me-droq-reg-cutd", "pga-me-sac",
+                                  "pga-me-td3", "sac", "td3"]
+    td3 = cfg.load_preset("pga-me-td3")
+    assert (td3.batch_size, td3.variation.iso_sigma, td3.variation.line_sigma, td3.variation.p_pg) == (128, 0.01, 0.1, 0.5)
+    ac = td3.learner.actor_critic
+    assert (ac.critic_hidden, ac.policy_hidden, ac.critic_lr, ac.actor_lr, ac.discount, ac.tau) == (
+        (256, 256), (64, 64), 3e-4, 3e-4, 0.99, 0.005)
+    assert (td3.learner.num_loops, td3.learner.critic_steps, td3.learner.actor_steps, td3.learner.pg_steps,
+            td3.learner.pg_lr, td3.learner.replay_capacity, td3.learner.batch_size) == (150, 2, 1, 100, 1e-3, 10**6, 256)
+    assert cfg.load_preset("pga-me-droq-reg-cutd").learner.critic_steps == 20
+    assert cfg.load_preset("pga-me-droq-reg").learner.actor_critic.algorithm == "droq"
+    me = cfg.load_preset("map-elites")
+    assert me.variation.p_pg == 0 and not me.needs_learner
+    assert {n: cfg.load_preset(n).mode for n in ("td3", "sac", "droq")} == dict.fromkeys(("td3", "sac", "droq"),
+                                                                                          "single-policy")
+    assert cfg.load_preset("pga-me-sac").evaluation.stochastic  # SAC policies sample, as in the paper
+    assert cfg.load_preset("pga-me-sac").policy_spec.head == "gaussian" and td3.policy_spec.head == "deterministic"
+
+
+def test_overrides_as_written_in_the_issue():
+    config = cfg.resolve("pga-me-td3", ["task.episode_length=10", "batch_size=8"])
+    assert (config.task.episode_length, config.batch_size) == (10, 8)
+    config = cfg.resolve("pga-me-sac", ["learner.actor_critic.critic_hidden=[512, 512]", "variation.p_pg=1",
+                                        "budget.time_limit=21h", "task.name=humanoid_uni", "evaluation.stochastic=false"])
+    assert config.learner.actor_critic.critic_hidden == (512, 512) and config.variation.p_pg == 1.0
+    assert config.budget.seconds == 21 * 3600 and config.task.name == "humanoid_uni"
+    assert not config.evaluation.stochastic
+
+
+@pytest.mark.parametrize("item,message", [
+    ("batch_size=eight", "batch_size must be an integer, got 'eight'"),
+    ("batch_size=0", "batch_size must be >= 1"),
+    ("learner.critic_stepz=3", "unknown key 'learner.critic_stepz': LearnerConfig has no field 'critic_stepz'"),
+    ("task=ant_uni", "'task' is a section"),
+    ("task.name.x=1", "task.name is not a section"),
+    ("learner.actor_critic.algorithm=ppo", "must be one of ['td3', 'sac', 'droq'], got 'ppo'"),
+    ("variation.p_pg=1.5", "p_pg must be in [0, 1], got 1.5"),
+    ("evaluation.stochastic=1", "must be true or false, got 1"),
+    ("learner.actor_critic.critic_hidden=256", "must be a list like [256, 256]"),
+    ("budget.time_limit=3 days", "time_limit must look like"),
+    ("batch_size", "--set expects key=value"),
+])
+def test_bad_overrides_name_the_key(item, message):
+    with pytest.raises(cfg.ConfigError) as error:
+        cfg.resolve("pga-me-td3", [item])
+    assert message in str(error.value)
+
+
+def test_unknown_preset_lists_the_presets():
+    with pytest.raises(cfg.ConfigError, match="unknown preset 'pga-me'; presets: droq, map-elites"):
+        cfg.load_preset("pga-me")
+
+
+@pytest.mark.parametrize("name", cfg.preset_names())
+def test_toml_round_trip(name):
+    config = cfg.resolve(name, ['description=with "quotes" and \\ backslash', "budget.time_limit=1h30m"])
+    assert cfg.from_dict(cfg.RunConfig, tomllib.loads(cfg.to_toml(config))) == config
+
+
+def test_every_key_is_settable_from_its_own_value():
+    config = cfg.RunConfig()
+    for key, value in cfg.keys(config):
+        literal = {True: "true", False: "false"}.get(value) if isinstance(value, bool) else None
+        literal = literal or (f'"{value}"' if isinstance(value, str) else str(list(value) if isinstance(value, tuple) else value))
+        assert cfg.override(config, key, literal) == config, key
+
+
+def test_durations():
+    assert cfg.parse_duration("1h30m") == 5400 and cfg.parse_duration("45s") == 45 and cfg.parse_duration("0.5h") == 1800
+    assert cfg.parse_duration("") == float("inf")
+    with pytest.raises(ValueError):
+        cfg.parse_duration("5 minutes")
+
+
+def test_batch_split_and_placement():
+    assert batch_split(cfg.load_preset("pga-me-td3")) == {"ga": 64, "pg": 63, "actor": 1}  # QDax's PGA-ME split
+    assert batch_split(cfg.load_preset("map-elites")) == {"ga": 128, "pg": 0, "actor": 0}
+    assert batch_split(cfg.resolve("pga-me-td3", ["variation.p_pg=1"])) == {"ga": 0, "pg": 127, "actor": 1}
+    assert placement(0, 4) == (0.0, 0.0)
+    assert placement(1, 2) == (0.5, 0.25)  # one GPU shared: half the learner's, half the workers'
+    assert placement(4, 3) == (1.0, 1.0)  # learner on GPU 0, a whole GPU per worker on the rest
+    assert placement(2, 2) == (1.0, 0.5)
+    assert placement(8, 3) == (1.0, 2.0)

@@ -1,0 +1,228 @@
+"""`gacqd replay` on a tiny real archive of genuinely evaluated ant policies (T = 10): choosing the elite,
+reproducing its stored fitness and descriptor, errors, a real gRPC archive service, the CLI, rendering."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+
+import jax
+import numpy as np
+import pytest
+from PIL import Image
+
+from archive_store.archive import Archive, Status
+from archive_store.store import ArchiveStore
+from archive_store.tessellation import Grid
+from evaluators.rollout import EvaluatorConfig
+from services import replay as R
+from services.archive_client import ArchiveClient
+from services.archive_server import ArchiveServer, create_store
+
+T = 10
+B = 6
+SEED = 3
+TOKEN = "replay-token"
+GRID = Grid([5, 5, 5, 5])
+
+
+def _files(directory: str) -> dict:
+    return {name: open(os.path.join(directory, name), "rb").read() for name in sorted(os.listdir(directory))}
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """A run directory whose archive holds the elites among B policies evaluated with per-policy key
+    episode_key(SEED): those of the first 3 in the snapshot, the others' only in the journal."""
+    evaluator = R._evaluator(EvaluatorConfig("ant_uni", episode_length=T))
+    genotypes = np.asarray(evaluator.policy.init_genotypes(jax.random.PRNGKey(0), B))
+    keys = np.tile(R.episode_key(SEED), (B, 1))  # the key replay(seed=SEED) gives each policy
+    evaluation, _ = jax.device_get(evaluator(genotypes, keys))
+    run_dir = str(tmp_path_factory.mktemp("run"))
+    store = create_store(os.path.join(run_dir, "archive"), "ant_uni", GRID, episode_length=T)
+    first, _ = store.insert("a", genotypes[:3], evaluation.fitness[:3], evaluation.descriptors[:3], origin="init")
+    store.snapshot()
+    second, _ = store.insert("b", genotypes[3:], evaluation.fitness[3:], evaluation.descriptors[3:], origin="init")
+    store.close()
+    reference = Archive(GRID, evaluator.genotype_size)  # what the store should hold
+    reference.insert(genotypes[:3], evaluation.fitness[:3], evaluation.descriptors[:3])
+    reference.insert(genotypes[3:], evaluation.fitness[3:], evaluation.descriptors[3:])
+    cells = reference.filled_cells
+    assert len(cells) >= 3 and first.count(Status.NEW) and second.count(Status.NEW)
+    return {"dir": run_dir, "cells": cells, "genotypes": reference.genotypes[cells],
+            "fitness": reference.fitness[cells], "descriptors": reference.descriptors[cells]}
+
+
+def test_find_elite_best_cell_and_near_pick_the_right_rows(run):
+    before = _files(os.path.join(run["dir"], "archive"))
+    best = int(np.argmax(run["fitness"]))
+    for elite in (R.find_elite(run["dir"]), R.find_elite(run["dir"], best=True)):
+        assert elite.cell == run["cells"][best]
+        np.testing.assert_array_equal(elite.genotype, run["genotypes"][best])
+        assert elite.fitness == run["fitness"][best]
+        assert (elite.task, elite.episode_length, elite.policy["hidden_sizes"]) == ("ant_uni", T, [64, 64])
+
+    for i in range(len(run["cells"])):  # rows from the snapshot and from the journal
+        elite = R.find_elite(run["dir"], cell=int(run["cells"][i]))
+        np.testing.assert_array_equal(elite.genotype, run["genotypes"][i])
+        np.testing.assert_array_equal(elite.descriptor, run["descriptors"][i])
+
+    target = run["descriptors"][1] + 0.01
+    nearest = int(np.argmin(np.linalg.norm(run["descriptors"] - target, axis=1)))
+    assert R.find_elite(run["dir"], near=target.tolist()).cell == run["cells"][nearest]
+    # the archive directory itself works too, and reading it wrote nothing
+    assert R.find_elite(os.path.join(run["dir"], "archive")).cell == run["cells"][best]
+    assert _files(os.path.join(run["dir"], "archive")) == before
+
+
+def test_replay_reproduces_the_stored_fitness_and_descriptor(run):
+    elite = R.find_elite(run["dir"], best=True)
+    out = R.replay(elite, seed=SEED)
+    # Same genotype, same per-policy key; only the compiled batch shape differs (6 then 1): float rounding.
+    assert out["return"] == pytest.approx(elite.fitness, rel=1e-5, abs=1e-4)
+    assert out["fitness"] == out["return"] and out["stored_fitness"] == elite.fitness
+    np.testing.assert_allclose(out["descriptor"], elite.descriptor, atol=1e-6)
+    assert out["steps"] == T and not out["terminated"] and out["key"] == R.episode_key(SEED).tolist()
+    assert R.replay(elite, key=R.episode_key(SEED))["return"] == out["return"]  # an explicit key, the same
+    other = R.replay(elite, seed=SEED + 1)  # another key: another initial state
+    assert other["return"] != out["return"]
+    with pytest.raises(ValueError, match="Gaussian-head"):
+        R.replay(elite, stochastic=True)
+
+
+def test_bad_choices_get_precise_errors(run, tmp_path):
+    d = run["dir"]
+    with pytest.raises(ValueError, match=r"near must have 4 values \(the descriptor size of ant_uni\), got 3"):
+        R.find_elite(d, near=[0.1, 0.2, 0.3])
+    with pytest.raises(ValueError, match="finite"):
+        R.find_elite(d, near=[0.1, float("nan"), 0.3, 0.4])
+    with pytest.raises(ValueError, match=r"cell 625 is out of range: the archive has 625 cells \(0..624\)"):
+        R.find_elite(d, cell=625)
+    with pytest.raises(ValueError, match="out of range"):
+        R.find_elite(d, cell=-1)
+    empty_cell = next(c for c in range(625) if c not in set(run["cells"].tolist()))
+    filled = len(run["cells"])
+    with pytest.raises(LookupError, match=rf"cell {empty_cell} is empty \({filled} of 625 cells are filled\)"):
+        R.find_elite(d, cell=empty_cell)
+    with pytest.raises(ValueError, match="exactly one of cell, best or near"):
+        R.find_elite(d, cell=0, best=True)
+    with pytest.raises(FileNotFoundError, match="no archive in"):
+        R.find_elite(str(tmp_path))
+    create_store(str(tmp_path / "archive"), "ant_uni", GRID, episode_length=T).close()
+    for kwargs in ({}, {"near": [0.5] * 4}):
+        with pytest.raises(LookupError, match="is empty: no elite to replay"):
+            R.find_elite(str(tmp_path), **kwargs)
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="gacqd")
+    R.add_parser(parser.add_subparsers(dest="command", required=True))
+    return parser
+
+
+def _cli(argv: list[str], capsys) -> tuple[int, str, str]:
+    args = _parser().parse_args(["replay", *argv])
+    code = args.func(args)
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def test_through_a_real_archive_service(run, tmp_path, capsys):
+    directory = str(tmp_path / "served")
+    shutil.copytree(os.path.join(run["dir"], "archive"), directory)
+    server = ArchiveServer(ArchiveStore(directory), token=TOKEN)
+    try:
+        with ArchiveClient(server.address, token=TOKEN, timeout=10.0) as client:
+            best = int(np.argmax(run["fitness"]))
+            elite = R.find_elite(client)
+            assert elite.cell == run["cells"][best] and (elite.task, elite.episode_length) == ("ant_uni", T)
+            np.testing.assert_array_equal(elite.genotype, run["genotypes"][best])
+            cell = int(run["cells"][1])
+            assert R.find_elite(client, cell=cell).id == R.find_elite(run["dir"], cell=cell).id
+            target = run["descriptors"][-1].tolist()
+            assert R.find_elite(client, near=target).cell == run["cells"][-1]
+            with pytest.raises(ValueError, match="near must have 4 values"):
+                R.find_elite(client, near=[0.5, 0.5])
+            empty_cell = next(c for c in range(625) if c not in set(run["cells"].tolist()))
+            with pytest.raises(LookupError, match=f"cell {empty_cell} is empty"):
+                R.find_elite(client, cell=empty_cell)
+            with pytest.raises(ValueError, match="out of range"):
+                R.find_elite(client, cell=10_000)
+            assert R.replay(elite, seed=SEED)["return"] == pytest.approx(run["fitness"][best], rel=1e-5, abs=1e-4)
+        # a served directory can be read while the server runs (nothing is written to it)
+        assert R.find_elite(directory).cell == run["cells"][best]
+
+        code, out, _ = _cli(["--archive", server.address, "--token", TOKEN, "--seed", str(SEED), "--json"], capsys)
+        assert code == 0
+        report = json.loads(out)
+        assert report["cell"] == run["cells"][best]
+        assert report["return"] == pytest.approx(report["stored_fitness"], rel=1e-5, abs=1e-4)
+        code, _, err = _cli(["--archive", server.address, "--token", TOKEN, "--near", "0.5,0.5"], capsys)
+        assert code == 1 and "near must have 4 values" in err
+    finally:
+        server.stop(grace=1.0)
+
+
+def test_cli_on_a_run_directory(run, capsys):
+    code, out, _ = _cli([run["dir"], "--cell", str(run["cells"][0]), "--seed", str(SEED)], capsys)
+    assert code == 0
+    assert f"cell {run['cells'][0]}" in out and "return" in out and "stored" in out and f"steps alive {T} of {T}" in out
+    code, out, _ = _cli([run["dir"], "--seed", str(SEED), "--json"], capsys)
+    report = json.loads(out)
+    assert code == 0 and report["cell"] == run["cells"][int(np.argmax(run["fitness"]))] and report["steps"] == T
+    code, _, err = _cli([], capsys)
+    assert code == 2 and "exactly one source" in err
+    code, _, err = _cli([run["dir"], "--archive", "127.0.0.1:1"], capsys)
+    assert code == 2
+    code, _, err = _cli([run["dir"], "--cell", "99999"], capsys)
+    assert code == 1 and "out of range" in err
+    with pytest.raises(SystemExit):  # argparse: --cell and --best are exclusive, --near needs numbers
+        _parser().parse_args(["replay", run["dir"], "--cell", "1", "--best"])
+    with pytest.raises(SystemExit):
+        _parser().parse_args(["replay", run["dir"], "--near", "a,b"])
+
+
+def _gl_available() -> bool:
+    from evaluators.tasks import make_task
+
+    try:
+        R._renderer(make_task("ant_uni").mj_model, 16, 16).close()
+        return True
+    except RuntimeError:
+        return False
+
+
+def test_render_writes_a_gif_of_the_episode(run, tmp_path, capsys):
+    elite = R.find_elite(run["dir"], best=True)
+    with pytest.raises(ValueError, match=r"\.gif"):
+        R.render(elite, str(tmp_path / "x.mp4"))
+    code, out, err = _cli([run["dir"], "--seed", str(SEED), "--video", str(tmp_path / "x.mp4"), "--json"], capsys)
+    assert code == 1 and ".gif" in err and json.loads(out)["steps"] == T  # the printout still comes
+    if not _gl_available():
+        pytest.skip("no OpenGL context (EGL/OSMesa) can be created here")
+    qpos, ret = R.trajectory(elite, seed=SEED)
+    assert qpos.shape[0] == T + 1 and ret == pytest.approx(R.replay(elite, seed=SEED)["return"], rel=1e-5, abs=1e-4)
+    path = R.render(elite, str(tmp_path / "elite.gif"), seed=SEED, width=160, height=120, fps=20)
+    with Image.open(path) as gif:
+        assert gif.size == (160, 120) and gif.n_frames == T + 1 and gif.info["duration"] == 50
+        frames = []
+        for i in (0, T):
+            gif.seek(i)
+            frames.append(np.asarray(gif.convert("RGB"), np.float32))
+    assert frames[0].std() > 5 and np.abs(frames[0] - frames[1]).mean() > 0.5  # a scene, and it moves
+    code, out, _ = _cli([run["dir"], "--video", str(tmp_path / "cli.gif"), "--width", "64", "--height", "48"], capsys)
+    assert code == 0 and "video" in out and Image.open(tmp_path / "cli.gif").size == (64, 48)
+
+
+@pytest.mark.skipif(bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")), reason="has a display")
+@pytest.mark.filterwarnings("ignore")  # GLFW warns as it fails
+def test_render_without_an_opengl_context_says_so(run, tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("MUJOCO_GL", "glfw")  # GLFW cannot make a context without a display
+    elite = R.find_elite(run["dir"], best=True)
+    with pytest.raises(RuntimeError, match=r"rendering needs an OpenGL context \(EGL or OSMesa.*printout\) still works"):
+        R.render(elite, str(tmp_path / "elite.gif"), seed=SEED)
+    assert not os.path.exists(tmp_path / "elite.gif")
+    code, out, err = _cli([run["dir"], "--seed", str(SEED), "--video", str(tmp_path / "elite.gif")], capsys)
+    assert code == 1 and "rendering needs an OpenGL context" in err and f"steps alive {T} of {T}" in out

@@ -1,0 +1,181 @@
+"""End to end on the CPU: every preset through real Ray, the real gRPC archive server and real MJX.
+
+Tiny settings (T=10, B=8, small critics) keep each run to seconds once compiled; the kill -9 test runs
+`gacqd run` as its own process tree and resumes it with `gacqd resume`.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import psutil
+import pytest
+
+from archive_store.store import ArchiveStore
+from services import config as cfg
+from services.compare import compare
+from services.coordinator import RunDirectory, batch_split
+from services.run import execute
+
+B, T, GENERATIONS = 8, 10, 2
+TINY = [f"task.episode_length={T}", f"batch_size={B}", "archive.cvt_cells=32", "learner.num_loops=3",
+        "learner.pg_steps=3", "learner.replay_capacity=5000", "learner.actor_critic.critic_hidden=[32, 32]",
+        "single_policy.warmup_steps=5", f"budget.generations={GENERATIONS}", "budget.evaluations=0"]
+RUNS = [(preset, "ant_uni") for preset in cfg.preset_names()] + [("pga-me-td3", "halfcheetah_uni"),
+                                                                  ("pga-me-td3", "humanoid_uni")]
+
+
+@pytest.fixture(scope="module")
+def runs(ray_session, tmp_path_factory):
+    """Each (preset, task) of RUNS run once for 2 generations: {(preset, task): (config, summary, rows)}."""
+    root = tmp_path_factory.mktemp("runs")
+    out = {}
+    for preset, task in RUNS:
+        config = cfg.resolve(preset, TINY, task=task)
+        summary = execute(config, str(root / f"{preset}_{task}"), quiet=True)
+        out[preset, task] = config, summary, RunDirectory(summary["run_dir"]).rows()
+    return out
+
+
+@pytest.mark.parametrize("preset,task", RUNS, ids=[f"{p}-{t}" for p, t in RUNS])
+def test_preset_runs_and_writes_sane_metrics(runs, preset, task):
+    config, summary, rows = runs[preset, task]
+    assert [r["generation"] for r in rows] == list(range(GENERATIONS))
+    assert [r["evaluations"] for r in rows] == [B * (g + 1) for g in range(GENERATIONS)]
+    assert summary["evaluations"] == GENERATIONS * B and summary["stopped_by"] == f"{GENERATIONS} generations"
+    for r in rows:
+        assert r["coverage"] > 0 and r["num_elites"] >= 1 and r["qd_score"] > 0
+        assert r["max_fitness"] >= r["mean_fitness"]
+        assert r["time_generation"] > 0 and r["time"] > 0 and r["env_steps"] > 0
+        for origin in ("init", "ga", "pg", "actor"):
+            assert 0 <= r.get(f"added_{origin}", 0) <= r.get(f"offspring_{origin}", 0)
+    times = [r["time"] for r in rows]
+    assert times == sorted(times)
+    single = config.mode == "single-policy"
+    if single:  # the greedy actor, once per generation; B x T env steps of training
+        assert all(r["offspring_actor"] == 1 and r["env_steps"] == B * T for r in rows)
+        assert rows[-1]["learner_steps_per_s"] > 0 and rows[-1]["replay_size"] == GENERATIONS * B * T
+    else:
+        assert rows[0]["offspring_init"] == B
+        split = batch_split(config)
+        assert {o: rows[1].get(f"offspring_{o}", 0) for o in split} == split and sum(split.values()) == B
+    if config.needs_learner:
+        assert np.isfinite(rows[-1]["critic_loss"]) and np.isfinite(rows[-1]["actor_loss"])
+        assert ("alpha" in rows[-1]) == (config.learner.actor_critic.algorithm != "td3")
+    else:
+        assert "critic_loss" not in rows[-1] and "offspring_pg" not in rows[1]
+    run = RunDirectory(summary["run_dir"])
+    assert cfg.load_toml(os.path.join(run.path, "config.toml")) == config
+    assert all(os.path.getsize(p) > 1000 for p in summary["plots"]) and len(summary["plots"]) == 4
+    with open(run.metrics_csv) as f:
+        assert len(f.read().strip().splitlines()) == GENERATIONS + 1
+    store = ArchiveStore(run.archive)  # the embedded archive: durable, and what the metrics say
+    assert store.archive.num_elites == rows[-1]["num_elites"]
+    store.close()
+
+
+def test_compare_on_runs_from_the_tests(runs, tmp_path):
+    dirs = [runs[key][1]["run_dir"] for key in runs if key[1] == "ant_uni"]
+    result = compare(dirs, str(tmp_path / "compare"))
+    presets = {row["preset"] for row in result["summary"]}
+    assert presets == {p for p, t in RUNS if t == "ant_uni"}
+    by_preset = {row["preset"]: row for row in result["summary"] if row["metric"] == "qd_score"}
+    assert by_preset["map-elites"]["median"] == runs["map-elites", "ant_uni"][2][-1]["qd_score"]
+    n = len(presets)
+    assert len([t for t in result["tests"] if t["metric"] == "qd_score"]) == n * (n - 1) // 2
+    assert all(open(p, "rb").read(8) == b"\x89PNG\r\n\x1a\n" for p in result["plots"])
+    assert os.path.exists(tmp_path / "compare" / "compare.json")
+
+
+def test_sync_runs_are_reproducible_for_a_seed(runs, tmp_path):
+    config = cfg.resolve("pga-me-td3", TINY)
+    again = RunDirectory(execute(config, str(tmp_path / "again"), quiet=True)["run_dir"]).rows()
+    first = runs["pga-me-td3", "ant_uni"][2]
+    for key in ("qd_score", "coverage", "max_fitness", "added_ga", "added_pg", "critic_loss"):
+        assert [r.get(key, 0) for r in again] == pytest.approx([r.get(key, 0) for r in first], rel=1e-5), key
+
+
+def test_run_dir_is_not_overwritten(runs):
+    config, summary, _ = runs["map-elites", "ant_uni"]
+    with pytest.raises(FileExistsError, match="gacqd resume"):
+        execute(config, summary["run_dir"], quiet=True)
+
+
+def _gacqd(*args: str) -> list[str]:
+    return [sys.executable, "-m", "services.cli", *args]
+
+
+def test_kill_9_then_resume_loses_at_most_the_generation_in_flight(runs, tmp_path):
+    run_dir = str(tmp_path / "killed")
+    generations = 6
+    settings = [a for s in TINY if not s.startswith("budget.") for a in ("--set", s)]
+    command = _gacqd("run", "--preset", "pga-me-td3", "--task", "ant_uni", "--generations", str(generations),
+                     "--run-dir", run_dir, "--quiet", *settings)
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen(command, env=env, start_new_session=True, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    run = RunDirectory(run_dir)
+    deadline = time.monotonic() + 600
+    while len(run.rows()) < 3:
+        assert proc.poll() is None, proc.stdout.read()
+        assert time.monotonic() < deadline, "the run made no progress"
+        time.sleep(0.05)
+    tree = [proc.pid] + [c.pid for c in psutil.Process(proc.pid).children(recursive=True)]
+    for pid in tree:  # the run's own processes (driver, Ray's, workers), by id
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    proc.wait(timeout=30)
+    psutil.wait_procs([p for p in map(_process, tree) if p], timeout=30)
+    before = run.rows()
+    config_before = open(os.path.join(run_dir, "config.toml")).read()
+    assert 3 <= len(before) < generations
+
+    resumed = subprocess.run(_gacqd("resume", run_dir, "--quiet"), env=env, capture_output=True, text=True,
+                             timeout=600)
+    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
+    after = run.rows()
+    assert [r["generation"] for r in after] == list(range(generations))
+    assert [r["evaluations"] for r in after] == [B * (g + 1) for g in range(generations)]  # none counted twice
+    checkpoint = RunDirectory(run_dir).load_checkpoint()[0]
+    assert checkpoint["generation"] == generations and checkpoint["evaluations"] == generations * B
+    kept = [r for r in before if r["generation"] < len(before) - 1]  # at most the one in flight is redone
+    assert after[:len(kept)] == kept
+    assert open(os.path.join(run_dir, "config.toml")).read() == config_before
+    assert "resuming" in resumed.stderr and f"{generations} generations" in resumed.stdout
+    store = ArchiveStore(run.archive)
+    assert store.seq <= 1 + 3 * (generations - 1)  # one insert per origin and generation, none twice
+    assert store.archive.num_elites == after[-1]["num_elites"]
+    store.close()
+
+
+def _process(pid: int):
+    try:
+        return psutil.Process(pid)
+    except psutil.NoSuchProcess:
+        return None
+
+
+def test_resume_refuses_a_directory_without_a_run(tmp_path):
+    result = subprocess.run(_gacqd("resume", str(tmp_path)), capture_output=True, text=True, timeout=120)
+    assert result.returncode != 0 and "not a run directory" in result.stderr
+
+
+def test_run_cli_lists_presets_and_rejects_bad_overrides():
+    listed = subprocess.run(_gacqd("run", "--list-presets"), capture_output=True, text=True, timeout=120)
+    assert listed.returncode == 0
+    assert [line.split()[0] for line in listed.stdout.splitlines()] == cfg.preset_names()
+    shown = subprocess.run(_gacqd("run", "--preset", "pga-me-sac", "--set", "task.episode_length=10", "--set",
+                                  "batch_size=8", "--show-config"), capture_output=True, text=True, timeout=120)
+    assert shown.returncode == 0
+    parsed = cfg.from_dict(cfg.RunConfig, __import__("tomllib").loads(shown.stdout))
+    assert (parsed.task.episode_length, parsed.batch_size, parsed.learner.actor_critic.algorithm) == (10, 8, "sac")
+    bad = subprocess.run(_gacqd("run", "--preset", "pga-me-td3", "--set", "learner.critic_stepz=3"),
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode != 0 and "unknown key 'learner.critic_stepz'" in bad.stderr
