@@ -7,7 +7,6 @@ With no addresses everything is local: an embedded Ray (loopback only) and an ar
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import os
 import sys
@@ -79,7 +78,7 @@ class Services:
             connect_ray(address, log_to_driver=False)
         else:
             start_local_ray(log_to_driver=False)
-        self.server = None
+        self.server = self.archive = None
         self.pool = self.learner = self.trainer = None
         try:
             if archive:
@@ -156,6 +155,8 @@ class Services:
         for actor in (self.learner, self.trainer):
             if actor is not None:
                 ray.kill(actor)
+        if self.archive is not None:
+            self.archive.close()
         if self.server is not None:
             self.server.stop()
         if self.started_ray:
@@ -209,9 +210,3 @@ def write_plots(run: RunDirectory, config: RunConfig, archive) -> list[str]:
                               title=f"{config.preset} on {config.task.name}: {info['num_elites']} elites"))
     return paths
 
-
-def describe(config: RunConfig) -> dict:
-    """The few settings a person checks before a long run."""
-    c = dataclasses.asdict(config)
-    return {"preset": config.preset, "task": config.task.name, "T": config.task.episode_length,
-            "B": config.batch_size, "algorithm": c["learner"]["actor_critic"]["algorithm"]}

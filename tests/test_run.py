@@ -106,6 +106,24 @@ def test_run_dir_is_not_overwritten(runs):
         execute(config, summary["run_dir"], quiet=True)
 
 
+def test_run_against_a_remote_archive_service(runs, tmp_path):
+    from archive_store.tessellation import CVT
+    from services.archive_server import ArchiveServer, create_store
+
+    config = cfg.resolve("map-elites", TINY)
+    store = create_store(str(tmp_path / "served"), "ant_uni", CVT(32, 4, seed=0), T, config.policy_spec.to_dict())
+    server = ArchiveServer(store, token="secret")
+    try:
+        summary = execute(config, str(tmp_path / "run"), archive=server.address, token="secret", quiet=True)
+        assert store.archive.num_elites == RunDirectory(summary["run_dir"]).rows()[-1]["num_elites"] > 0
+        assert not os.path.exists(os.path.join(summary["run_dir"], "archive"))  # nothing embedded
+        sac = cfg.resolve("pga-me-sac", TINY)  # Gaussian-head policies: not this archive's
+        with pytest.raises(ValueError, match="holds policy="):
+            execute(sac, str(tmp_path / "mismatch"), archive=server.address, token="secret", quiet=True)
+    finally:
+        server.stop()
+
+
 def _gacqd(*args: str) -> list[str]:
     return [sys.executable, "-m", "services.cli", *args]
 
