@@ -166,6 +166,10 @@ class Services:
 def execute(config: RunConfig, run_dir: str, resume: bool = False, address: str | None = None,
             archive: str | None = None, token: str | None = None, quiet: bool = False) -> dict:
     """Run (or resume) to the budget; returns a summary with the paths of the results."""
+    import jax
+
+    # The coordinator's own JAX work (keys, random genotypes) is tiny: keep it off the GPUs the actors share.
+    jax.config.update("jax_platforms", "cpu")
     run = RunDirectory(run_dir)
     info = run.open()[1] if resume else run.create(config)
     services = Services(config, run, address, archive, token)
