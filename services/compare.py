@@ -19,12 +19,8 @@ import tomllib
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from scipy import stats  # noqa: E402
+import numpy as np
+from scipy import stats
 
 DEFAULT_METRICS = ("qd_score", "coverage", "max_fitness")
 X_AXES = ("evaluations", "time")  # the curves' two x axes
@@ -209,6 +205,11 @@ def curve(runs: Sequence[Run], metric: str, x: str, points: int = GRID_POINTS
 def plot_curves(groups: Groups, out_dir: str, metrics: Sequence[str] = DEFAULT_METRICS) -> list[str]:
     """One PNG per task and metric, `{task}_{metric}.png`: median and interquartile band per preset,
     against evaluations (left) and wall-clock time (right). Returns the paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
     os.makedirs(out_dir, exist_ok=True)
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     paths = []

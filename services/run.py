@@ -189,7 +189,11 @@ def execute(config: RunConfig, run_dir: str, resume: bool = False, address: str 
             print(f"interrupted: checkpoint written; continue with `gacqd resume {run.path}`")
             raise
         progress.close()
-        plots = write_plots(run, config, services.archive)
+        try:
+            plots = write_plots(run, config, services.archive)
+        except ImportError as err:  # a partial install; `gacqd compare RUN_DIR` can draw them later
+            log.warning("plots skipped: %s", err)
+            plots = []
     finally:
         services.close()
     last = run.rows()[-1]
