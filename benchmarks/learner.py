@@ -77,7 +77,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--algorithms", nargs="+", default=["td3", "sac", "droq"])
     parser.add_argument("--tasks", nargs="+", default=list(SIZES), choices=list(SIZES))
-    parser.add_argument("--unroll", type=int, default=1, help="unrolling of the critic-step scan")
+    parser.add_argument("--unroll", type=int, default=LearnerConfig.unroll, help="unrolling of the critic-step scan")
     parser.add_argument("--rows", type=int, default=200_000, help="random transitions in the replay buffer")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--critic-loops", type=int, default=500, help="x 10 critic steps for critic_steps_per_s")

@@ -31,7 +31,7 @@ class LearnerConfig:
     pg_lr: float = 1e-3
     batch_size: int = 256  # transitions per update
     replay_capacity: int = 1_000_000
-    unroll: int = 1  # unrolling of the critic-step scan (speed only)
+    unroll: int = 5  # unrolling of the critic-step scan (speed only: H100, TD3 ant, 10 steps a loop: 22.4k vs 16.9k/s)
     presample: bool = True  # draw a loop's batches in one gather before its steps (speed only)
 
     def __post_init__(self) -> None:

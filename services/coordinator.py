@@ -352,15 +352,14 @@ class Coordinator:
         return reason
 
 
-def eta_seconds(config: RunConfig, row: dict) -> float | None:
-    """Seconds until the first budget limit, from the run's mean pace so far."""
-    b, done = config.budget, row["generation"] + 1
-    per_generation = row["time"] / done
+def eta_seconds(config: RunConfig, row: dict, seconds_per_generation: float) -> float | None:
+    """Seconds until the first budget limit at `seconds_per_generation` (the recent pace)."""
+    b = config.budget
     left = []
     if b.generations:
-        left.append((b.generations - done) * per_generation)
+        left.append((b.generations - row["generation"] - 1) * seconds_per_generation)
     if b.evaluations:
-        left.append((b.evaluations - row["evaluations"]) / max(row["evaluations"], 1) * row["time"])
+        left.append(-(-(b.evaluations - row["evaluations"]) // config.batch_size) * seconds_per_generation)
     if math.isfinite(b.seconds):
         left.append(b.seconds - row["time"])
     return max(0.0, min(left)) if left else None

@@ -7,8 +7,10 @@ With no addresses everything is local: an embedded Ray (loopback only) and an ar
 
 from __future__ import annotations
 
+import collections
 import logging
 import os
+import statistics
 import sys
 import time
 from typing import TextIO
@@ -32,9 +34,11 @@ class Progress:
     def __init__(self, config: RunConfig, quiet: bool = False, stream: TextIO = sys.stdout):
         self.config, self.stream = config, stream
         self.live = stream.isatty() and not quiet
+        self.recent: collections.deque[float] = collections.deque(maxlen=10)
 
     def __call__(self, row: dict) -> None:
-        eta = eta_seconds(self.config, row)
+        self.recent.append(row["time_generation"])  # the first generations' compiles drop out of the pace
+        eta = eta_seconds(self.config, row, statistics.median(self.recent))
         best = row["max_fitness"]
         text = (f"gen {row['generation']:>5}  evals {row['evaluations']:>9,}  QD {row['qd_score']:>12,.1f}  "
                 f"cov {row['coverage']:5.1f}%  max {'-' if best is None else f'{best:9.2f}'}  "

@@ -94,3 +94,16 @@ def test_batch_split_and_placement():
     assert placement(4, 3) == (1.0, 1.0)  # learner on GPU 0, a whole GPU per worker on the rest
     assert placement(2, 2) == (1.0, 0.5)
     assert placement(8, 3) == (1.0, 2.0)
+
+
+def test_eta_is_the_first_budget_limit_at_the_recent_pace():
+    from services.coordinator import eta_seconds
+
+    row = {"generation": 9, "evaluations": 1280, "time": 60.0}
+    by_generations = cfg.resolve("pga-me-td3", ["budget.generations=50", "budget.evaluations=0"])
+    assert eta_seconds(by_generations, row, 2.0) == 40 * 2.0
+    by_evaluations = cfg.resolve("pga-me-td3", ["budget.evaluations=2000"])  # 720 left: 6 batches of 128
+    assert eta_seconds(by_evaluations, row, 2.0) == 6 * 2.0
+    by_time = cfg.resolve("pga-me-td3", ["budget.evaluations=0", "budget.time_limit=90s"])
+    assert eta_seconds(by_time, row, 2.0) == 30.0
+    assert eta_seconds(cfg.resolve("pga-me-td3", ["budget.evaluations=0"]), row, 2.0) is None
