@@ -46,6 +46,10 @@ class EvaluatorWorker:
     def device(self) -> str:
         return str(jax.devices()[0])
 
+    def gpu_ids(self) -> list[int]:
+        """The GPUs Ray gave this worker (its CUDA_VISIBLE_DEVICES)."""
+        return [int(i) for i in ray.get_gpu_ids()]
+
 
 class EvaluatorPoolError(RuntimeError):
     """A share of a batch could not be evaluated even after the worker's restarts."""
@@ -124,6 +128,9 @@ class EvaluatorPool:
 
     def worker_devices(self) -> list[str]:
         return ray.get([w.device.remote() for w in self._workers])
+
+    def worker_gpu_ids(self) -> list[list[int]]:
+        return ray.get([w.gpu_ids.remote() for w in self._workers])
 
     def shutdown(self) -> None:
         for worker in self._workers:

@@ -63,6 +63,12 @@ class LearnerService:
         """The greedy actor's genotype."""
         return np.asarray(self.learner.actor_genotype(self._state))
 
+    def gpu_ids(self) -> list[int]:
+        """The GPUs Ray gave this actor (its CUDA_VISIBLE_DEVICES)."""
+        import ray
+
+        return [int(i) for i in ray.get_gpu_ids()]
+
     def state(self, include_replay: bool = True) -> dict:
         """Host copy of the networks, optimizer states, RNG and (optionally) the replay buffer."""
         state = self._state if include_replay else self._state._replace(replay=None)

@@ -252,6 +252,7 @@ def _run(args: argparse.Namespace) -> int:
     from services.run import default_run_dir, execute
 
     run_dir = args.run_dir or default_run_dir(config)
+    _service_logging()
     _log(f"gacqd run: {config.preset} on {config.task.name} (T={config.task.episode_length}, B={config.batch_size})"
          f" -> {run_dir}")
     return _report(execute(config, run_dir, address=args.address, archive=args.archive, token=args.token,
@@ -263,9 +264,22 @@ def _resume(args: argparse.Namespace) -> int:
     from services.run import execute
 
     config, _ = RunDirectory(args.run_dir).open()
+    _service_logging()
     _log(f"gacqd resume: {config.preset} on {config.task.name} <- {args.run_dir}")
     return _report(execute(config, args.run_dir, resume=True, address=args.address, archive=args.archive,
                            token=args.token, quiet=args.quiet))
+
+
+def _service_logging() -> None:
+    """The run's own messages (placement, resume point, checkpoints) on stderr, Ray's left as they are."""
+    import logging
+
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("gacqd: %(message)s"))
+    logger = logging.getLogger("gacqd")
+    logger.addHandler(handler)
+    logger.setLevel(logging.INFO)
+    logger.propagate = False
 
 
 def _report(summary: dict) -> int:
@@ -397,6 +411,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
+    except KeyboardInterrupt:
+        return 130
     except Exception as err:
         import grpc
 

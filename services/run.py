@@ -184,7 +184,7 @@ def execute(config: RunConfig, run_dir: str, resume: bool = False, address: str 
         if resume:
             start = coordinator.restore()
             run.write_rows([r for r in run.rows() if r["generation"] < start])  # drop a row past the checkpoint
-            log.warning("resuming %s at generation %d (%d evaluations)", run.path, start, coordinator.evaluations)
+            log.info("resuming %s at generation %d (%d evaluations)", run.path, start, coordinator.evaluations)
         try:
             reason = coordinator.loop()
         except KeyboardInterrupt:

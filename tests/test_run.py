@@ -6,6 +6,7 @@ Tiny settings (T=10, B=8, small critics) keep each run to seconds once compiled;
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -26,8 +27,8 @@ B, T, GENERATIONS = 8, 10, 2
 TINY = [f"task.episode_length={T}", f"batch_size={B}", "archive.cvt_cells=32", "learner.num_loops=3",
         "learner.pg_steps=3", "learner.replay_capacity=5000", "learner.actor_critic.critic_hidden=[32, 32]",
         "single_policy.warmup_steps=5", f"budget.generations={GENERATIONS}", "budget.evaluations=0"]
-RUNS = [(preset, "ant_uni") for preset in cfg.preset_names()] + [("pga-me-td3", "halfcheetah_uni"),
-                                                                  ("pga-me-td3", "humanoid_uni")]
+RUNS = [(preset, "ant_uni") for preset in cfg.preset_names()] + [
+    ("pga-me-td3", task) for task in ("halfcheetah_uni", "humanoid_uni", "walker2d_uni", "hopper_uni")]
 
 
 @pytest.fixture(scope="module")
@@ -90,6 +91,17 @@ def test_compare_on_runs_from_the_tests(runs, tmp_path):
     assert len([t for t in result["tests"] if t["metric"] == "qd_score"]) == n * (n - 1) // 2
     assert all(open(p, "rb").read(8) == b"\x89PNG\r\n\x1a\n" for p in result["plots"])
     assert os.path.exists(tmp_path / "compare" / "compare.json")
+
+
+def test_replay_the_best_elite_of_a_run(runs, capsys):
+    from services.cli import main
+
+    _, summary, rows = runs["pga-me-td3", "ant_uni"]
+    assert main(["replay", summary["run_dir"], "--best", "--json"]) == 0
+    replayed = json.loads(capsys.readouterr().out)
+    assert replayed["stored_fitness"] == pytest.approx(rows[-1]["max_fitness"])
+    assert np.isfinite(replayed["return"]) and 1 <= replayed["steps"] <= T
+    assert len(replayed["descriptor"]) == 4 and all(0 <= d <= 1 for d in replayed["descriptor"])
 
 
 def test_sync_runs_are_reproducible_for_a_seed(runs, tmp_path):
