@@ -28,6 +28,7 @@ from typing import Any, Callable
 
 import jax
 import numpy as np
+import ray
 
 from archive_store.archive import Status
 from archive_store.journal import atomic_write
@@ -208,8 +209,6 @@ class Coordinator:
         return row
 
     def _qd_generation(self, g: int, lap: Callable[[str], None]) -> dict:
-        import ray
-
         c = self.config
         k_init, k_vary, k_eval = self._keys(g)
         if g == 0:
@@ -221,7 +220,8 @@ class Coordinator:
             split = batch_split(c)
             n_ga, n_pg = split["ga"], split["pg"]
             n_parents = 2 * n_ga + n_pg
-            selected = self.archive.select(n_parents, seed=int(self._rng(g).integers(2**62))) if n_parents else None
+            rng = self._rng(g)
+            selected = self.archive.select(n_parents, seed=int(rng.integers(2**62))) if n_parents else None
             lap("select")
             pg_ref = actor_ref = None
             if n_pg:
@@ -231,7 +231,7 @@ class Coordinator:
             groups, parent_ids = {}, {}
             if n_ga:
                 x, y = selected["genotypes"][:n_ga], selected["genotypes"][n_ga:2 * n_ga]
-                groups["ga"] = ga_iso_line(x, y, c.variation.iso_sigma, c.variation.line_sigma, self._rng(g))
+                groups["ga"] = ga_iso_line(x, y, c.variation.iso_sigma, c.variation.line_sigma, rng)
                 parent_ids["ga"] = np.stack([selected["ids"][:n_ga], selected["ids"][n_ga:2 * n_ga]], axis=1)
             if n_pg:
                 groups["pg"] = ray.get(pg_ref)
@@ -247,8 +247,8 @@ class Coordinator:
         lap("insert")
         row["env_steps"] = int(np.sum(result.evaluation.episode_lengths))
         if self.learner is not None:
-            self.learner.add.remote(result.transitions)
-            row.update(self._learner_row(ray.get(self.learner.train.remote())))
+            added = self.learner.add.remote(result.transitions)  # straight from the object store
+            row.update(self._learner_row(ray.get([added, self.learner.train.remote()])[1]))
         lap("learn")
         return row
 
@@ -272,8 +272,6 @@ class Coordinator:
         return row
 
     def _single_policy_generation(self, g: int, lap: Callable[[str], None]) -> dict:
-        import ray
-
         _, _, k_eval = self._keys(g)
         trained = ray.get(self.trainer.train.remote())
         actor = ray.get(self.trainer.actor.remote())[None]
@@ -291,8 +289,6 @@ class Coordinator:
 
     def checkpoint(self) -> None:
         """Counters and the learner's networks and optimizers (+ the replay buffer every `replay_every`)."""
-        import ray
-
         c = self.config.checkpoint
         checkpoint = {"generation": self.generation, "evaluations": self.evaluations, "elapsed": self.elapsed,
                       "run_id": self.run_id, "time": time.time()}
@@ -309,8 +305,6 @@ class Coordinator:
 
     def restore(self) -> int:
         """Continue from the last checkpoint (if any); returns the generation it resumes at."""
-        import ray
-
         checkpoint, replay = self.run.load_checkpoint()
         if checkpoint is None:
             return 0
