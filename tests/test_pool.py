@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import ipaddress
 import os
 import signal
 import threading
@@ -12,6 +11,7 @@ import jax
 import numpy as np
 import psutil
 import pytest
+from sockets import assert_loopback_only
 
 from evaluators.pool import EvaluatorPool, gather_transitions
 from evaluators.rollout import EvaluatorConfig, build_evaluator, policy_keys
@@ -82,22 +82,6 @@ def test_pool_refuses_bad_batches_before_sending(pool):
         pool.evaluate(np.zeros((4, pool.genotype_size)), jax.random.PRNGKey(0))
 
 
-def _listening_sockets(process: psutil.Process):
-    for proc in [process, *process.children(recursive=True)]:
-        try:
-            for conn in proc.net_connections(kind="inet"):
-                if conn.status == psutil.CONN_LISTEN or not conn.raddr:  # TCP listeners, bound UDP sockets
-                    yield proc, conn
-        except psutil.NoSuchProcess:
-            continue
-
-
 def test_local_mode_listens_on_loopback_only(pool):
-    sockets = list(_listening_sockets(psutil.Process()))
-    names = {proc.name() for proc, _ in sockets}
+    names = assert_loopback_only(psutil.Process())
     assert any("raylet" in n for n in names) and any("gcs_server" in n for n in names), names
-    for proc, conn in sockets:
-        address = ipaddress.ip_address(conn.laddr.ip)
-        if isinstance(address, ipaddress.IPv6Address) and address.ipv4_mapped:
-            address = address.ipv4_mapped
-        assert address.is_loopback, f"{proc.name()} (pid {proc.pid}) listens on {conn.laddr}"

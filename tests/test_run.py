@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -16,6 +17,7 @@ import time
 import numpy as np
 import psutil
 import pytest
+from sockets import assert_loopback_only
 
 from archive_store.store import ArchiveStore
 from services import config as cfg
@@ -190,6 +192,36 @@ def _process(pid: int):
         return psutil.Process(pid)
     except psutil.NoSuchProcess:
         return None
+
+
+def test_run_joins_a_ray_cluster_by_address(tmp_path):
+    """`gacqd run --address` on a Ray head this test starts (loopback only) and stops by its process ids."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
+    ray_cli = os.path.join(os.path.dirname(sys.executable), "ray")
+    head = subprocess.Popen([ray_cli, "start", "--head", "--block", f"--port={port}", "--node-ip-address=127.0.0.1",
+                             "--num-cpus=2", "--include-dashboard=false", "--disable-usage-stats"],
+                            env=env, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        settings = [a for s in TINY if not s.startswith("budget.") for a in ("--set", s)]
+        result = subprocess.run(_gacqd("run", "--preset", "pga-me-td3", "--generations", "2", "--address",
+                                       f"127.0.0.1:{port}", "--run-dir", str(tmp_path / "run"), "--quiet", *settings),
+                                env=env, capture_output=True, text=True, timeout=600)
+        assert result.returncode == 0, result.stdout + result.stderr
+        assert [r["evaluations"] for r in RunDirectory(str(tmp_path / "run")).rows()] == [B, 2 * B]
+        names = assert_loopback_only(psutil.Process(head.pid))
+        assert any("gcs_server" in n for n in names), names
+    finally:
+        tree = [head.pid] + [c.pid for c in psutil.Process(head.pid).children(recursive=True)]
+        for pid in tree:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        head.wait(timeout=30)
+        psutil.wait_procs([p for p in map(_process, tree) if p], timeout=30)
 
 
 def test_resume_refuses_a_directory_without_a_run(tmp_path):
