@@ -26,7 +26,15 @@ def start_local_ray(num_cpus: int | None = None, num_gpus: int | None = None, lo
 
 
 def connect_ray(address: str, log_to_driver: bool = True) -> None:
-    """Join an existing Ray cluster at `address` (e.g. `ray://head:10001` or `head:6379`)."""
+    """Join an existing Ray cluster at `address` (e.g. `ray://head:10001` or `head:6379`).
+
+    A loopback head (`127.0.0.1:PORT`, as `deploy/local_cluster.sh` starts) is joined on loopback too.
+    """
+    if address.rpartition(":")[0].split("//")[-1] in ("127.0.0.1", "localhost"):
+        os.environ[LOOPBACK_ENV] = "0"
+        from ray._private import ray_constants
+
+        ray_constants.ENABLE_RAY_CLUSTER = False
     import ray
 
     ray.init(address=address, log_to_driver=log_to_driver, logging_level="warning")

@@ -8,10 +8,13 @@ With no addresses everything is local: an embedded Ray (loopback only) and an ar
 from __future__ import annotations
 
 import collections
+import contextlib
 import logging
 import os
+import signal
 import statistics
 import sys
+import threading
 import time
 from typing import TextIO
 
@@ -186,7 +189,8 @@ def execute(config: RunConfig, run_dir: str, resume: bool = False, address: str 
             run.write_rows([r for r in run.rows() if r["generation"] < start])  # drop a row past the checkpoint
             log.info("resuming %s at generation %d (%d evaluations)", run.path, start, coordinator.evaluations)
         try:
-            reason = coordinator.loop()
+            with _sigterm_as_interrupt():
+                reason = coordinator.loop()
         except KeyboardInterrupt:
             coordinator.checkpoint()
             progress.close()
@@ -204,6 +208,23 @@ def execute(config: RunConfig, run_dir: str, resume: bool = False, address: str 
     return {"run_dir": run.path, "stopped_by": reason, "generations": coordinator.generation,
             "evaluations": coordinator.evaluations, "qd_score": last["qd_score"], "coverage": last["coverage"],
             "max_fitness": last["max_fitness"], "metrics": run.metrics_csv, "plots": plots}
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt():
+    """SIGTERM (`ray job stop`, a pod deleted) stops the run like Ctrl-C: checkpoint first."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def write_plots(run: RunDirectory, config: RunConfig, archive) -> list[str]:

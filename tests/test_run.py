@@ -208,7 +208,7 @@ def test_run_joins_a_ray_cluster_by_address(tmp_path):
         settings = [a for s in TINY if not s.startswith("budget.") for a in ("--set", s)]
         result = subprocess.run(_gacqd("run", "--preset", "pga-me-td3", "--generations", "2", "--address",
                                        f"127.0.0.1:{port}", "--run-dir", str(tmp_path / "run"), "--quiet", *settings),
-                                env=env, capture_output=True, text=True, timeout=600)
+                                capture_output=True, text=True, timeout=600)  # joins loopback by itself
         assert result.returncode == 0, result.stdout + result.stderr
         assert [r["evaluations"] for r in RunDirectory(str(tmp_path / "run")).rows()] == [B, 2 * B]
         names = assert_loopback_only(psutil.Process(head.pid))
