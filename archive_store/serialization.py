@@ -11,7 +11,7 @@ ARRAY_KEYS = frozenset(("dtype", "shape", "data"))
 
 
 def encode_array(a: np.ndarray) -> dict:
-    a = np.ascontiguousarray(a)
+    a = np.asarray(a, order="C")  # (np.ascontiguousarray would turn a 0-d array into shape [1])
     if a.dtype.byteorder == ">":
         a = a.astype(a.dtype.newbyteorder("<"))
     return {"dtype": a.dtype.name, "shape": list(a.shape), "data": a.tobytes()}

@@ -297,8 +297,8 @@ class Coordinator:
         if service is not None:
             with_replay = c.replay_every > 0 and self.generation % c.replay_every == 0
             saved = ray.get(service.state.remote(include_replay=with_replay))
-            checkpoint["learner"] = {**saved, "state": jax.tree.leaves(saved["state"])}
-            replay = saved["state"].replay if with_replay else None
+            checkpoint["learner"] = {**saved, "state": jax.tree.leaves(saved["state"]._replace(replay=None))}
+            replay = saved["state"].replay  # None unless with_replay: it has a file of its own
         if self.generation % self.config.checkpoint.archive_snapshot_every == 0:
             self.archive.snapshot()
         self.run.save_checkpoint(checkpoint, replay)

@@ -209,3 +209,12 @@ def test_a_rejected_insert_changes_nothing(tmp_path):
         store.insert("bad2", np.zeros((1, G), np.float32), [1.0], [[0.1, 0.1]], origin="mutation")
     assert store.seq == 0 and store.archive.num_elites == 0
     assert os.path.getsize(tmp_path / ArchiveStore.JOURNAL) == 0
+
+
+def test_serialization_keeps_every_shape_and_dtype():
+    from archive_store.serialization import pack, unpack_trusted
+
+    arrays = [np.full((), 1.5, np.float32), np.zeros((0, 3), np.int64), np.arange(6, dtype=np.uint8).reshape(2, 3),
+              np.asfortranarray(np.arange(6.0).reshape(2, 3)), np.array(7, np.int32)]
+    for a, b in zip(arrays, unpack_trusted(pack(arrays))):
+        assert (b.shape, b.dtype) == (a.shape, a.dtype) and np.array_equal(a, b)

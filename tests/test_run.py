@@ -145,7 +145,7 @@ def _gacqd(*args: str) -> list[str]:
 def test_kill_9_then_resume_loses_at_most_the_generation_in_flight(runs, tmp_path):
     run_dir = str(tmp_path / "killed")
     generations = 6
-    settings = [a for s in TINY if not s.startswith("budget.") for a in ("--set", s)]
+    settings = [a for s in TINY + ["checkpoint.replay_every=2"] if not s.startswith("budget.") for a in ("--set", s)]
     command = _gacqd("run", "--preset", "pga-me-td3", "--task", "ant_uni", "--generations", str(generations),
                      "--run-dir", run_dir, "--quiet", *settings)
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
@@ -166,6 +166,7 @@ def test_kill_9_then_resume_loses_at_most_the_generation_in_flight(runs, tmp_pat
     proc.wait(timeout=30)
     psutil.wait_procs([p for p in map(_process, tree) if p], timeout=30)
     before = run.rows()
+    checkpoint_at = RunDirectory(run_dir).load_checkpoint()[0]["generation"]
     config_before = open(os.path.join(run_dir, "config.toml")).read()
     assert 3 <= len(before) < generations
 
@@ -179,6 +180,8 @@ def test_kill_9_then_resume_loses_at_most_the_generation_in_flight(runs, tmp_pat
     assert checkpoint["generation"] == generations and checkpoint["evaluations"] == generations * B
     kept = [r for r in before if r["generation"] < len(before) - 1]  # at most the one in flight is redone
     assert after[:len(kept)] == kept
+    first = after[checkpoint_at]  # the replay buffer came back from its checkpoint (every 2 generations)
+    assert first["replay_size"] == (checkpoint_at // 2 * 2 + 1) * B * T
     assert open(os.path.join(run_dir, "config.toml")).read() == config_before
     assert "resuming" in resumed.stderr and f"{generations} generations" in resumed.stdout
     store = ArchiveStore(run.archive)
