@@ -8,7 +8,6 @@ variant() {  # label, then benchmark arguments
   python -m benchmarks.learner --algorithms td3 --tasks ant_uni --repeats 3 --critic-loops 500 --critic-only \
     --out "$OUT/learner_variant_$label.json" "$@" 2>&1 | grep -v Warning || echo "variant $label failed"
 }
-variant step_sampled --no-presample --unroll 1
 variant presampled --unroll 1
 variant presampled_rbg --unroll 1 --prng rbg
 variant presampled_unroll5 --unroll 5

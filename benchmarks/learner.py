@@ -40,10 +40,10 @@ def timed(fn, repeats: int) -> float:
     return statistics.median(times)
 
 
-def bench(algorithm: str, task: str, unroll: int, rows: int, repeats: int, loops: int = 500, presample: bool = True,
+def bench(algorithm: str, task: str, unroll: int, rows: int, repeats: int, loops: int = 500,
           critic_only: bool = False) -> dict:
     obs_size, action_size = SIZES[task]
-    learner = Learner(LearnerConfig(ActorCriticConfig(algorithm), unroll=unroll, presample=presample), obs_size,
+    learner = Learner(LearnerConfig(ActorCriticConfig(algorithm), unroll=unroll), obs_size,
                       action_size)
     holder = {"state": learner.init(jax.random.PRNGKey(0))}
     rng = np.random.default_rng(0)
@@ -59,7 +59,7 @@ def bench(algorithm: str, task: str, unroll: int, rows: int, repeats: int, loops
 
     critic_s = timed(lambda: train(loops, critic_steps=10, actor_steps=0), repeats)
     common = {"algorithm": algorithm, "task": task, "card": card_name(), "critic_steps_per_s": loops * 10 / critic_s,
-              "unroll": unroll, "presample": presample, "batch_size": 256, "prng": jax.config.jax_default_prng_impl,
+              "unroll": unroll, "presample": True, "batch_size": 256, "prng": jax.config.jax_default_prng_impl,
               "xla_flags": os.environ.get("XLA_FLAGS", ""), "critic_hidden": [256, 256], "replay_rows": rows,
               "versions": versions(), "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     if critic_only:
@@ -83,7 +83,6 @@ def main() -> int:
     parser.add_argument("--critic-loops", type=int, default=500, help="x 10 critic steps for critic_steps_per_s")
     parser.add_argument("--prng", default="threefry2x32", choices=["threefry2x32", "rbg", "unsafe_rbg"],
                         help="JAX's PRNG implementation (a speed variant; rbg is cheaper on GPUs)")
-    parser.add_argument("--no-presample", action="store_true", help="sample each step's batch inside the step")
     parser.add_argument("--critic-only", action="store_true", help="measure critic steps/s only")
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
@@ -93,7 +92,7 @@ def main() -> int:
     for task in args.tasks:
         for algorithm in args.algorithms:
             record = bench(algorithm, task, args.unroll, args.rows, args.repeats, args.critic_loops,
-                           not args.no_presample, args.critic_only)
+                           args.critic_only)
             print(json.dumps({k: record.get(k) for k in ("algorithm", "task", "critic_steps_per_s", "vary_64x100_ms",
                                                          "train_ms")}), flush=True)
             records.append(record)

@@ -32,7 +32,6 @@ class LearnerConfig:
     batch_size: int = 256  # transitions per update
     replay_capacity: int = 1_000_000
     unroll: int = 5  # unrolling of the critic-step scan (speed only: H100, TD3 ant, 10 steps a loop: 22.4k vs 16.9k/s)
-    presample: bool = True  # draw a loop's batches in one gather before its steps (speed only)
 
     def __post_init__(self) -> None:
         for name in ("num_loops", "critic_steps", "actor_steps", "pg_steps"):
@@ -93,9 +92,7 @@ class Learner:
         num_loops = c.num_loops if num_loops is None else num_loops
         critic_steps = c.critic_steps if critic_steps is None else critic_steps
         actor_steps = c.actor_steps if actor_steps is None else actor_steps
-        critic_step, actor_step = self._critic_step(state.replay), self._actor_step(state.replay)
-
-        def presampled_loop(ac, key):
+        def loop(ac, key):  # a loop's batches in one gather (H100, TD3 ant: +5% over sampling per step)
             k_rows, k_critic, k_actor = jax.random.split(key, 3)
             batches = self.replay.sample(state.replay, k_rows, c.batch_size, num_batches=critic_steps + actor_steps)
             critic_batches = jax.tree.map(lambda x: x[:critic_steps], batches)
@@ -107,14 +104,6 @@ class Learner:
                                              (actor_batches, jax.random.split(k_actor, actor_steps)))
             return ac, {k: jnp.mean(v) for k, v in {**critic_metrics, **actor_metrics}.items()}
 
-        def sampled_loop(ac, key):
-            k_critic, k_actor = jax.random.split(key)
-            ac, critic_metrics = jax.lax.scan(critic_step, ac, jax.random.split(k_critic, critic_steps),
-                                              unroll=c.unroll)
-            ac, actor_metrics = jax.lax.scan(actor_step, ac, jax.random.split(k_actor, actor_steps))
-            return ac, {k: jnp.mean(v) for k, v in {**critic_metrics, **actor_metrics}.items()}
-
-        loop = presampled_loop if c.presample else sampled_loop
         key, k_loops = jax.random.split(state.key)
 
         def body(i, carry):

@@ -157,14 +157,7 @@ def test_kill_9_then_resume_loses_at_most_the_generation_in_flight(runs, tmp_pat
         assert proc.poll() is None, proc.stdout.read()
         assert time.monotonic() < deadline, "the run made no progress"
         time.sleep(0.05)
-    tree = [proc.pid] + [c.pid for c in psutil.Process(proc.pid).children(recursive=True)]
-    for pid in tree:  # the run's own processes (driver, Ray's, workers), by id
-        try:
-            os.kill(pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
-    proc.wait(timeout=30)
-    psutil.wait_procs([p for p in map(_process, tree) if p], timeout=30)
+    _kill_tree(proc)  # the run's own processes (driver, Ray's, workers), by id
     before = run.rows()
     checkpoint_at = RunDirectory(run_dir).load_checkpoint()[0]["generation"]
     config_before = open(os.path.join(run_dir, "config.toml")).read()
@@ -190,11 +183,22 @@ def test_kill_9_then_resume_loses_at_most_the_generation_in_flight(runs, tmp_pat
     store.close()
 
 
-def _process(pid: int):
-    try:
-        return psutil.Process(pid)
-    except psutil.NoSuchProcess:
-        return None
+def _kill_tree(proc: subprocess.Popen) -> None:
+    """SIGKILL a process this test started and all its descendants, by their ids, and wait for them."""
+    tree = [proc.pid] + [c.pid for c in psutil.Process(proc.pid).children(recursive=True)]
+    for pid in tree:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    proc.wait(timeout=30)
+    alive = []
+    for pid in tree:
+        try:
+            alive.append(psutil.Process(pid))
+        except psutil.NoSuchProcess:
+            pass
+    psutil.wait_procs(alive, timeout=30)
 
 
 def test_run_joins_a_ray_cluster_by_address(tmp_path):
@@ -217,14 +221,7 @@ def test_run_joins_a_ray_cluster_by_address(tmp_path):
         names = assert_loopback_only(psutil.Process(head.pid))
         assert any("gcs_server" in n for n in names), names
     finally:
-        tree = [head.pid] + [c.pid for c in psutil.Process(head.pid).children(recursive=True)]
-        for pid in tree:
-            try:
-                os.kill(pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-        head.wait(timeout=30)
-        psutil.wait_procs([p for p in map(_process, tree) if p], timeout=30)
+        _kill_tree(head)
 
 
 def test_resume_refuses_a_directory_without_a_run(tmp_path):
