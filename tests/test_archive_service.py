@@ -264,29 +264,46 @@ def test_fuzz_every_method_with_random_bytes(server, client):
     assert _state(server)[:3] == before[:3] and client.health() == "SERVING"
 
 
-def test_retried_insert_is_applied_once(server, client):
-    body = pack(_insert_body())
+def test_retried_insert_is_applied_once(server, client, tessellation):
+    """A request sent twice (as after a lost reply) is answered twice with the first answer, and the archive,
+    its journal and its seq are those of one insert, as a local archive given the batch once says."""
+    rng = np.random.default_rng(11)
+    genotypes, fitness, descriptors = _batch(rng, client.info(), n=16)
+    body = pack(_insert_body(n=16, genotypes=genotypes, fitness=fitness, descriptors=descriptors))
     first = unpack_trusted(_raw(server, "Insert", body))
+    journal_size = os.path.getsize(server.service.store.journal.path)
     second = unpack_trusted(_raw(server, "Insert", body))
     assert not first["duplicate"] and second["duplicate"]
     np.testing.assert_array_equal(first["ids"], second["ids"])
-    assert first["seq"] == second["seq"] == 1 and client.metrics()["num_elites"] == server.service.store.archive.num_elites
+    np.testing.assert_array_equal(first["status"], second["status"])
+    reference = Archive(tessellation, genotypes.shape[1])
+    reference.insert(genotypes, fitness, descriptors)
+    archive = server.service.store.archive
+    np.testing.assert_array_equal(archive.fitness, reference.fitness)
+    np.testing.assert_array_equal(archive.genotypes, reference.genotypes)
+    assert first["seq"] == second["seq"] == server.service.store.seq == 1
+    assert os.path.getsize(server.service.store.journal.path) == journal_size  # nothing journaled twice
+    assert client.metrics()["num_elites"] == reference.num_elites == int(np.sum(first["status"] == Status.NEW)) > 1
 
 
 def test_watch_streams_insert_events_and_metrics(server, client):
-    events = []
+    events, watching = [], threading.Event()
 
     def read():
         for event in client.watch(metrics_every_s=0.2, timeout=20):
             events.append(event)
+            watching.set()  # the stream is open: its first message has come
             if event["event"] == "insert" or len(events) > 200:
                 return
 
-    reader = threading.Thread(target=read)
+    reader = threading.Thread(target=read, daemon=True)
     reader.start()
-    time.sleep(0.5)
+    assert watching.wait(timeout=20), "Watch sent nothing"
+    while reader.is_alive() and sum(e["event"] == "metrics" for e in events) < 2:  # a periodic one before the insert
+        time.sleep(0.01)
     client.insert(*_batch(np.random.default_rng(3), client.info()))
     reader.join(timeout=20)
+    assert not reader.is_alive(), "no insert event came"
     inserts = [e for e in events if e["event"] == "insert"]
     assert events[0]["event"] == "metrics" and len(inserts) == 1
     assert any(e["event"] == "metrics" for e in events[1:-1]), "periodic metrics between inserts"
@@ -338,9 +355,12 @@ def test_sigkill_during_inserts_loses_no_acknowledged_insert(tmp_path):
             acked.append((request_id, batch))
             in_flight.clear()
 
-    writer = threading.Thread(target=stream)
+    writer = threading.Thread(target=stream, daemon=True)
     writer.start()
-    while len(acked) < 25:
+    deadline = time.monotonic() + 120
+    while len(acked) < 25:  # until 25 inserts are acknowledged; a writer that stopped early fails the test
+        assert writer.is_alive(), f"the writer stopped after {len(acked)} acknowledged inserts"
+        assert time.monotonic() < deadline, f"only {len(acked)} inserts acknowledged in 120 s"
         time.sleep(0.01)
     proc.send_signal(signal.SIGKILL)
     proc.wait()

@@ -27,16 +27,26 @@ def test_tasks_json_lists_every_task_with_its_sizes():
         assert row["solver"] == task.solver_settings()
 
 
-def test_evaluate_json_reports_fitness_descriptors_and_rate(ray_session, capsys):
+def test_evaluate_json_reports_the_rollout_of_the_seeds_policies(ray_session, capsys):
+    """`gacqd evaluate --seed 0`: the random policies of that seed, evaluated under its keys, exactly as the
+    bare rollout evaluates them (one worker: the same batch of 8)."""
+    import jax
+
+    from evaluators.rollout import EvaluatorConfig, build_evaluator, policy_keys
+
     argv = ["evaluate", "--task", "ant_uni", "--batch-size", "8", "--episode-length", "50", "--seed", "0", "--json"]
     assert main(argv) == 0
     report = json.loads(capsys.readouterr().out)
-    assert len(report["fitness"]) == 8 and np.isfinite(report["fitness"]).all()
-    descriptors = np.asarray(report["descriptors"])
-    assert descriptors.shape == (8, 4) and ((descriptors >= 0) & (descriptors <= 1)).all()
-    assert report["env_steps_per_s"] > 0 and report["solver"]["solver"] == "newton"
-    assert main(argv) == 0  # the same seed gives the same numbers
-    assert json.loads(capsys.readouterr().out)["fitness"] == report["fitness"]
+    evaluator = build_evaluator(EvaluatorConfig("ant_uni", episode_length=50))
+    genotypes_key, eval_key = jax.random.split(jax.random.PRNGKey(0))
+    genotypes = np.asarray(evaluator.policy.init_genotypes(genotypes_key, 8))
+    expected, _ = jax.device_get(evaluator(genotypes, policy_keys(eval_key, 8)))
+    assert report["fitness"] == expected.fitness.tolist() and len(set(report["fitness"])) == 8
+    assert report["descriptors"] == expected.descriptors.tolist()
+    assert report["env_steps_per_s"] == pytest.approx(8 * 50 / report["seconds"])
+    assert report["solver"] == evaluator.task.solver_settings()
+    assert main(argv[:-3] + ["--seed", "1", "--json"]) == 0  # another seed, other policies
+    assert json.loads(capsys.readouterr().out)["fitness"] != report["fitness"]
 
 
 def test_bad_arguments_exit_with_a_usage_error(capsys):

@@ -114,12 +114,44 @@ def test_toml_round_trip(name):
     assert cfg.from_dict(cfg.RunConfig, tomllib.loads(cfg.to_toml(config))) == config
 
 
-def test_every_key_is_settable_from_its_own_value():
+def _other_value(key: str, value) -> tuple[str, object]:
+    """A valid value of `key` other than `value`: the literal `--set` takes, and the value it means."""
+    special = {"mode": "single-policy", "task.name": "hopper_uni", "archive.grid": "10x10",
+               "budget.time_limit": "90m", "learner.actor_critic.algorithm": "sac"}
+    if key in special:
+        return f'"{special[key]}"', special[key]
+    if isinstance(value, bool):
+        return ("false" if value else "true"), not value
+    if isinstance(value, int):
+        return str(value + 2), value + 2
+    if isinstance(value, float):
+        return repr(value / 2 if value else 0.25), value / 2 if value else 0.25
+    if isinstance(value, tuple):
+        other = tuple(v + 1 for v in value) + (7,)
+        return str(list(other)), other
+    return f'"not {value}"', f"not {value}"
+
+
+def test_every_key_can_be_set_to_another_value_alone():
+    """Each key set to a value other than its default takes that value, and no other key changes."""
     config = cfg.RunConfig()
-    for key, value in cfg.keys(config):
-        literal = {True: "true", False: "false"}.get(value) if isinstance(value, bool) else None
-        literal = literal or (f'"{value}"' if isinstance(value, str) else str(list(value) if isinstance(value, tuple) else value))
-        assert cfg.override(config, key, literal) == config, key
+    before = dict(cfg.keys(config))
+    for key, value in before.items():
+        if key == "pipeline":  # one value allowed so far: another is refused by name
+            with pytest.raises(cfg.ConfigError, match=r"pipeline must be one of \['sync'\]"):
+                cfg.override(config, key, '"async"')
+            continue
+        literal, expected = _other_value(key, value)
+        after = dict(cfg.keys(cfg.override(config, key, literal)))
+        assert after[key] == expected != value, key
+        assert {k for k in before if after[k] != before[k]} == {key}, key
+
+
+def test_string_keys_take_a_bare_value():
+    """`--set archive.grid=10` is the grid "10", not the integer 10 (a string field takes its text)."""
+    config = cfg.resolve("pga-me-td3", ["archive.grid=10", "description=5", "task.name=hopper_uni"])
+    assert (config.archive.grid, config.description, config.task.name) == ("10", "5", "hopper_uni")
+    assert cfg.resolve("pga-me-td3", ['archive.grid="16x16"']).archive.grid == "16x16"
 
 
 def test_durations():

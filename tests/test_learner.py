@@ -1,11 +1,29 @@
-"""The learner: TD3 / SAC losses against numpy, temperature, DroQ's critics, replay, PG variation, learning."""
+"""The learner's actor-critics and GAC loop, checked against independent float64 numpy references.
+
+What is checked, on tiny networks (SMALL) and batches of N transitions:
+
+* losses: TD3's, SAC's and DroQ's (dropout 0, so its LayerNorm critics have a numpy reference) critic and
+  actor losses equal the numpy ones; with dropout > 0 DroQ's online critic, target critic and actor's critic
+  really drop units while learning (but not in `q_values`);
+* gradients: after one update from a fresh optimizer, Adam's first moment is (1 - b1) * the central finite
+  difference gradient of the numpy loss, over every parameter, and the parameters moved by Adam's first step
+  (-lr * g / (|g| + eps));
+* targets: TD3 soft-updates every leaf of both targets after an actor step only; SAC / DroQ soft-update every
+  leaf of the target critic after a critic step only; each update leaves the other networks untouched;
+* temperature: SAC / DroQ's log-alpha step is exactly Adam's first step on -mean(log pi + target_entropy);
+* the GAC loop: one `train()` takes G * G_critic critic and G * G_actor actor Adam steps;
+* and, coarser: the temperature's direction, DroQ's layer order, replay, PG variation and learning.
+"""
 
 from __future__ import annotations
+
+import dataclasses
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from learner.algorithm import ActorCriticConfig, make_actor_critic
@@ -17,6 +35,7 @@ from point_env import PointReach
 
 OBS, ACT, N = 3, 2, 16
 SMALL = dict(critic_hidden=(8, 8), policy_hidden=(5,))
+ADAM_B1, ADAM_EPS = 0.9, 1e-8  # optax.adam's defaults
 
 
 def _batch(seed=0, n=N) -> Batch:
@@ -24,6 +43,102 @@ def _batch(seed=0, n=N) -> Batch:
     return Batch(rng.normal(size=(n, OBS)).astype(np.float32), rng.uniform(-1, 1, (n, ACT)).astype(np.float32),
                  rng.normal(size=n).astype(np.float32), rng.normal(size=(n, OBS)).astype(np.float32),
                  (rng.uniform(size=n) < 0.3).astype(np.float32))
+
+
+# ---- shared helpers: trees, finite differences, Adam's first step ------------------------------
+
+
+def to_np(tree):
+    """A float64 numpy copy of a parameter tree."""
+    return jax.tree.map(lambda x: np.array(x, np.float64), tree)
+
+
+def _leaves(actual, expected):
+    assert jax.tree.structure(actual) == jax.tree.structure(expected)
+    return zip(jax.tree_util.tree_leaves_with_path(actual), jax.tree.leaves(expected))
+
+
+def assert_trees_equal(actual, expected, what=""):
+    for (path, a), e in _leaves(actual, expected):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(e), err_msg=what + jax.tree_util.keystr(path))
+
+
+def assert_trees_close(actual, expected, rtol=1e-6, atol=1e-7, what=""):
+    for (path, a), e in _leaves(actual, expected):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(e), rtol=rtol, atol=atol,
+                                   err_msg=what + jax.tree_util.keystr(path))
+
+
+def assert_every_leaf_changed(new, old, what=""):
+    for (path, a), e in _leaves(new, old):
+        assert not np.array_equal(np.asarray(a), np.asarray(e)), what + jax.tree_util.keystr(path)
+
+
+def soft_update(new, target, tau):
+    """The reference Polyak average tau * new + (1 - tau) * target, in float64."""
+    return jax.tree.map(lambda n, t: tau * n + (1 - tau) * t, to_np(new), to_np(target))
+
+
+def assert_soft_update(actual, new, old_target, tau, what=""):
+    """Every leaf of `actual` is tau * new + (1 - tau) * old_target, and distinguishably so from old_target."""
+    expected = soft_update(new, old_target, tau)
+    for (path, e), t in _leaves(expected, to_np(old_target)):  # not vacuous: the update moves every leaf
+        assert np.abs(e - t).max() > 1e-5, what + jax.tree_util.keystr(path)
+    assert_trees_close(actual, expected, rtol=1e-6, atol=1e-7, what=what)
+
+
+def jitter(tree, seed, scale=0.1):
+    """Every leaf moved by N(0, scale^2) noise: no zero biases, no unit LayerNorm scales, distinct targets."""
+    leaves, treedef = jax.tree.flatten(tree)
+    rng = np.random.default_rng(seed)
+    return treedef.unflatten([jnp.asarray(x + scale * rng.normal(size=x.shape), x.dtype) for x in leaves])
+
+
+def fd_grad(loss, params, h=1e-6):
+    """Central finite differences of a float64 numpy `loss(params)` with respect to every parameter."""
+    leaves, treedef = jax.tree.flatten(to_np(params))
+    grads = []
+    for leaf in leaves:
+        g = np.zeros_like(leaf)
+        for idx in np.ndindex(leaf.shape):
+            x = leaf[idx]
+            leaf[idx] = x + h
+            up = loss(treedef.unflatten(leaves))
+            leaf[idx] = x - h
+            down = loss(treedef.unflatten(leaves))
+            leaf[idx] = x
+            g[idx] = (up - down) / (2 * h)
+        grads.append(g)
+    return treedef.unflatten(grads)
+
+
+def adam_state(opt_state) -> optax.ScaleByAdamState:
+    """The ScaleByAdamState (count, mu, nu) inside an optax.adam state (a chain's tuple)."""
+    is_adam = lambda s: isinstance(s, optax.ScaleByAdamState)  # noqa: E731
+    found = [s for s in jax.tree.leaves(opt_state, is_leaf=is_adam) if is_adam(s)]
+    assert len(found) == 1, opt_state
+    return found[0]
+
+
+def assert_adam_first_step(old, new, opt_state, grad, lr, what=""):
+    """One optax.adam step from zeros with gradient `grad` (a float64 reference) took `old` to `new`:
+    mu = (1 - b1) g, and with the bias corrections new = old - lr * g / (|g| + eps)."""
+    adam = adam_state(opt_state)
+    assert int(adam.count) == 1
+    g_all = np.concatenate([g.ravel() for g in jax.tree.leaves(grad)])
+    scale = np.abs(g_all).max()
+    # Not vacuous: a sizeable gradient, spread over most parameters.
+    assert scale > 1e-2, scale
+    assert np.mean(np.abs(g_all) > 1e-3 * scale) > 0.6, np.mean(np.abs(g_all) > 1e-3 * scale)
+    for (path, mu), g in _leaves(adam.mu, grad):
+        np.testing.assert_allclose(np.asarray(mu), (1 - ADAM_B1) * g, rtol=1e-2, atol=1e-4 * (1 - ADAM_B1) * scale,
+                                   err_msg=f"{what} mu{jax.tree_util.keystr(path)}")
+    for ((path, n), o), g in zip(_leaves(new, old), jax.tree.leaves(grad)):
+        n, o = np.asarray(n, np.float64), np.asarray(o, np.float64)
+        clear = np.abs(g) > 1e-3 * scale  # where the sign and size of g are beyond doubt
+        np.testing.assert_allclose(n[clear], (o - lr * g / (np.abs(g) + ADAM_EPS))[clear], rtol=0,
+                                   atol=1e-3 * lr + 1e-6, err_msg=f"{what} params{jax.tree_util.keystr(path)}")
+        assert np.all(np.abs(n - o) <= lr * (1 + 1e-3) + 1e-6), what  # Adam's first step never exceeds lr
 
 
 # ---- numpy references --------------------------------------------------------------------------
@@ -34,23 +149,96 @@ def np_mlp(layers: dict, x, hidden_act, layer_norm=False):
     for i, name in enumerate(names):
         x = x @ np.asarray(layers[name]["kernel"], np.float64) + np.asarray(layers[name]["bias"], np.float64)
         if i < len(names) - 1:
-            if layer_norm:
+            if layer_norm:  # flax.linen.LayerNorm, epsilon 1e-6
                 ln = layers[f"LayerNorm_{i}"]
                 x = (x - x.mean(-1, keepdims=True)) / np.sqrt(x.var(-1, keepdims=True) + 1e-6)
-                x = x * np.asarray(ln["scale"]) + np.asarray(ln["bias"])
+                x = x * np.asarray(ln["scale"], np.float64) + np.asarray(ln["bias"], np.float64)
             x = hidden_act(x)
     return x
 
 
-def np_critics(params, obs, act) -> np.ndarray:
+def np_critics(params, obs, act, layer_norm=False) -> np.ndarray:
+    """[num_critics, N] Q-values of the fused critics (Dense [-> LayerNorm] -> ReLU), without dropout."""
     tree = params["params"]["VmapCriticMLP_0"]
-    x = np.concatenate([obs, act], -1)
-    return np.stack([np_mlp(jax.tree.map(lambda p: np.asarray(p)[i], tree), x, lambda h: np.maximum(h, 0))[:, 0]
-                     for i in range(2)])
+    x = np.concatenate([np.asarray(obs, np.float64), np.asarray(act, np.float64)], -1)
+    num_critics = jax.tree.leaves(tree)[0].shape[0]
+    return np.stack([np_mlp(jax.tree.map(lambda p: np.asarray(p)[i], tree), x, lambda h: np.maximum(h, 0),
+                            layer_norm)[:, 0] for i in range(num_critics)])
 
 
 def np_policy(params, obs):
     return np_mlp(params["params"], obs, np.tanh)
+
+
+def np_sample(params, obs, eps):
+    """The squashed Gaussian head: torso layers, then the mean and log-std output layers."""
+    layers = params["params"]
+    names = sorted(k for k in layers if k.startswith("Dense"))
+    w = lambda name: np.asarray(layers[name]["kernel"], np.float64)  # noqa: E731
+    b = lambda name: np.asarray(layers[name]["bias"], np.float64)  # noqa: E731
+    h = np.asarray(obs, np.float64)
+    for name in names[:-2]:
+        h = np.tanh(h @ w(name) + b(name))
+    mean = h @ w(names[-2]) + b(names[-2])
+    log_std = np.clip(h @ w(names[-1]) + b(names[-1]), -5, 2)
+    eps = np.asarray(eps, np.float64)
+    a = np.tanh(mean + np.exp(log_std) * eps)
+    logp = (-0.5 * eps ** 2 - log_std - 0.5 * np.log(2 * np.pi)).sum(-1) - np.log(1 - a ** 2 + 1e-6).sum(-1)
+    return a, logp
+
+
+def np_normal(key, shape):
+    return np.asarray(jax.random.normal(key, shape), np.float64)
+
+
+def ref_critic_loss(config: ActorCriticConfig, state, batch: Batch, key):
+    """The critic loss as a numpy function of the critic's parameters (the draws are the update's own:
+    TD3's smoothing noise from `key`; SAC's next-action eps from the first of split(key, 3))."""
+    if config.algorithm == "td3":
+        noise = np.clip(config.policy_noise * np_normal(key, batch.actions.shape), -config.noise_clip,
+                        config.noise_clip)
+        next_a = np.clip(np.tanh(np_policy(state.target_actor, batch.next_obs)) + noise, -1, 1)
+        next_v = np_critics(state.target_critic, batch.next_obs, next_a).min(0)
+        layer_norm = False
+    else:
+        layer_norm = config.algorithm == "droq"
+        eps = np_normal(jax.random.split(key, 3)[0], batch.actions.shape)
+        next_a, next_logp = np_sample(state.actor, batch.next_obs, eps)
+        alpha = np.exp(np.float64(state.log_alpha))
+        next_v = np_critics(state.target_critic, batch.next_obs, next_a, layer_norm).min(0) - alpha * next_logp
+    y = batch.rewards + config.discount * (1 - batch.terminations) * next_v
+    return lambda critic: ((np_critics(critic, batch.obs, batch.actions, layer_norm) - y) ** 2).mean(1).sum()
+
+
+def ref_actor_loss(config: ActorCriticConfig, state, batch: Batch, key):
+    """The actor loss as a numpy function of the actor's parameters (SAC's eps: the first of split(key))."""
+    if config.algorithm == "td3":
+        return lambda actor: -np_critics(state.critic, batch.obs, np.tanh(np_policy(actor, batch.obs)))[0].mean()
+    layer_norm = config.algorithm == "droq"
+    eps = np_normal(jax.random.split(key)[0], batch.actions.shape)
+    alpha = np.exp(np.float64(state.log_alpha))
+
+    def loss(actor):
+        a, logp = np_sample(actor, batch.obs, eps)
+        return (alpha * logp - np_critics(state.critic, batch.obs, a, layer_norm).min(0)).mean()
+
+    return loss
+
+
+def _jittered_state(ac, seed=0):
+    """A fresh state whose networks all have random, distinct parameters (targets unlike the online ones)."""
+    state = ac.init(jax.random.PRNGKey(seed))
+    fields = ("actor", "critic", "target_actor", "target_critic") if ac.name == "td3" else (
+        "actor", "critic", "target_critic")
+    state = state.replace(**{f: jitter(getattr(state, f), seed=10 * seed + i) for i, f in enumerate(fields)})
+    if ac.name == "td3":
+        return state
+    # A narrower Gaussian (log std about -1): pre-tanh actions stay well inside the range where float32's
+    # log(1 - tanh(u)^2 + 1e-6) is accurate (at |u| > ~5 rounding moves log pi by 1e-3 or more).
+    layers = dict(state.actor["params"])
+    log_std = sorted(k for k in layers if k.startswith("Dense"))[-1]
+    layers[log_std] = {"kernel": 0.2 * layers[log_std]["kernel"], "bias": layers[log_std]["bias"] - 1.0}
+    return state.replace(actor={**state.actor, "params": layers})
 
 
 # ---- TD3 ---------------------------------------------------------------------------------------
@@ -82,21 +270,25 @@ def test_td3_target_and_losses_match_numpy():
                                0.005 * leaf(new_state.actor) + 0.995 * leaf(state.target_actor), rtol=1e-5, atol=1e-7)
 
 
+def test_td3_soft_updates_every_target_leaf_after_the_actor_step_only():
+    config = ActorCriticConfig("td3", **SMALL)
+    td3 = make_actor_critic(config, OBS, ACT)
+    state, batch, key = _jittered_state(td3), _batch(2), jax.random.PRNGKey(5)
+
+    after_critic, _ = jax.jit(td3.update_critic)(state, batch, key)
+    assert_every_leaf_changed(after_critic.critic, state.critic, "critic")
+    for name in ("actor", "target_actor", "target_critic", "actor_opt"):
+        assert_trees_equal(getattr(after_critic, name), getattr(state, name), name)
+
+    after_actor, _ = jax.jit(td3.update_actor)(state, batch, key)
+    assert_every_leaf_changed(after_actor.actor, state.actor, "actor")
+    for name in ("critic", "critic_opt"):
+        assert_trees_equal(getattr(after_actor, name), getattr(state, name), name)
+    assert_soft_update(after_actor.target_actor, after_actor.actor, state.target_actor, config.tau, "target_actor")
+    assert_soft_update(after_actor.target_critic, state.critic, state.target_critic, config.tau, "target_critic")
+
+
 # ---- SAC / DroQ --------------------------------------------------------------------------------
-
-
-def np_sample(params, obs, eps):
-    """The squashed Gaussian head: torso layers, then the mean and log-std output layers."""
-    layers = params["params"]
-    names = sorted(k for k in layers if k.startswith("Dense"))
-    h = obs
-    for name in names[:-2]:
-        h = np.tanh(h @ np.asarray(layers[name]["kernel"]) + np.asarray(layers[name]["bias"]))
-    mean = h @ np.asarray(layers[names[-2]]["kernel"]) + np.asarray(layers[names[-2]]["bias"])
-    log_std = np.clip(h @ np.asarray(layers[names[-1]]["kernel"]) + np.asarray(layers[names[-1]]["bias"]), -5, 2)
-    a = np.tanh(mean + np.exp(log_std) * eps)
-    logp = (-0.5 * eps ** 2 - log_std - 0.5 * np.log(2 * np.pi)).sum(-1) - np.log(1 - a ** 2 + 1e-6).sum(-1)
-    return a, logp
 
 
 def test_sac_target_and_losses_match_numpy():
@@ -118,6 +310,87 @@ def test_sac_target_and_losses_match_numpy():
     a, logp = np_sample(state.actor, batch.obs, np.asarray(jax.random.normal(k_action, batch.actions.shape)))
     expected = (0.7 * logp - np_critics(state.critic, batch.obs, a).min(0)).mean()
     np.testing.assert_allclose(metrics["actor_loss"], expected, rtol=1e-4)
+
+
+def _zero_output_layer(critic):
+    """The critics' last Dense kernel zeroed: Q = its bias, whatever the hidden units (and their dropout)."""
+    params = jax.tree.map(lambda x: x, critic)  # a new container for every dict (the leaves are shared)
+    out = params["params"]["VmapCriticMLP_0"]["Dense_2"]
+    out["kernel"] = jnp.zeros_like(out["kernel"])
+    return params
+
+
+def test_droq_losses_match_numpy_without_dropout_and_dropout_is_on_in_every_update():
+    config = ActorCriticConfig("droq", dropout=0.0, alpha_init=0.7, **SMALL)
+    droq = make_actor_critic(config, OBS, ACT)
+    state, batch, key = _jittered_state(droq), _batch(3), jax.random.PRNGKey(6)  # jittered LayerNorm parameters
+    update_critic, update_actor = jax.jit(droq.update_critic), jax.jit(droq.update_actor)
+    critic_loss = lambda s: float(update_critic(s, batch, key)[1]["critic_loss"])  # noqa: E731
+    actor_loss = lambda s: float(update_actor(s, batch, key)[1]["actor_loss"])  # noqa: E731
+
+    # Dropout 0: Dense -> LayerNorm -> ReLU critics, as numpy computes them.
+    np.testing.assert_allclose(critic_loss(state), ref_critic_loss(config, state, batch, key)(state.critic), rtol=1e-4)
+    np.testing.assert_allclose(actor_loss(state), ref_actor_loss(config, state, batch, key)(state.actor), rtol=1e-4)
+    np.testing.assert_allclose(droq.q_values(state, batch.obs, batch.actions),
+                               np_critics(state.critic, batch.obs, batch.actions, layer_norm=True), rtol=1e-4,
+                               atol=1e-5)
+
+    # Dropout 0.3, the same parameters: every critic evaluation of an update drops units...
+    dropped = make_actor_critic(dataclasses.replace(config, dropout=0.3), OBS, ACT)
+    assert jax.tree.structure(dropped.init(jax.random.PRNGKey(0))) == jax.tree.structure(state)
+    critic_loss_d = lambda s: float(jax.jit(dropped.update_critic)(s, batch, key)[1]["critic_loss"])  # noqa: E731
+    actor_loss_d = lambda s: float(jax.jit(dropped.update_actor)(s, batch, key)[1]["actor_loss"])  # noqa: E731
+    # ... the online critic's (the target critic made blind to its hidden units, hence to dropout) ...
+    blind_target = state.replace(target_critic=_zero_output_layer(state.target_critic))
+    assert abs(critic_loss_d(blind_target) - critic_loss(blind_target)) > 1e-3 * critic_loss(blind_target)
+    # ... the target critic's (the online critic made blind) ...
+    blind_online = state.replace(critic=_zero_output_layer(state.critic))
+    assert abs(critic_loss_d(blind_online) - critic_loss(blind_online)) > 1e-3 * critic_loss(blind_online)
+    # ... and the critic in the actor's loss ...
+    assert abs(actor_loss_d(state) - actor_loss(state)) > 1e-3 * abs(actor_loss(state))
+    # ... but not the critics' evaluation.
+    np.testing.assert_array_equal(dropped.q_values(state, batch.obs, batch.actions),
+                                  droq.q_values(state, batch.obs, batch.actions))
+
+
+@pytest.mark.parametrize("algorithm", ["sac", "droq"])
+def test_sac_soft_updates_every_target_leaf_after_the_critic_step_only(algorithm):
+    config = ActorCriticConfig(algorithm, alpha_init=0.7, **SMALL)
+    sac = make_actor_critic(config, OBS, ACT)
+    state, batch, key = _jittered_state(sac), _batch(4), jax.random.PRNGKey(7)
+
+    after_critic, _ = jax.jit(sac.update_critic)(state, batch, key)
+    assert_every_leaf_changed(after_critic.critic, state.critic, "critic")
+    for name in ("actor", "log_alpha", "actor_opt", "alpha_opt"):
+        assert_trees_equal(getattr(after_critic, name), getattr(state, name), name)
+    assert_soft_update(after_critic.target_critic, after_critic.critic, state.target_critic, config.tau,
+                       "target_critic")
+
+    after_actor, _ = jax.jit(sac.update_actor)(state, batch, key)
+    assert_every_leaf_changed(after_actor.actor, state.actor, "actor")
+    assert after_actor.log_alpha != state.log_alpha
+    for name in ("critic", "target_critic", "critic_opt"):
+        assert_trees_equal(getattr(after_actor, name), getattr(state, name), name)
+
+
+@pytest.mark.parametrize("algorithm", ["sac", "droq"])
+def test_temperature_step_is_adams_first_step_on_the_alpha_loss_gradient(algorithm):
+    """L_alpha = -mean(log_alpha * (log pi + target_entropy)): dL/dlog_alpha = -mean(log pi - |A|)."""
+    config = ActorCriticConfig(algorithm, alpha_init=0.7, alpha_lr=5e-3, **SMALL)
+    sac = make_actor_critic(config, OBS, ACT)
+    state, batch, key = _jittered_state(sac), _batch(5), jax.random.PRNGKey(8)
+    new, metrics = jax.jit(sac.update_actor)(state, batch, key)
+
+    _, logp = np_sample(state.actor, batch.obs, np_normal(jax.random.split(key)[0], batch.actions.shape))
+    g = -np.mean(logp + (-ACT))
+    assert abs(g) > 0.1  # far from the target entropy: the step's sign and size are beyond doubt
+    np.testing.assert_allclose(metrics["entropy"], -logp.mean(), rtol=1e-5)
+    np.testing.assert_allclose(metrics["alpha"], 0.7, rtol=1e-6)  # the temperature the losses used
+    adam = adam_state(new.alpha_opt)
+    assert int(adam.count) == 1
+    np.testing.assert_allclose(adam.mu, (1 - ADAM_B1) * g, rtol=1e-4)
+    np.testing.assert_allclose(new.log_alpha, np.log(0.7) - config.alpha_lr * g / (abs(g) + ADAM_EPS), rtol=0,
+                               atol=1e-6)
 
 
 @pytest.mark.parametrize("log_std_bias, direction", [(0.0, -1), (-5.0, +1)])
@@ -161,6 +434,25 @@ def test_droq_critics_have_dropout_then_layer_norm_before_each_activation():
                                                                                                "LayerNorm_1"]
 
 
+# ---- gradients: Adam's first moment against finite differences of the numpy losses --------------
+
+
+@pytest.mark.parametrize("algorithm, part", [("td3", "critic"), ("td3", "actor"), ("sac", "critic"),
+                                             ("sac", "actor"), ("droq", "critic"), ("droq", "actor")])
+def test_first_update_follows_the_finite_difference_gradient_of_the_numpy_loss(algorithm, part):
+    """DroQ with dropout 0 (its LayerNorms included). SAC's actor loss: the update's own eps, held fixed."""
+    lr = {"critic": 1e-2, "actor": 2e-2}[part]
+    config = ActorCriticConfig(algorithm, alpha_init=0.7, dropout=0.0, critic_lr=1e-2, actor_lr=2e-2, **SMALL)
+    ac = make_actor_critic(config, OBS, ACT)
+    state, batch, key = _jittered_state(ac, seed=1), _batch(6), jax.random.PRNGKey(9)
+    reference = (ref_critic_loss if part == "critic" else ref_actor_loss)(config, state, batch, key)
+    new, metrics = jax.jit(getattr(ac, f"update_{part}"))(state, batch, key)
+
+    np.testing.assert_allclose(metrics[f"{part}_loss"], reference(getattr(state, part)), rtol=1e-4)
+    grad = fd_grad(reference, getattr(state, part))
+    assert_adam_first_step(getattr(state, part), getattr(new, part), getattr(new, f"{part}_opt"), grad, lr, part)
+
+
 # ---- replay and the GAC learner ----------------------------------------------------------------
 
 
@@ -183,6 +475,35 @@ def test_fifo_replay_overwrites_the_oldest_rows_and_skips_padding():
     assert sorted(np.asarray(state.data.rewards).tolist()) == [12, 13, 14, 15, 16]
     sample = replay.sample(state, jax.random.PRNGKey(0), 100)
     assert set(np.asarray(sample.rewards).tolist()) <= {12, 13, 14, 15, 16}
+
+
+@pytest.mark.parametrize("algorithm", ["td3", "sac"])
+@pytest.mark.parametrize("loops, critic_steps, actor_steps", [(3, 2, 1), (2, 0, 3), (2, 3, 0)])
+def test_train_takes_num_loops_times_critic_and_actor_steps(algorithm, loops, critic_steps, actor_steps):
+    config = LearnerConfig(ActorCriticConfig(algorithm, **SMALL), num_loops=loops, critic_steps=critic_steps,
+                           actor_steps=actor_steps, batch_size=8, replay_capacity=64, unroll=1)
+    learner = Learner(config, OBS, ACT)
+    state = learner.init(jax.random.PRNGKey(0))
+    state = learner.add(state, _batch(7, n=64), np.ones(64, bool))
+    before = to_np(state.ac)  # train() donates its state
+
+    def counts(ac):
+        names = ("critic_opt", "actor_opt") + (("alpha_opt",) if algorithm == "sac" else ())
+        return {name: int(adam_state(getattr(ac, name)).count) for name in names}
+
+    state, _ = learner.train(state)
+    expected = {"critic_opt": loops * critic_steps, "actor_opt": loops * actor_steps}
+    if algorithm == "sac":
+        expected["alpha_opt"] = loops * actor_steps  # the temperature steps with the actor
+    assert counts(state.ac) == expected
+    # No step, no change: the actor (and TD3's target actor) moves with actor steps, the critic (and SAC's
+    # target) with critic steps; TD3's target critic, a copy of the critic at first, with both.
+    moved_by = {"actor": actor_steps, "critic": critic_steps, "target_critic": critic_steps}
+    if algorithm == "td3":
+        moved_by.update(target_actor=actor_steps, target_critic=critic_steps and actor_steps)
+    for name, steps in moved_by.items():
+        (assert_every_leaf_changed if steps else assert_trees_equal)(getattr(state.ac, name), getattr(before, name),
+                                                                      name)
 
 
 @pytest.mark.parametrize("algorithm", ["td3", "sac"])

@@ -1,4 +1,5 @@
-"""The learner service as a Ray actor, fed by the evaluator pool's object references."""
+"""The learner service as a Ray actor, fed by the evaluator pool's object references: the same numbers as
+the learner it wraps, run here on the same transitions."""
 
 from __future__ import annotations
 
@@ -6,11 +7,15 @@ import jax
 import numpy as np
 import pytest
 
-from evaluators.pool import EvaluatorPool
+from evaluators.pool import EvaluatorPool, gather_transitions
 from evaluators.rollout import EvaluatorConfig
 from learner.algorithm import ActorCriticConfig
-from learner.gac import LearnerConfig
+from learner.gac import Learner, LearnerConfig
+from learner.replay import batch_from_transitions
 from learner.service import start_learner
+
+CONFIG = LearnerConfig(ActorCriticConfig("td3", critic_hidden=(32, 32)), num_loops=5, pg_steps=3, batch_size=32,
+                       replay_capacity=10_000)
 
 
 @pytest.fixture(scope="module")
@@ -19,32 +24,46 @@ def pool(ray_session):
         yield pool
 
 
-def test_learner_service_adds_trains_varies_and_restores(pool, ray_session):
+def _assert_trees_equal(a, b) -> None:
+    assert jax.tree.structure(a) == jax.tree.structure(b)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_learner_service_is_the_learner_behind_ray(pool, ray_session):
     ray = ray_session
-    config = LearnerConfig(ActorCriticConfig("td3", critic_hidden=(32, 32)), num_loops=5, pg_steps=3,
-                           batch_size=32, replay_capacity=10_000)
     task = pool.evaluator.task
-    learner = start_learner(config, task.obs_size, task.action_size, seed=0)
-    genotypes = np.asarray(pool.evaluator.policy.init_genotypes(jax.random.PRNGKey(0), 8))
-    result = pool.evaluate(genotypes, jax.random.PRNGKey(1))
-    added = ray.get(learner.add.remote(result.transitions))  # object references, never fetched here
-    valid_steps = sum(int(t.valid.sum()) for t in ray.get(result.transitions))
-    assert added == valid_steps > 0
+    service = start_learner(CONFIG, task.obs_size, task.action_size, seed=0)
+    try:
+        local = Learner(CONFIG, task.obs_size, task.action_size)  # the same learner, seed and inputs, here
+        state = local.init(jax.random.PRNGKey(0))
+        genotypes = np.asarray(pool.evaluator.policy.init_genotypes(jax.random.PRNGKey(0), 8))
+        result = pool.evaluate(genotypes, jax.random.PRNGKey(1))
+        added = ray.get(service.add.remote(result.transitions))  # object references, never fetched by the caller
+        batch, valid = batch_from_transitions(gather_transitions(result))
+        state = local.add(state, batch, valid)
+        assert added == int(np.sum(valid)) == int(state.replay.size) > 8
 
-    metrics = ray.get(learner.train.remote())
-    assert metrics["replay_size"] == valid_steps and np.isfinite(metrics["critic_loss"])
-    offspring = ray.get(learner.vary.remote(genotypes, np.asarray(jax.random.PRNGKey(2))))
-    assert offspring.shape == genotypes.shape and not np.allclose(offspring, genotypes)
-    actor = ray.get(learner.actor.remote())
-    assert actor.shape == (pool.genotype_size,) and actor.dtype == np.float32
+        metrics = ray.get(service.train.remote())
+        state, expected = local.train(state)
+        assert metrics["replay_size"] == added and metrics["critic_steps"] == 5 * 2
+        for name, value in jax.device_get(expected).items():
+            assert metrics[name] == pytest.approx(float(value), rel=1e-6, abs=1e-9), name
+        key = np.asarray(jax.random.PRNGKey(2))
+        np.testing.assert_allclose(ray.get(service.vary.remote(genotypes, key)), local.vary(state, genotypes, key),
+                                   rtol=1e-5, atol=1e-6)
+        actor = ray.get(service.actor.remote())
+        assert actor.dtype == np.float32
+        np.testing.assert_allclose(actor, local.actor_genotype(state), rtol=1e-5, atol=1e-6)
 
-    saved = ray.get(learner.state.remote())
-    ray.get(learner.train.remote())
-    assert not np.array_equal(ray.get(learner.actor.remote()), actor)
-    ray.get(learner.restore.remote(saved))
-    np.testing.assert_array_equal(ray.get(learner.actor.remote()), actor)
-    without_replay = ray.get(learner.state.remote(include_replay=False))
-    assert without_replay["state"].replay is None and without_replay["transitions_added"] == valid_steps
-    with pytest.raises(ray.exceptions.RayTaskError, match="parents must be float32 of shape"):
-        ray.get(learner.vary.remote(genotypes[:, :10], np.asarray(jax.random.PRNGKey(2))))
-    ray.kill(learner)
+        saved = ray.get(service.state.remote())  # a host copy: restoring it brings every array back
+        ray.get(service.train.remote())
+        assert not np.array_equal(ray.get(service.actor.remote()), actor)
+        ray.get(service.restore.remote(saved))
+        _assert_trees_equal(ray.get(service.state.remote())["state"], saved["state"])
+        without_replay = ray.get(service.state.remote(include_replay=False))
+        assert without_replay["state"].replay is None and without_replay["transitions_added"] == added
+        with pytest.raises(ray.exceptions.RayTaskError, match="parents must be float32 of shape"):
+            ray.get(service.vary.remote(genotypes[:, :10], key))
+    finally:
+        ray.kill(service)

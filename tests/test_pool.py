@@ -50,27 +50,42 @@ def test_pool_matches_the_bare_rollout_in_order(pool, genotypes, ray_session):
     np.testing.assert_array_equal(gathered.obs[8:], transitions.obs)
 
 
-def test_killed_worker_is_restarted_and_its_share_rerun(pool, genotypes):
+def _cpu_seconds(pid: int) -> float:
+    times = psutil.Process(pid).cpu_times()
+    return times.user + times.system
+
+
+def test_killed_worker_is_restarted_and_its_share_rerun(ray_session, genotypes):
+    """A pool of its own (the kill uses up one of its restarts): the worker is killed once its share is
+    under way (it has spent a third of a clean share's CPU time on this batch), and the batch comes back
+    as the clean one."""
     key = jax.random.PRNGKey(12)
-    start = time.perf_counter()
-    clean = pool.evaluate(genotypes, key)
-    clean_seconds = time.perf_counter() - start
-    clean_transitions = gather_transitions(clean)
+    with EvaluatorPool(CONFIG, num_workers=2, max_restarts=1) as pool:
+        pool.warmup(B)
+        victim = pool.worker_pids()[0]
+        before = _cpu_seconds(victim)
+        clean = pool.evaluate(genotypes, key)
+        share_cpu = _cpu_seconds(victim) - before
+        clean_transitions = gather_transitions(clean)
 
-    victim = pool.worker_pids()[0]
-    outcome = {}
-    thread = threading.Thread(target=lambda: outcome.setdefault("result", pool.evaluate(genotypes, key)))
-    thread.start()
-    time.sleep(clean_seconds * 0.3)  # the batch is in flight
-    os.kill(victim, signal.SIGKILL)
-    thread.join(timeout=300)
-    assert not thread.is_alive()
+        outcome = {}
+        thread = threading.Thread(target=lambda: outcome.setdefault("result", pool.evaluate(genotypes, key)),
+                                  daemon=True)
+        start = _cpu_seconds(victim)
+        thread.start()
+        deadline = time.monotonic() + 120
+        while _cpu_seconds(victim) - start < share_cpu / 3:  # the share is being computed
+            assert thread.is_alive() and time.monotonic() < deadline, "the batch ended before the kill"
+            time.sleep(0.01)
+        os.kill(victim, signal.SIGKILL)
+        thread.join(timeout=300)
+        assert not thread.is_alive()
 
-    result = outcome["result"]
-    assert pool.worker_pids()[0] != victim, "the killed worker was not replaced"
+        result = outcome["result"]
+        recovered = gather_transitions(result)
+        assert pool.worker_pids()[0] != victim, "the killed worker was not replaced"
     np.testing.assert_array_equal(result.evaluation.fitness, clean.evaluation.fitness)
     np.testing.assert_array_equal(result.evaluation.descriptors, clean.evaluation.descriptors)
-    recovered = gather_transitions(result)
     for a, b in zip(recovered, clean_transitions):
         np.testing.assert_array_equal(a, b)
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -10,94 +10,130 @@ import numpy as np
 import pytest
 
 from evaluators.rollout import BatchEvaluator, EvaluatorConfig, build_evaluator, policy_keys
-from evaluators.tasks import TASKS, Task
-from learner.networks import PolicyNetwork, PolicySpec
+from learner.networks import PolicySpec
 from learner.replay import batch_from_transitions
 
 T = 12
 B = 4
+
+# Mixed episode lengths on the real walker2d_uni (healthy: torso z in (0.8, 2), pitch in (-1, 1)): policies
+# `init_genotypes(PRNGKey(1), 48)[i] * scale` with the keys `policy_keys(PRNGKey(11), 48)[i]`, picked by
+# exploring on this CPU. By hand their episodes end after 7 steps (the physics going on, healthy again at
+# steps 36-43), 6 (healthy again at 22-26 and 46-50), 11 and 36 steps, and two last all 50. At each fall the
+# last healthy and the first unhealthy state are >= ~0.03 from the bound, and the calm (scale 0.5) survivors
+# stay within ~1e-3 of the step-by-step loop, so float rounding decides none of it.
+T_MIXED = 50
+MIXED_PICKS = ((5, 2.0), (11, 4.0), (17, 2.0), (28, 0.5), (0, 0.5), (12, 0.5))
 
 
 @pytest.fixture(scope="module")
 def ant():
     evaluator = build_evaluator(EvaluatorConfig("ant_uni", episode_length=T))
     genotypes = np.asarray(evaluator.policy.init_genotypes(jax.random.PRNGKey(0), B))
-    return evaluator, genotypes
+    return evaluator, genotypes, policy_keys(jax.random.PRNGKey(7), B)
 
 
 @pytest.fixture(scope="module")
-def falling_ant():
-    """An ant whose healthy range ends below its start height (0.55 +- 0.1), so every episode terminates early."""
-    spec = dataclasses.replace(TASKS["ant_uni"], healthy_z_range=(0.2, 0.4))
-    task = Task(spec)
-    evaluator = BatchEvaluator(task, PolicyNetwork(PolicySpec(), task.obs_size, task.action_size), T)
-    genotypes = np.asarray(evaluator.policy.init_genotypes(jax.random.PRNGKey(0), B))
-    return evaluator, genotypes
+def mixed_walker():
+    """walker2d_uni episodes that end at different steps mid-episode, one that recovers after its fall."""
+    evaluator = build_evaluator(EvaluatorConfig("walker2d_uni", episode_length=T_MIXED))
+    picks, scales = (np.array(x) for x in zip(*MIXED_PICKS))
+    genotypes = np.asarray(evaluator.policy.init_genotypes(jax.random.PRNGKey(1), 48))[picks]
+    genotypes = (genotypes * scales[:, None]).astype(np.float32)
+    return evaluator, genotypes, policy_keys(jax.random.PRNGKey(11), 48)[picks]
+
+
+@functools.lru_cache(maxsize=None)
+def _jitted(evaluator: BatchEvaluator):
+    """The task's reset and step and the policy's act, jitted once per evaluator (not once per episode)."""
+    return jax.jit(evaluator.task.reset), jax.jit(evaluator.task.step), jax.jit(evaluator.policy.act)
 
 
 def _episode_by_hand(evaluator: BatchEvaluator, genotype: np.ndarray, key) -> dict:
-    """The rollout's episode, one jitted step at a time, with fitness and descriptor summed in numpy."""
+    """The rollout's episode, one jitted step at a time, with fitness and descriptor summed in numpy.
+
+    The physics goes on after a termination (as the rollout's scan does): `terminated` has the flag of every
+    one of the T steps, so a robot that is healthy again after its fall shows.
+    """
     task, policy = evaluator.task, evaluator.policy
     params = policy.unravel(jnp.asarray(genotype))
     reset_key, _ = jax.random.split(key)
-    step, act = jax.jit(task.step), jax.jit(policy.act)
-    data = jax.jit(task.reset)(reset_key)
+    reset, step, act = _jitted(evaluator)
+    data = reset(reset_key)
     obs = task.observe(data)
-    rewards, contacts, observations = [], [], [np.asarray(obs)]
+    rewards, contacts, actions, observations, terminated = [], [], [], [np.asarray(obs)], []
     # Physics is chaotic: the step-by-step loop and the fused scan round differently, so episodes are
     # kept short (T) for the two to agree to a tolerance.
     for _ in range(evaluator.episode_length):
-        data, out = step(data, act(params, obs))
+        action = act(params, obs)
+        data, out = step(data, action)
         obs = out.obs
-        rewards.append(float(out.reward))
-        contacts.append(np.asarray(out.feet_contact, np.float64))
-        observations.append(np.asarray(obs))
-        if out.terminated:
-            break
+        terminated.append(bool(out.terminated))
+        if not any(terminated[:-1]):  # a step of the episode: no termination before it
+            actions.append(np.asarray(action))
+            rewards.append(float(out.reward))
+            contacts.append(np.asarray(out.feet_contact, np.float64))
+            observations.append(np.asarray(obs))
     return {"fitness": sum(rewards), "descriptor": np.mean(contacts, axis=0), "steps": len(rewards),
-            "obs": np.stack(observations)}
+            "obs": np.stack(observations), "actions": np.stack(actions), "rewards": np.array(rewards),
+            "terminated": np.array(terminated)}
 
 
-@pytest.mark.parametrize("which", ["ant", "falling_ant"])
-def test_fitness_and_descriptor_by_hand(which, request):
-    evaluator, genotypes = request.getfixturevalue(which)
-    keys = policy_keys(jax.random.PRNGKey(7), B)
+@pytest.mark.parametrize("which", ["ant", "mixed_walker"])
+def test_fitness_descriptor_and_transitions_by_hand(which, request):
+    evaluator, genotypes, keys = request.getfixturevalue(which)
+    n_policies, horizon = len(genotypes), evaluator.episode_length
     evaluation, transitions = jax.device_get(evaluator(genotypes, keys))
-    for i in range(B):
+    lengths, recovers = [], []
+    for i in range(n_policies):
         ref = _episode_by_hand(evaluator, genotypes[i], keys[i])
         n = ref["steps"]
+        lengths.append(n)
+        # Healthy again at a later step: a mask recomputed per step instead of carried would reopen it.
+        recovers.append(n < horizon and not ref["terminated"][n:].all())
+        assert evaluation.episode_lengths[i] == n, f"episode {i}"
         np.testing.assert_allclose(evaluation.fitness[i], ref["fitness"], rtol=1e-3, atol=1e-3)
         np.testing.assert_allclose(evaluation.descriptors[i], ref["descriptor"], atol=1e-6)
         np.testing.assert_allclose(transitions.obs[i, : n + 1], ref["obs"], rtol=1e-2, atol=1e-2)
-        assert transitions.valid[i].sum() == n
-        assert transitions.valid[i, :n].all() and not transitions.valid[i, n:].any()
+        np.testing.assert_allclose(transitions.actions[i, :n], ref["actions"], rtol=1e-2, atol=1e-2)
+        np.testing.assert_allclose(transitions.rewards[i, :n], ref["rewards"], rtol=1e-2, atol=1e-2)
+        np.testing.assert_array_equal(transitions.valid[i], np.arange(horizon) < n)
         # Padding after a termination is zero and is neither counted nor flagged.
-        assert not transitions.rewards[i, n:].any() and not transitions.obs[i, n + 1:].any()
-        assert transitions.terminations[i].sum() == (n < T)
-        assert transitions.truncations[i, -1] == (n == T) and transitions.truncations[i].sum() == (n == T)
-    if which == "falling_ant":
-        assert (transitions.valid.sum(axis=1) < T).all(), "every episode of the falling ant terminates"
+        assert not transitions.rewards[i, n:].any() and not transitions.actions[i, n:].any()
+        assert not transitions.obs[i, n + 1:].any()
+        np.testing.assert_array_equal(transitions.terminations[i], (np.arange(horizon) == n - 1) & (n < horizon))
+        np.testing.assert_array_equal(transitions.truncations[i], (np.arange(horizon) == horizon - 1) & (n == horizon))
     assert ((evaluation.descriptors >= 0) & (evaluation.descriptors <= 1)).all()
+    if which == "mixed_walker":
+        assert len(set(lengths)) >= 3, lengths
+        assert min(lengths) < horizon / 2 and max(lengths) == horizon, lengths
+        assert any(recovers), f"no episode is healthy again after its fall: {lengths}"
 
 
-def test_transitions_layout_and_replay_rows(falling_ant):
-    evaluator, genotypes = falling_ant
-    _, tr = evaluator.evaluate(genotypes, jax.random.PRNGKey(3))
-    task = evaluator.task
-    assert tr.obs.shape == (B, T + 1, task.obs_size) and tr.obs.dtype == np.float32
-    assert tr.actions.shape == (B, T, task.action_size) and np.abs(tr.actions).max() <= 1
-    assert tr.rewards.shape == tr.valid.shape == tr.terminations.shape == tr.truncations.shape == (B, T)
+def test_transitions_layout_and_replay_rows(mixed_walker):
+    evaluator, genotypes, keys = mixed_walker
+    evaluation, tr = jax.device_get(evaluator(genotypes, keys))
+    task, n, horizon = evaluator.task, len(genotypes), evaluator.episode_length
+    assert tr.obs.shape == (n, horizon + 1, task.obs_size) and tr.obs.dtype == np.float32
+    assert tr.actions.shape == (n, horizon, task.action_size) and np.abs(tr.actions).max() <= 1
+    assert tr.rewards.shape == tr.valid.shape == tr.terminations.shape == tr.truncations.shape == (n, horizon)
     batch, valid = batch_from_transitions(tr)  # the rows the learner's replay buffer takes
     valid = np.asarray(valid)
-    assert all(len(v) == B * T for v in batch) and valid.sum() == tr.valid.sum()
+    assert all(len(v) == n * horizon for v in batch) and valid.sum() == tr.valid.sum()
     b, t = np.nonzero(tr.valid)
     np.testing.assert_array_equal(np.asarray(batch.next_obs)[valid], tr.obs[b, t + 1])
     np.testing.assert_array_equal(np.asarray(batch.obs)[valid], tr.obs[b, t])
-    assert np.asarray(batch.terminations)[valid].sum() == B  # one terminal transition per (falling) episode
+    np.testing.assert_array_equal(np.asarray(batch.actions)[valid], tr.actions[b, t])
+    # One terminal transition per falling episode, its last valid row.
+    terminal = np.asarray(batch.terminations)[valid]
+    assert terminal.sum() == (evaluation.episode_lengths < horizon).sum() >= 1
+    np.testing.assert_array_equal(terminal.astype(bool), tr.terminations[b, t])
+    last = t == evaluation.episode_lengths[b] - 1
+    np.testing.assert_array_equal(terminal.astype(bool), last & (evaluation.episode_lengths[b] < horizon))
 
 
 def test_same_key_same_result_and_keys_matter(ant):
-    evaluator, genotypes = ant
+    evaluator, genotypes, _ = ant
     a = evaluator.evaluate(genotypes, jax.random.PRNGKey(1))
     b = evaluator.evaluate(genotypes, jax.random.PRNGKey(1))
     c = evaluator.evaluate(genotypes, jax.random.PRNGKey(2))
@@ -108,7 +144,7 @@ def test_same_key_same_result_and_keys_matter(ant):
 
 def test_result_of_a_policy_does_not_depend_on_its_batch(ant):
     """Per-policy keys make a share of a batch evaluate exactly as inside the whole batch."""
-    evaluator, genotypes = ant
+    evaluator, genotypes, _ = ant
     keys = policy_keys(jax.random.PRNGKey(5), B)
     whole, _ = jax.device_get(evaluator(genotypes, keys))
     half, _ = jax.device_get(evaluator(genotypes[2:], keys[2:]))
@@ -133,13 +169,13 @@ def test_stochastic_gaussian_policies_vary_with_the_key():
     ([[0.0] * 6472], "float32 of shape \\[B, 6472\\]"),
 ])
 def test_bad_genotypes_are_refused_with_the_expected_length(ant, genotypes, message):
-    evaluator, _ = ant
+    evaluator, _, _ = ant
     with pytest.raises(ValueError, match=message):
         evaluator(genotypes, policy_keys(jax.random.PRNGKey(0), 4))
 
 
 def test_bad_keys_and_configs_are_refused(ant):
-    evaluator, genotypes = ant
+    evaluator, genotypes, _ = ant
     with pytest.raises(ValueError, match="keys must be uint32 of shape \\[4, 2\\]"):
         evaluator(genotypes, np.zeros((3, 2), np.uint32))
     with pytest.raises(ValueError, match="task must be one of"):
@@ -150,7 +186,7 @@ def test_bad_keys_and_configs_are_refused(ant):
 
 def test_unrolled_substeps_give_the_same_episodes(ant):
     """The GPU default fuses an env step's physics sub-steps into one loop iteration: same numbers."""
-    evaluator, genotypes = ant
+    evaluator, genotypes, _ = ant
     unrolled = build_evaluator(EvaluatorConfig("ant_uni", episode_length=T, substep_unroll=5))
     keys = policy_keys(jax.random.PRNGKey(9), B)
     a, ta = jax.device_get(evaluator(genotypes, keys))

@@ -18,10 +18,11 @@ import numpy as np
 import psutil
 import pytest
 from PIL import Image
-from sockets import assert_loopback_only
+from sockets import assert_loopback_only, listening_sockets
 
 from archive_store.archive import ORIGINS
 from archive_store.store import ArchiveStore
+from evaluators.task_specs import TASKS
 from services.run import config as cfg
 from services.run.compare import compare
 from services.run.coordinator import RunDirectory, batch_split
@@ -31,6 +32,9 @@ B, T, GENERATIONS = 8, 10, 2
 TINY = [f"task.episode_length={T}", f"batch_size={B}", "archive.cvt_cells=32", "learner.num_loops=3",
         "learner.pg_steps=3", "learner.replay_capacity=5000", "learner.actor_critic.critic_hidden=[32, 32]",
         "single_policy.warmup_steps=5", f"budget.generations={GENERATIONS}", "budget.evaluations=0"]
+# QDax's per-step reward offsets (its `reward_offset` of each task), written out here as the reference
+QD_OFFSET_PER_STEP = {"ant_uni": 3.24, "halfcheetah_uni": 9.231, "humanoid_uni": 0.0, "walker2d_uni": 1.413,
+                      "hopper_uni": 0.9}
 RUNS = [(preset, "ant_uni") for preset in cfg.preset_names()] + [
     ("pga-me-td3", task) for task in ("halfcheetah_uni", "humanoid_uni", "walker2d_uni", "hopper_uni")]
 
@@ -53,22 +57,28 @@ def test_preset_runs_and_writes_sane_metrics(runs, preset, task):
     assert [r["generation"] for r in rows] == list(range(GENERATIONS))
     assert [r["evaluations"] for r in rows] == [B * (g + 1) for g in range(GENERATIONS)]
     assert summary["evaluations"] == GENERATIONS * B and summary["stopped_by"] == f"{GENERATIONS} generations"
-    for r in rows:
-        assert r["coverage"] > 0 and r["num_elites"] >= 1 and r["qd_score"] > 0
-        assert r["max_fitness"] >= r["mean_fitness"]
-        assert r["time_generation"] > 0 and r["time"] > 0 and r["env_steps"] > 0
-        for origin in ("init", "ga", "pg", "actor"):
-            assert 0 <= r.get(f"added_{origin}", 0) <= r.get(f"offspring_{origin}", 0)
-    times = [r["time"] for r in rows]
-    assert times == sorted(times)
+    added = [sum(r.get(f"added_{o}", 0) for o in ORIGINS) for r in rows]
     single = config.mode == "single-policy"
+    assert rows[0]["num_elites"] == added[0] >= 1  # into an empty archive every addition is a new elite
+    for before, r, n in zip(rows, rows[1:], added[1:]):
+        assert r["num_elites"] - before["num_elites"] <= n  # each new elite was counted as an addition
+    for previous, r in zip([{"time": 0.0}] + rows, rows):
+        parts = sum(v for k, v in r.items() if k.startswith("time_") and k != "time_generation")
+        assert parts <= r["time_generation"] == pytest.approx(r["time"] - previous["time"], abs=0.05)
+        assert r["env_steps_per_s"] == pytest.approx(r["env_steps"] / r["time_train" if single else "time_evaluate"])
     if single:  # the greedy actor, once per generation; B x T env steps of training
         assert all(r["offspring_actor"] == 1 and r["env_steps"] == B * T for r in rows)
-        assert rows[-1]["learner_steps_per_s"] > 0 and rows[-1]["replay_size"] == GENERATIONS * B * T
+        assert rows[-1]["replay_size"] == GENERATIONS * B * T
+        critic_updates = B * T * config.single_policy.critic_updates_per_transition  # past the warm-up: all
+        assert rows[-1]["learner_steps_per_s"] >= critic_updates / rows[-1]["time_train"]  # timed within train
     else:
         assert rows[0]["offspring_init"] == B
         split = batch_split(config)
         assert {o: rows[1].get(f"offspring_{o}", 0) for o in split} == split and sum(split.values()) == B
+        steps = [r["env_steps"] for r in rows]  # alive steps: all of them where the task never ends early
+        assert all(B <= n <= B * T for n in steps) and (steps == [B * T] * GENERATIONS or TASKS[task].terminates)
+        if config.needs_learner:  # every alive step of every offspring reached the replay buffer
+            assert [r["replay_size"] for r in rows] == list(np.cumsum(steps))
     if config.needs_learner:
         assert np.isfinite(rows[-1]["critic_loss"]) and np.isfinite(rows[-1]["actor_loss"])
         assert ("alpha" in rows[-1]) == (config.learner.actor_critic.algorithm != "td3")
@@ -79,9 +89,13 @@ def test_preset_runs_and_writes_sane_metrics(runs, preset, task):
     assert all(os.path.getsize(p) > 1000 for p in summary["plots"]) and len(summary["plots"]) == 4
     with open(run.metrics_csv) as f:
         assert len(f.read().strip().splitlines()) == GENERATIONS + 1
-    store = ArchiveStore(run.archive)  # the embedded archive: durable, and what the metrics say
-    assert store.archive.num_elites == rows[-1]["num_elites"]
+    store = ArchiveStore(run.archive)  # the embedded archive: durable, and what the last row says of it
+    fitness = store.archive.fitness[store.archive.filled_cells].astype(np.float64)
     store.close()
+    offset = QD_OFFSET_PER_STEP[task] * T  # QDax's: the QD-score counts an elite of fitness -offset as 0
+    assert rows[-1]["num_elites"] == len(fitness) and rows[-1]["coverage"] == pytest.approx(100 * len(fitness) / 32)
+    assert rows[-1]["qd_score"] == pytest.approx(np.sum(fitness + offset), rel=1e-9)
+    assert (rows[-1]["max_fitness"], rows[-1]["mean_fitness"]) == pytest.approx((fitness.max(), fitness.mean()))
     with Image.open(os.path.join(run.plots, "archive.png")) as png:  # the picture shows every elite
         assert int(png.text["Elites"]) == rows[-1]["num_elites"] and f"{rows[-1]['num_elites']} elites" in png.text["Title"]
 
@@ -113,14 +127,31 @@ def test_a_generation_is_one_insert_and_its_additions_are_counted_per_origin(run
 
 
 def test_compare_on_runs_from_the_tests(runs, tmp_path):
-    dirs = [runs[key][1]["run_dir"] for key in runs if key[1] == "ant_uni"]
-    result = compare(dirs, str(tmp_path / "compare"))
-    presets = {row["preset"] for row in result["summary"]}
-    assert presets == {p for p, t in RUNS if t == "ant_uni"}
+    """Three seeds of map-elites beside one run of each other preset: the medians and quartiles are numpy's
+    of the runs' own last rows, and the rank-sum tests scipy's on them."""
+    from scipy import stats
+
+    seeds = [runs["map-elites", "ant_uni"][1]["run_dir"]] + [
+        execute(cfg.resolve("map-elites", TINY + [f"seed={seed}"]), str(tmp_path / f"me{seed}"), quiet=True)["run_dir"]
+        for seed in (1, 2)]
+    finals = {"map-elites": [RunDirectory(d).rows()[-1]["qd_score"] for d in seeds]}
+    others = {key[0]: runs[key][1]["run_dir"] for key in runs if key[1] == "ant_uni" and key[0] != "map-elites"}
+    finals.update({preset: [runs[preset, "ant_uni"][2][-1]["qd_score"]] for preset in others})
+    result = compare(seeds + list(others.values()), str(tmp_path / "compare"))
     by_preset = {row["preset"]: row for row in result["summary"] if row["metric"] == "qd_score"}
-    assert by_preset["map-elites"]["median"] == runs["map-elites", "ant_uni"][2][-1]["qd_score"]
-    n = len(presets)
-    assert len([t for t in result["tests"] if t["metric"] == "qd_score"]) == n * (n - 1) // 2
+    assert set(by_preset) == set(finals) and len(set(finals["map-elites"])) == 3
+    for preset, values in finals.items():
+        row = by_preset[preset]
+        assert (row["n"], row["median"]) == (len(values), pytest.approx(np.median(values)))
+        assert (row["q1"], row["q3"]) == pytest.approx(tuple(np.percentile(values, [25, 75])))
+    assert by_preset["map-elites"]["seeds"] == [0, 1, 2]
+    tests = [t for t in result["tests"] if t["metric"] == "qd_score"]
+    n = len(finals)
+    assert len(tests) == n * (n - 1) // 2
+    for t in tests:
+        expected = stats.ranksums(finals[t["a"]], finals[t["b"]])
+        assert (t["statistic"], t["p"]) == pytest.approx((expected.statistic, expected.pvalue))
+        assert t["p_bonferroni"] == pytest.approx(min(1.0, expected.pvalue * len(tests)))
     assert all(open(p, "rb").read(8) == b"\x89PNG\r\n\x1a\n" for p in result["plots"])
     assert os.path.exists(tmp_path / "compare" / "compare.json")
 
@@ -181,6 +212,111 @@ def test_resume_after_the_insert_of_the_generation_in_flight_had_landed(runs, tm
     again = execute(cfg.resolve("map-elites", settings + ["budget.generations=1"]), run.path, resume=True, quiet=True)
     assert again["evaluations"] == B and run.rows()[0]["added_init"] == first[0]["added_init"]
     assert ArchiveStore(run.archive).seq == 3
+
+
+# `gacqd run`, held in the window between a generation's checkpoint and its metrics row (argv: the run's).
+HELD_BETWEEN_CHECKPOINT_AND_ROW = """
+import os, sys, time
+from services.run.coordinator import RunDirectory
+append_row = RunDirectory.append_row
+def held(self, row):
+    if row["generation"] == 1:
+        open(os.path.join(self.path, "held"), "w").close()
+        time.sleep(3600)
+    append_row(self, row)
+RunDirectory.append_row = held
+from services.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def _resume_and_check_every_row(run_dir: str, generations: int) -> None:
+    config = cfg.load_toml(os.path.join(run_dir, "config.toml"))
+    execute(config, run_dir, resume=True, quiet=True)
+    run = RunDirectory(run_dir)
+    rows = run.rows()
+    assert [r["generation"] for r in rows] == list(range(generations))
+    assert [r["evaluations"] for r in rows] == [B * (g + 1) for g in range(generations)]
+    with open(run.metrics_csv) as f:
+        assert [line.split(",")[0] for line in f.read().splitlines()] == ["generation"] + [str(g) for g in range(generations)]
+
+
+def test_killed_between_the_checkpoint_and_the_metrics_row_the_row_is_kept(ray_session, tmp_path):
+    """kill -9 after generation 1's checkpoint, before its row is written: resume starts at generation 2
+    (the checkpoint's), and generation 1's row comes from the checkpoint, so no row is missing."""
+    run_dir = str(tmp_path / "held")
+    settings = [a for s in TINY if not s.startswith("budget.") for a in ("--set", s)]
+    proc = subprocess.Popen([sys.executable, "-c", HELD_BETWEEN_CHECKPOINT_AND_ROW, "run", "--preset", "map-elites",
+                             "--generations", "3", "--run-dir", run_dir, "--quiet", *settings],
+                            start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.monotonic() + 300
+    while not os.path.exists(os.path.join(run_dir, "held")):
+        assert proc.poll() is None, proc.stdout.read()
+        assert time.monotonic() < deadline, "the run never reached generation 1's metrics row"
+        time.sleep(0.05)
+    _kill_tree(proc)
+    run = RunDirectory(run_dir)
+    assert [r["generation"] for r in run.rows()] == [0] and run.load_checkpoint()[0]["generation"] == 2
+    _resume_and_check_every_row(run_dir, 3)
+
+
+def test_sigterm_between_the_checkpoint_and_the_metrics_row_keeps_the_row(ray_session, tmp_path, monkeypatch):
+    """SIGTERM (as Ctrl-C) in the same window: the interrupt's checkpoint carries the row too."""
+    run_dir = str(tmp_path / "interrupted")
+    append_row = RunDirectory.append_row
+
+    def interrupted(self, row):
+        if row["generation"] == 1:
+            raise KeyboardInterrupt
+        append_row(self, row)
+
+    monkeypatch.setattr(RunDirectory, "append_row", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        execute(cfg.resolve("map-elites", TINY + ["budget.generations=3"]), run_dir, quiet=True)
+    monkeypatch.undo()
+    assert [r["generation"] for r in RunDirectory(run_dir).rows()] == [0]
+    _resume_and_check_every_row(run_dir, 3)
+
+
+@pytest.mark.parametrize("replay_every", [None, 1], ids=["default", "replay-every-1"])
+def test_checkpoint_then_restore_brings_the_learner_back_bit_for_bit(ray_session, tmp_path, replay_every):
+    """`Coordinator.checkpoint` after two generations, `restore` into a fresh learner of another seed: the
+    networks, optimizer states, RNG key and counters come back bit for bit; the replay buffer (data,
+    position, size) too where the checkpoint holds it, and otherwise (the default, replay_every = 0) the
+    fresh learner keeps its own empty one."""
+    import jax
+    import ray
+
+    from learner.service import start_learner
+    from services.run.coordinator import Coordinator
+    from services.run.session import Services
+
+    settings = TINY + ([f"checkpoint.replay_every={replay_every}"] if replay_every else [])
+    config = cfg.resolve("pga-me-td3", settings)
+    assert config.checkpoint.replay_every == (replay_every or 0)
+    run = RunDirectory(str(tmp_path / "run"))
+    info = run.create(config)
+    services = Services(config, run)
+    try:
+        coordinator = Coordinator(config, run, info, services.archive, services.pool, services.learner)
+        coordinator.step()
+        coordinator.step()  # each step ends with its checkpoint (checkpoint.every = 1)
+        saved = ray.get(services.learner.state.remote())
+        ray.kill(services.learner)  # as a resumed run's, the learner is a new process
+        policy = services.pool.evaluator.policy
+        fresh = services.learner = start_learner(config.learner, policy.obs_size, policy.action_size, seed=99)
+        empty_replay = ray.get(fresh.state.remote())["state"].replay
+        again = Coordinator(config, run, info, services.archive, services.pool, fresh)
+        assert again.restore() == 2 and (again.generation, again.evaluations) == (2, 2 * B)
+        restored = ray.get(fresh.state.remote())
+        assert restored["transitions_added"] == saved["transitions_added"] == sum(r["env_steps"] for r in run.rows())
+        expected = saved["state"] if replay_every else saved["state"]._replace(replay=empty_replay)
+        assert int(saved["state"].replay.size) > 0 and int(saved["state"].replay.position) > 0
+        assert jax.tree.structure(restored["state"]) == jax.tree.structure(expected)
+        for a, b in zip(jax.tree.leaves(restored["state"]), jax.tree.leaves(expected)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    finally:
+        services.close()
 
 
 def test_run_dir_is_not_overwritten(runs):
@@ -296,16 +432,32 @@ def _kill_tree(proc: subprocess.Popen) -> None:
     psutil.wait_procs(alive, timeout=30)
 
 
-def test_run_joins_a_ray_cluster_by_address(tmp_path):
-    """`gacqd run --address` on a Ray head this test starts (loopback only) and stops by its process ids."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+def _start_ray_head(attempts: int = 3) -> tuple[subprocess.Popen, int]:
+    """A loopback Ray head (`ray start --head --block`) on a free port, returned once its GCS server and raylet
+    listen. The port is free when chosen but may be taken before Ray binds it: then the head exits, and
+    another port is tried."""
     env = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
     ray_cli = os.path.join(os.path.dirname(sys.executable), "ray")
-    head = subprocess.Popen([ray_cli, "start", "--head", "--block", f"--port={port}", "--node-ip-address=127.0.0.1",
-                             "--num-cpus=2", "--include-dashboard=false", "--disable-usage-stats"],
-                            env=env, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    for _ in range(attempts):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        head = subprocess.Popen([ray_cli, "start", "--head", "--block", f"--port={port}", "--node-ip-address=127.0.0.1",
+                                 "--num-cpus=2", "--include-dashboard=false", "--disable-usage-stats"],
+                                env=env, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        deadline = time.monotonic() + 120
+        while head.poll() is None and time.monotonic() < deadline:
+            names = {proc.name() for proc, _ in listening_sockets(psutil.Process(head.pid))}
+            if any("gcs_server" in n for n in names) and any("raylet" in n for n in names):
+                return head, port
+            time.sleep(0.1)
+        _kill_tree(head)
+    raise AssertionError(f"no Ray head came up in {attempts} attempts")
+
+
+def test_run_joins_a_ray_cluster_by_address(tmp_path):
+    """`gacqd run --address` on a Ray head this test starts (loopback only) and stops by its process ids."""
+    head, port = _start_ray_head()
     try:
         settings = [a for s in TINY if not s.startswith("budget.") for a in ("--set", s)]
         result = subprocess.run(_gacqd("run", "--preset", "pga-me-td3", "--generations", "2", "--address",

@@ -209,7 +209,9 @@ def _set(obj, path: list[str], text: str, key: str):
     if len(path) == 1:
         if dataclasses.is_dataclass(current):
             raise ConfigError(f"{key!r} is a section; set one of its fields, e.g. {key}.{dataclasses.fields(current)[0].name}")
-        value = coerce(parse_value(text), typing.get_type_hints(type(obj))[name], key)
+        hint = typing.get_type_hints(type(obj))[name]
+        parsed = parse_value(text)
+        value = coerce(text if hint is str and not isinstance(parsed, str) else parsed, hint, key)  # grid=10: "10"
     elif not dataclasses.is_dataclass(current):
         raise ConfigError(f"unknown key {key!r}: {'.'.join(key.split('.')[:-len(path) + 1])} is not a section")
     else:

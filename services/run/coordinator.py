@@ -158,6 +158,7 @@ class Coordinator:
         self.archive, self.pool, self.learner, self.trainer = archive, pool, learner, trainer
         self.on_generation = on_generation or (lambda row: None)
         self.generation = 0  # generations completed
+        self._last_row: dict | None = None  # the metrics row of generation `generation - 1`
         self.evaluations = 0
         self.elapsed = 0.0  # wall-clock seconds over every session of the run
         self._base_key = jax.random.PRNGKey(config.seed)
@@ -199,13 +200,15 @@ class Coordinator:
         row.update({"generation": g, "evaluations": self.evaluations,
                     **{k: metrics[k] for k in ("qd_score", "coverage", "max_fitness", "mean_fitness", "num_elites")},
                     **times})
+        row.update(time_checkpoint=0.0, time_generation=time.perf_counter() - start, time=self.elapsed)
+        self._last_row = row  # a checkpoint carries it: a run stopped before its row is written keeps it
         if self.generation % self.config.checkpoint.every == 0:
             self.checkpoint()
             lap("checkpoint")
-        row["time_checkpoint"] = times.get("time_checkpoint", 0.0)
-        row["time_generation"] = time.perf_counter() - start
-        self.elapsed += row["time_checkpoint"]
-        row["time"] = self.elapsed
+            row["time_checkpoint"] = times["time_checkpoint"]
+            row["time_generation"] = time.perf_counter() - start
+            self.elapsed += row["time_checkpoint"]
+            row["time"] = self.elapsed
         self.run.append_row(row)
         self.on_generation(row)
         return row
@@ -317,7 +320,7 @@ class Coordinator:
         """Counters and the learner's networks and optimizers (+ the replay buffer every `replay_every`)."""
         c = self.config.checkpoint
         checkpoint = {"generation": self.generation, "evaluations": self.evaluations, "elapsed": self.elapsed,
-                      "run_id": self.run_id, "time": time.time()}
+                      "run_id": self.run_id, "time": time.time(), "row": self._last_row}
         replay = None
         service = self.learner or self.trainer
         if service is not None:
@@ -330,12 +333,19 @@ class Coordinator:
         self.run.save_checkpoint(checkpoint, replay)
 
     def restore(self) -> int:
-        """Continue from the last checkpoint (if any); returns the generation it resumes at."""
+        """Continue from the last checkpoint (if any); returns the generation it resumes at. The metrics files
+        are made to agree with it: rows past it are dropped (those generations run again), and the row of its
+        last generation, if the run stopped before writing it, is written from the checkpoint's copy."""
         checkpoint, replay = self.run.load_checkpoint()
+        rows = [r for r in self.run.rows() if checkpoint and r["generation"] < checkpoint["generation"]]
+        if checkpoint and checkpoint.get("row") and (not rows or rows[-1]["generation"] < checkpoint["generation"] - 1):
+            rows.append(checkpoint["row"])
+        self.run.write_rows(rows)
         if checkpoint is None:
             return 0
         self.generation, self.evaluations = checkpoint["generation"], checkpoint["evaluations"]
         self.elapsed = checkpoint["elapsed"]
+        self._last_row = rows[-1] if rows else None
         service = self.learner or self.trainer
         if service is not None and "learner" in checkpoint:
             template = ray.get(service.state.remote(include_replay=False))

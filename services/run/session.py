@@ -208,7 +208,6 @@ def execute(config: RunConfig, run_dir: str, resume: bool = False, address: str 
                                   services.trainer, on_generation=progress)
         if resume:
             start = coordinator.restore()
-            run.write_rows([r for r in run.rows() if r["generation"] < start])  # drop a row past the checkpoint
             log.info("resuming %s at generation %d (%d evaluations)", run.path, start, coordinator.evaluations)
         try:
             with _sigterm_as_interrupt():
