@@ -36,13 +36,17 @@ class SACState:
 
 
 def sample_action(policy: PolicyNetwork, params, obs: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """A squashed-Gaussian action and its log-probability (with the tanh change of variables)."""
+    """A squashed-Gaussian action and its log-probability (with the tanh change of variables).
+
+    log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)), exact in float32 however wide the policy (as brax's
+    and QDax's tanh bijector), where log(1 - tanh(u)^2 + 1e-6) saturates at log(1e-6) for |u| > 7.
+    """
     mean, log_std = policy.module.apply(params, obs)
     eps = jax.random.normal(key, mean.shape)
-    action = jnp.tanh(mean + jnp.exp(log_std) * eps)
+    pre_tanh = mean + jnp.exp(log_std) * eps
     log_prob = jnp.sum(-0.5 * jnp.square(eps) - log_std - 0.5 * jnp.log(2 * jnp.pi), axis=-1)
-    log_prob -= jnp.sum(jnp.log(1.0 - jnp.square(action) + 1e-6), axis=-1)
-    return action, log_prob
+    log_prob -= jnp.sum(2.0 * (jnp.log(2.0) - pre_tanh - jax.nn.softplus(-2.0 * pre_tanh)), axis=-1)
+    return jnp.tanh(pre_tanh), log_prob
 
 
 def make_sac(config: ActorCriticConfig, obs_size: int, action_size: int) -> ActorCritic:

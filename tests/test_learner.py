@@ -182,9 +182,30 @@ def np_sample(params, obs, eps):
     mean = h @ w(names[-2]) + b(names[-2])
     log_std = np.clip(h @ w(names[-1]) + b(names[-1]), -5, 2)
     eps = np.asarray(eps, np.float64)
-    a = np.tanh(mean + np.exp(log_std) * eps)
-    logp = (-0.5 * eps ** 2 - log_std - 0.5 * np.log(2 * np.pi)).sum(-1) - np.log(1 - a ** 2 + 1e-6).sum(-1)
-    return a, logp
+    u = mean + np.exp(log_std) * eps
+    log_det = np.log(4.0) - 2 * u - 2 * np.logaddexp(0.0, -2 * u)  # log(1 - tanh(u)^2), exact in float64
+    logp = (-0.5 * eps ** 2 - log_std - 0.5 * np.log(2 * np.pi)).sum(-1) - log_det.sum(-1)
+    return np.tanh(u), logp
+
+
+def test_squashed_gaussian_log_prob_is_exact_for_wide_policies():
+    """Pre-tanh values past 20 (log-std at its bound 2): log pi matches float64, where a +1e-6 inside the log
+    would cap each dimension's tanh correction at -log(1e-6) = 13.8."""
+    from learner.sac import sample_action
+
+    policy = make_actor_critic(ActorCriticConfig("sac", **SMALL), OBS, ACT).policy
+    params = policy.init(jax.random.PRNGKey(0))
+    layers = dict(params["params"])
+    names = sorted(k for k in layers if k.startswith("Dense"))
+    layers[names[-1]] = {"kernel": jnp.zeros_like(layers[names[-1]]["kernel"]),
+                         "bias": jnp.full_like(layers[names[-1]]["bias"], 2.0)}
+    params = {"params": layers}
+    obs, key = jnp.asarray(_batch(3, n=256).obs), jax.random.PRNGKey(5)
+    action, log_prob = sample_action(policy, params, obs, key)
+    expected_action, expected = np_sample(params, obs, jax.random.normal(key, (256, ACT)))
+    assert expected.max() > 30  # beyond what a capped correction reaches (about -6 + 2 x 13.8 here)
+    np.testing.assert_allclose(log_prob, expected, rtol=1e-5, atol=1e-3)
+    np.testing.assert_allclose(action, expected_action, atol=1e-6)
 
 
 def np_normal(key, shape):
