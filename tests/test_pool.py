@@ -60,7 +60,7 @@ def test_killed_worker_is_restarted_and_its_share_rerun(ray_session, genotypes):
     under way (it has spent a third of a clean share's CPU time on this batch), and the batch comes back
     as the clean one."""
     key = jax.random.PRNGKey(12)
-    with EvaluatorPool(CONFIG, num_workers=2, max_restarts=1) as pool:
+    with EvaluatorPool(CONFIG, num_workers=2, cpus_per_worker=0, max_restarts=1) as pool:  # beside the module's
         pool.warmup(B)
         victim = pool.worker_pids()[0]
         before = _cpu_seconds(victim)

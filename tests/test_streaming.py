@@ -1,0 +1,86 @@
+"""The streaming evaluator: episodes streamed through fewer slots than policies, refilled as they end,
+give the fixed-batch rollout's results and transitions, episode by episode."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+from test_rollout import MIXED_PICKS, T_MIXED
+
+from evaluators.rollout import EvaluatorConfig, build_evaluator, policy_keys
+from evaluators.streaming import StreamingEvaluator
+
+SLOTS, CHUNK = 3, 7  # 6 episodes through 3 slots, in chunks that do not divide T = 50
+
+
+@pytest.fixture(scope="module")
+def walker():
+    """The walker2d policies of test_rollout whose episodes end after 7, 6, 11, 36, 50 and 50 steps."""
+    evaluator = build_evaluator(EvaluatorConfig("walker2d_uni", episode_length=T_MIXED))
+    picks, scales = (np.array(x) for x in zip(*MIXED_PICKS))
+    genotypes = np.asarray(evaluator.policy.init_genotypes(jax.random.PRNGKey(1), 48))[picks]
+    genotypes = (genotypes * scales[:, None]).astype(np.float32)
+    keys = policy_keys(jax.random.PRNGKey(11), 48)[picks]
+    streaming = StreamingEvaluator(evaluator.task, evaluator.policy, T_MIXED, SLOTS, CHUNK)
+    return evaluator, streaming, genotypes, keys
+
+
+def _episodes_from_rows(streamed, n: int, horizon: int, obs_size: int) -> dict[str, np.ndarray]:
+    """The chunks' rows put back into [n, T] episodes by their (episode, step) tags, and how often each
+    step was seen."""
+    out = {"obs": np.zeros((n, horizon + 1, obs_size), np.float32), "seen": np.zeros((n, horizon), int)}
+    for rows, episode in streamed.rows:
+        tagged = episode >= 0
+        ids, steps = episode[tagged], rows.step[tagged]
+        for name in ("actions", "rewards", "terminations", "truncations"):
+            values = getattr(rows, name)
+            out.setdefault(name, np.zeros((n, horizon) + values.shape[2:], values.dtype))[ids, steps] = values[tagged]
+        out["obs"][ids, steps] = rows.obs[tagged]
+        out["obs"][ids, steps + 1] = rows.next_obs[tagged]
+        np.add.at(out["seen"], (ids, steps), 1)
+    return out
+
+
+def test_streamed_episodes_are_the_fixed_batch_rollouts(walker):
+    evaluator, streaming, genotypes, keys = walker
+    fixed, transitions = jax.device_get(evaluator(genotypes, keys))
+    lengths = fixed.episode_lengths
+    assert sorted(lengths.tolist()) == [6, 7, 11, 36, 50, 50]
+    # Longest first: shorter episodes then start in slots a longer one used, which must start clean.
+    order = np.argsort(-lengths, kind="stable")
+    genotypes, keys, lengths = genotypes[order], keys[order], lengths[order]
+    fixed, transitions = jax.tree.map(lambda x: x[order], (fixed, transitions))
+    streamed = streaming.evaluate(genotypes, keys)
+    np.testing.assert_array_equal(streamed.evaluation.episode_lengths, lengths)
+    np.testing.assert_allclose(streamed.evaluation.fitness, fixed.fitness, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(streamed.evaluation.descriptors, fixed.descriptors, atol=1e-6)
+
+    episodes = _episodes_from_rows(streamed, len(genotypes), T_MIXED, evaluator.task.obs_size)
+    np.testing.assert_array_equal(episodes["seen"], transitions.valid.astype(int))  # each step of each episode once
+    np.testing.assert_array_equal(episodes["terminations"], transitions.terminations)
+    np.testing.assert_array_equal(episodes["truncations"], transitions.truncations)
+    np.testing.assert_allclose(episodes["rewards"], transitions.rewards, rtol=1e-3, atol=1e-3)
+    np.testing.assert_allclose(episodes["actions"], transitions.actions, rtol=1e-3, atol=1e-3)
+    np.testing.assert_allclose(episodes["obs"], transitions.obs, rtol=1e-3, atol=1e-3)
+
+    # A fallen episode freed its slot at once: fewer slot-steps than the fixed [6, 50] rollout's 300
+    assert streamed.env_steps == lengths.sum() and streamed.slot_steps == streamed.chunks * CHUNK * SLOTS < 6 * T_MIXED
+
+
+def test_slots_are_reused_across_calls_and_the_order_of_the_batch_does_not_matter(walker):
+    evaluator, streaming, genotypes, keys = walker
+    first = streaming.evaluate(genotypes, keys, keep_rows=False)
+    order = np.array([5, 3, 1, 0, 2, 4])
+    again = streaming.evaluate(genotypes[order], keys[order], keep_rows=False)
+    assert not again.rows
+    np.testing.assert_array_equal(again.evaluation.episode_lengths, first.evaluation.episode_lengths[order])
+    np.testing.assert_allclose(again.evaluation.fitness, first.evaluation.fitness[order], rtol=1e-4, atol=1e-4)
+
+
+def test_bad_batches_are_refused(walker):
+    _, streaming, genotypes, keys = walker
+    with pytest.raises(ValueError, match=r"genotypes must be float32 of shape \[B, \d+\], got float32 \[6, 10\]"):
+        streaming.evaluate(genotypes[:, :10], keys)
+    with pytest.raises(ValueError, match=r"keys must be uint32 of shape \[6, 2\], got uint32 \[5, 2\]"):
+        streaming.evaluate(genotypes, keys[:5])
