@@ -3,12 +3,19 @@ give the fixed-batch rollout's results and transitions, episode by episode."""
 
 from __future__ import annotations
 
+import os
+import signal
+import threading
+import time
+
 import jax
 import numpy as np
+import psutil
 import pytest
 from test_rollout import MIXED_PICKS, T_MIXED
 
 from evaluators.rollout import EvaluatorConfig, build_evaluator, policy_keys
+from evaluators.stream_pool import StreamingPool
 from evaluators.streaming import StreamingEvaluator
 
 SLOTS, CHUNK = 3, 7  # 6 episodes through 3 slots, in chunks that do not divide T = 50
@@ -84,3 +91,46 @@ def test_bad_batches_are_refused(walker):
         streaming.evaluate(genotypes[:, :10], keys)
     with pytest.raises(ValueError, match=r"keys must be uint32 of shape \[6, 2\], got uint32 \[5, 2\]"):
         streaming.evaluate(genotypes, keys[:5])
+
+
+def _cpu_seconds(pid: int) -> float:
+    times = psutil.Process(pid).cpu_times()
+    return times.user + times.system
+
+
+def test_a_worker_killed_mid_chunk_loses_no_submitted_episode(ray_session, walker):
+    """The six walker episodes through a streaming worker of 3 slots, killed with SIGKILL once it is busy
+    with a poll: every episode still finishes exactly once, with the fixed rollout's result."""
+    evaluator, _, genotypes, keys = walker
+    fixed, _ = jax.device_get(evaluator(genotypes, keys))
+    config = EvaluatorConfig("walker2d_uni", episode_length=T_MIXED)
+    with StreamingPool(config, num_workers=1, num_slots=SLOTS, chunk_steps=CHUNK, cpus_per_worker=0) as pool:
+        pool.compile()
+        ids = np.arange(100, 106)  # any unique ids
+        pool.submit(ids, genotypes, keys)
+        finished, rows = pool.poll(chunks=1)
+        seen = [finished]
+        victim = pool.worker_pids()[0]
+        outcome, start = {}, _cpu_seconds(victim)
+        poller = threading.Thread(target=lambda: outcome.setdefault("poll", pool.poll(chunks=4)), daemon=True)
+        poller.start()
+        deadline = time.monotonic() + 120
+        while _cpu_seconds(victim) - start < 0.2:  # the worker is computing the poll's chunks
+            assert poller.is_alive() and time.monotonic() < deadline, "the poll ended before the kill"
+            time.sleep(0.005)
+        os.kill(victim, signal.SIGKILL)
+        poller.join(timeout=120)
+        assert not poller.is_alive() and pool.restarts == 1
+        seen.append(outcome["poll"][0])
+        while pool.outstanding:
+            seen.append(pool.poll(chunks=4)[0])
+        assert pool.worker_pids()[0] != victim
+    done = np.concatenate([f.ids for f in seen])
+    assert sorted(done.tolist()) == ids.tolist()  # each exactly once
+    lengths = np.concatenate([f.episode_lengths for f in seen])
+    fitness = np.concatenate([f.fitness for f in seen])
+    np.testing.assert_array_equal(lengths, fixed.episode_lengths[done - 100])
+    np.testing.assert_allclose(fitness, fixed.fitness[done - 100], rtol=1e-4, atol=1e-4)
+    first_rows = ray_session.get(rows[0])  # by reference: [chunks x N x C] rows, `valid` where a step ran
+    assert first_rows.obs.shape == (SLOTS * CHUNK, evaluator.task.obs_size)
+    assert first_rows.valid.sum() == sum(min(n, CHUNK) for n in fixed.episode_lengths[:SLOTS])
