@@ -3,9 +3,11 @@
     python -m benchmarks.streaming --tasks ant_uni humanoid_uni --slots 128 1024 4096 --chunk 25 \
         --episode-length 1000 --out benchmarks/results/streaming.json
 
-For each task and N: random policies (an early generation's: humanoids fall within tens of steps), a
-warm-up stream of N of them, then a timed stream of max(2N, 512); beside it the fixed rollout of the same
-policies in batches of 128 and of N. A record is written after each configuration, and configurations
+For each task and N: random policies (an early generation's: they fall within tens of steps), a warm-up
+stream of N of them, then a timed stream of max(2N, 512) (`evaluations_per_s`: the whole finite batch,
+its drain included) and the rate while the queue still feeds every free slot (`steady_evaluations_per_s`,
+what a continuous pipeline would see); beside them the fixed rollout of the same policies in batches of
+128 and of N. A record is written after each configuration, and configurations
 past `--deadline` seconds are left out (so a device call always returns what it measured).
 """
 
@@ -30,6 +32,19 @@ def fixed_seconds(evaluator, genotypes: np.ndarray, keys: np.ndarray, batch_size
     return time.perf_counter() - start
 
 
+def steady_rate(streaming, genotypes: np.ndarray, keys: np.ndarray) -> float:
+    """Evaluations/s while the queue still feeds every free slot: a continuous stream's rate, without the
+    drain at the end of a finite batch (where the last, longest episodes run in otherwise idle slots)."""
+    streaming.submit(np.arange(len(genotypes)), genotypes, keys)
+    start = last = time.perf_counter()
+    finished = 0
+    while streaming.queued or streaming.running:
+        done, _, _ = streaming.advance()
+        if streaming.queued:
+            finished, last = finished + len(done.ids), time.perf_counter()
+    return finished / (last - start) if last > start else float("nan")
+
+
 def bench(task_name: str, slots: int, chunk: int, episode_length: int, with_rows: bool) -> dict:
     from evaluators.rollout import EvaluatorConfig, build_evaluator, policy_keys
     from evaluators.streaming import StreamingEvaluator
@@ -41,6 +56,7 @@ def bench(task_name: str, slots: int, chunk: int, episode_length: int, with_rows
     n = max(2 * slots, 512)
     genotypes = np.asarray(evaluator.policy.init_genotypes(jax.random.PRNGKey(0), n + slots))
     keys = policy_keys(jax.random.PRNGKey(1), n + slots)
+    print(f"{task_name} N={slots}: chunk compiled in {compile_s:.1f} s", file=sys.stderr, flush=True)
     streaming.evaluate(genotypes[n:], keys[n:], keep_rows=False)  # warm-up
     start = time.perf_counter()
     out = streaming.evaluate(genotypes[:n], keys[:n], keep_rows=False)
@@ -48,7 +64,9 @@ def bench(task_name: str, slots: int, chunk: int, episode_length: int, with_rows
     record = {"task": task_name, "slots": slots, "chunk": chunk, "episode_length": episode_length,
               "policies": n, "seconds": seconds, "evaluations_per_s": n / seconds, "compile_seconds": compile_s,
               "chunks": out.chunks, "mean_episode_length": float(np.mean(out.evaluation.episode_lengths)),
-              "slot_occupancy": out.env_steps / out.slot_steps, "substep_unroll": evaluator.substep_unroll}
+              "slot_occupancy": out.env_steps / out.slot_steps, "substep_unroll": evaluator.substep_unroll,
+              "steady_evaluations_per_s": steady_rate(streaming, genotypes[:n], keys[:n])}
+    print(record, file=sys.stderr, flush=True)
     if with_rows:  # the chunks' transitions brought to the host as well
         start = time.perf_counter()
         streaming.evaluate(genotypes[:n], keys[:n], keep_rows=True)
