@@ -426,6 +426,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the result as JSON instead of tables")
     p.set_defaults(func=_lazy("services.run.compare:command"))
 
+    p = sub.add_parser("profile", help="where a run's time went: seconds per phase, idle services, staleness",
+                       description="From a run's metrics rows: the seconds of each phase of its generations (total, "
+                                   "share, median per generation), how much of the run each service idled, the "
+                                   "evaluations per second, and the staleness of its offspring.")
+    p.add_argument("run_dir", metavar="RUN_DIR")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.set_defaults(func=_lazy("services.run.profile:command"))
+
     p = sub.add_parser("replay", help="roll out one elite of an archive; print its return and descriptor, "
                        "optionally render a GIF",
                        description="Roll out one elite (the best by default) of a run's archive or of an archive "

@@ -319,6 +319,27 @@ def test_checkpoint_then_restore_brings_the_learner_back_bit_for_bit(ray_session
         services.close()
 
 
+@pytest.mark.parametrize("preset", ["pga-me-td3", "sac"])
+def test_profile_adds_up_the_phases_of_the_metrics_rows(runs, capsys, preset, tmp_path):
+    from services.cli import main
+
+    _, summary, rows = runs[preset, "ant_uni"]
+    assert main(["profile", summary["run_dir"], "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    total = sum(r["time_generation"] for r in rows)
+    assert result["seconds"] == pytest.approx(total) and result["evaluations"] == rows[-1]["evaluations"]
+    phases = result["phases"]
+    busy = "train" if preset == "sac" else "evaluate"
+    assert phases[busy]["seconds"] == pytest.approx(sum(r[f"time_{busy}"] for r in rows))
+    assert phases[busy]["median_per_generation"] == pytest.approx(np.median([r[f"time_{busy}"] for r in rows]))
+    assert sum(p["seconds"] for p in phases.values()) == pytest.approx(total)
+    assert result["idle_share"]["evaluators"] == pytest.approx(1 - phases["evaluate"]["share"])
+    assert result["staleness"] == {"p50": 0.0, "max": 0.0}
+    assert main(["profile", summary["run_dir"]]) == 0
+    assert f"sync: {GENERATIONS} generations, {GENERATIONS * B} evaluations" in capsys.readouterr().out
+    assert main(["profile", str(tmp_path)]) == 1 and "not a run directory" in capsys.readouterr().err
+
+
 def test_run_dir_is_not_overwritten(runs):
     config, summary, _ = runs["map-elites", "ant_uni"]
     with pytest.raises(FileExistsError, match="gacqd resume"):
