@@ -33,14 +33,19 @@ def ant():
     return evaluator, genotypes, policy_keys(jax.random.PRNGKey(7), B)
 
 
-@pytest.fixture(scope="module")
-def mixed_walker():
-    """walker2d_uni episodes that end at different steps mid-episode, one that recovers after its fall."""
+def mixed_walker_batch() -> tuple[BatchEvaluator, np.ndarray, np.ndarray]:
+    """The walker2d_uni evaluator, and the MIXED_PICKS policies and keys (episodes of 6 to 50 steps)."""
     evaluator = build_evaluator(EvaluatorConfig("walker2d_uni", episode_length=T_MIXED))
     picks, scales = (np.array(x) for x in zip(*MIXED_PICKS))
     genotypes = np.asarray(evaluator.policy.init_genotypes(jax.random.PRNGKey(1), 48))[picks]
     genotypes = (genotypes * scales[:, None]).astype(np.float32)
     return evaluator, genotypes, policy_keys(jax.random.PRNGKey(11), 48)[picks]
+
+
+@pytest.fixture(scope="module")
+def mixed_walker():
+    """walker2d_uni episodes that end at different steps mid-episode, one that recovers after its fall."""
+    return mixed_walker_batch()
 
 
 @functools.lru_cache(maxsize=None)

@@ -12,9 +12,9 @@ import jax
 import numpy as np
 import psutil
 import pytest
-from test_rollout import MIXED_PICKS, T_MIXED
+from test_rollout import T_MIXED, mixed_walker_batch
 
-from evaluators.rollout import EvaluatorConfig, build_evaluator, policy_keys
+from evaluators.rollout import EvaluatorConfig
 from evaluators.stream_pool import StreamingPool
 from evaluators.streaming import StreamingEvaluator
 
@@ -24,11 +24,7 @@ SLOTS, CHUNK = 3, 7  # 6 episodes through 3 slots, in chunks that do not divide 
 @pytest.fixture(scope="module")
 def walker():
     """The walker2d policies of test_rollout whose episodes end after 7, 6, 11, 36, 50 and 50 steps."""
-    evaluator = build_evaluator(EvaluatorConfig("walker2d_uni", episode_length=T_MIXED))
-    picks, scales = (np.array(x) for x in zip(*MIXED_PICKS))
-    genotypes = np.asarray(evaluator.policy.init_genotypes(jax.random.PRNGKey(1), 48))[picks]
-    genotypes = (genotypes * scales[:, None]).astype(np.float32)
-    keys = policy_keys(jax.random.PRNGKey(11), 48)[picks]
+    evaluator, genotypes, keys = mixed_walker_batch()
     streaming = StreamingEvaluator(evaluator.task, evaluator.policy, T_MIXED, SLOTS, CHUNK)
     return evaluator, streaming, genotypes, keys
 
