@@ -91,7 +91,8 @@ class Learner:
                                               unroll=c.unroll)
             ac, actor_metrics = jax.lax.scan(lambda ac, xs: self.algorithm.update_actor(ac, *xs), ac,
                                              (actor_batches, jax.random.split(k_actor, actor_steps)))
-            return ac, {k: jnp.mean(v) for k, v in {**critic_metrics, **actor_metrics}.items()}
+            steps = {**(critic_metrics if critic_steps else {}), **(actor_metrics if actor_steps else {})}
+            return ac, {k: jnp.mean(v) for k, v in steps.items()}  # the losses of the steps that ran
 
         key, k_loops = jax.random.split(state.key)
 

@@ -512,7 +512,9 @@ def test_train_takes_num_loops_times_critic_and_actor_steps(algorithm, loops, cr
         names = ("critic_opt", "actor_opt") + (("alpha_opt",) if algorithm == "sac" else ())
         return {name: int(adam_state(getattr(ac, name)).count) for name in names}
 
-    state, _ = learner.train(state)
+    state, metrics = learner.train(state)
+    assert ("critic_loss" in metrics) == (critic_steps > 0) and ("actor_loss" in metrics) == (actor_steps > 0)
+    assert all(np.isfinite(v) for v in jax.device_get(metrics).values())  # no mean over steps that did not run
     expected = {"critic_opt": loops * critic_steps, "actor_opt": loops * actor_steps}
     if algorithm == "sac":
         expected["alpha_opt"] = loops * actor_steps  # the temperature steps with the actor
