@@ -468,7 +468,7 @@ def _start_ray_head(attempts: int = 3) -> tuple[subprocess.Popen, int]:
                                 env=env, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         deadline = time.monotonic() + 120
         while head.poll() is None and time.monotonic() < deadline:
-            names = {proc.name() for proc, _ in listening_sockets(psutil.Process(head.pid))}
+            names = {listener.name for listener in listening_sockets(psutil.Process(head.pid))}
             if any("gcs_server" in n for n in names) and any("raylet" in n for n in names):
                 return head, port
             time.sleep(0.1)
