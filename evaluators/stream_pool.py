@@ -2,7 +2,9 @@
 
     pool = StreamingPool(config, num_workers=W, num_slots=N, chunk_steps=C)
     pool.submit(ids, genotypes, keys)      # queued on the least loaded worker
-    finished, rows = pool.poll(chunks=4)   # every worker advances up to 4 chunks; the episodes that ended
+    finished, rows = pool.poll(chunks=4)   # every busy worker advances 4 chunks; the episodes that ended
+    calls = pool.start(chunks=4)           # the same in two halves, so the caller works while they run:
+    finished, rows = pool.collect(calls)
 
 `rows` are Ray object references to each worker's transitions (`StreamRows`, a fixed shape per worker, so
 the learner compiles its `add` once), never fetched by the caller. The pool keeps every submitted episode
@@ -133,11 +135,19 @@ class StreamingPool:
         self._held[w].update({int(i): (g, k) for i, g, k in zip(ids, genotypes, keys)})
         return self._workers[w].submit.remote(ids, genotypes, keys)
 
-    def poll(self, chunks: int = 1) -> tuple[Finished, list[ray.ObjectRef]]:
-        """Advance every worker that holds episodes by `chunks` chunks; the episodes that ended (in no
-        particular order) and the rows' object references. A worker found dead is given its episodes again."""
-        busy = [w for w, held in enumerate(self._held) if held]
-        calls = {w: self._workers[w].advance.remote(chunks) for w in busy}
+    @property
+    def capacity(self) -> int:
+        """Episode slots over all workers."""
+        return len(self._workers) * self.num_slots
+
+    def start(self, chunks: int = 1) -> dict[int, tuple[ray.ObjectRef, ray.ObjectRef]]:
+        """Have every worker that holds episodes advance `chunks` chunks, without waiting: pass what it
+        returns to `collect`. Episodes submitted meanwhile join the worker's queue for its next advance."""
+        return {w: self._workers[w].advance.remote(chunks) for w, held in enumerate(self._held) if held}
+
+    def collect(self, calls: dict[int, tuple[ray.ObjectRef, ray.ObjectRef]]) -> tuple[Finished, list[ray.ObjectRef]]:
+        """Wait for a `start`'s advances: the episodes that ended (in no particular order) and the rows'
+        object references. A worker found dead is restarted and given its unfinished episodes again."""
         finished, rows = [], []
         for w, (finished_ref, rows_ref) in calls.items():
             try:
@@ -154,6 +164,10 @@ class StreamingPool:
             return Finished(np.zeros(0, np.int64), np.zeros(0, np.float32), np.zeros((0, d), np.float32),
                             np.zeros(0, np.int32)), rows
         return Finished(*(np.concatenate(field) for field in zip(*finished))), rows
+
+    def poll(self, chunks: int = 1) -> tuple[Finished, list[ray.ObjectRef]]:
+        """`collect(start(chunks))`: advance the busy workers and wait for them."""
+        return self.collect(self.start(chunks))
 
     def _restart(self, w: int, err: Exception) -> None:
         held = self._held[w]

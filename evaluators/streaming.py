@@ -172,9 +172,13 @@ class StreamingEvaluator:
         return int(np.sum(self._episode_of >= 0))
 
     def compile(self) -> float:
-        """Compile the chunk (or load it from the persistent cache) without running it; the seconds taken."""
+        """Compile the chunk (or load it from the persistent cache) by running it once on the idle slots
+        (which start no episode and hand nothing back); the seconds taken."""
+        if self._queue or self.running:
+            raise RuntimeError("compile runs a chunk on idle slots: call it before submitting episodes")
         start = time.perf_counter()
-        self._chunk.lower(self._slots, np.zeros(self.num_slots, bool), self._no_genotypes, self._no_keys).compile()
+        self._slots = jax.block_until_ready(
+            self._chunk(self._slots, np.zeros(self.num_slots, bool), self._no_genotypes, self._no_keys)[0])
         return time.perf_counter() - start
 
     def submit(self, ids, genotypes, keys) -> None:

@@ -13,7 +13,7 @@ import jax
 import numpy as np
 
 from learner.gac import Learner, LearnerConfig, LearnerState
-from learner.replay import batch_from_transitions
+from learner.replay import batch_from_rows, batch_from_transitions
 
 
 class LearnerService:
@@ -26,13 +26,15 @@ class LearnerService:
         self.transitions_added = 0
 
     def add(self, transitions: list[Any]) -> int:
-        """Add evaluator `Transitions` (objects or Ray object references); returns the valid rows added."""
+        """Add evaluator `Transitions` ([B, T] steps of a fixed rollout) or streaming `StreamRows` (flat rows),
+        objects or Ray object references; returns the valid rows added."""
         import ray
 
         parts = [ray.get(t) if isinstance(t, ray.ObjectRef) else t for t in transitions]
         added = 0
         for part in parts:
-            batch, valid = batch_from_transitions(jax.device_put(part))
+            rows = jax.device_put(part)
+            batch, valid = batch_from_rows(rows) if hasattr(part, "next_obs") else batch_from_transitions(rows)
             self._state = self.learner.add(self._state, batch, valid)
             added += int(np.sum(part.valid))
         self.transitions_added += added
@@ -49,13 +51,13 @@ class LearnerService:
         metrics["train_seconds"] = time.perf_counter() - start
         return metrics
 
-    def compile(self, num_parents: int) -> float:
-        """Compile `train()` and `vary()` of `num_parents` parents (or load them from the persistent cache)
+    def compile(self, *num_parents: int) -> float:
+        """Compile `train()` and `vary()` of each number of parents (or load them from the persistent cache)
         without running them, so the first generation starts at full speed; returns the seconds taken."""
         start = time.perf_counter()
         self.learner.train.lower(self._state, None).compile()
-        if num_parents:
-            parents = jax.ShapeDtypeStruct((num_parents, self.learner.policy.genotype_size), np.float32)
+        for n in sorted(set(num_parents) - {0}):
+            parents = jax.ShapeDtypeStruct((n, self.learner.policy.genotype_size), np.float32)
             self.learner.vary.lower(self._state, parents, jax.ShapeDtypeStruct((2,), np.uint32)).compile()
         return time.perf_counter() - start
 

@@ -137,14 +137,19 @@ def test_every_key_can_be_set_to_another_value_alone():
     config = cfg.RunConfig()
     before = dict(cfg.keys(config))
     for key, value in before.items():
-        if key == "pipeline":  # one value allowed so far: another is refused by name
-            with pytest.raises(cfg.ConfigError, match=r"pipeline must be one of \['sync'\]"):
-                cfg.override(config, key, '"async"')
-            continue
-        literal, expected = _other_value(key, value)
+        literal, expected = ('"async"', "async") if key == "pipeline" else _other_value(key, value)
         after = dict(cfg.keys(cfg.override(config, key, literal)))
         assert after[key] == expected != value, key
         assert {k for k in before if after[k] != before[k]} == {key}, key
+
+
+def test_pipeline_values_are_checked_by_name():
+    with pytest.raises(cfg.ConfigError, match=r"pipeline must be one of \['sync', 'async'\]"):
+        cfg.override(cfg.RunConfig(), "pipeline", '"streaming"')
+    with pytest.raises(cfg.ConfigError, match="pipeline must be 'sync' for single-policy runs"):
+        cfg.resolve("td3", ["pipeline=async"])
+    with pytest.raises(cfg.ConfigError, match="slots must be >= 1"):
+        cfg.override(cfg.RunConfig(), "evaluation.slots", "0")
 
 
 def test_string_keys_take_a_bare_value():

@@ -18,6 +18,7 @@ import numpy as np
 import psutil
 import pytest
 from PIL import Image
+from processes import gacqd, kill_tree
 from sockets import assert_loopback_only, listening_sockets
 
 from archive_store.archive import ORIGINS
@@ -254,7 +255,7 @@ def test_killed_between_the_checkpoint_and_the_metrics_row_the_row_is_kept(ray_s
         assert proc.poll() is None, proc.stdout.read()
         assert time.monotonic() < deadline, "the run never reached generation 1's metrics row"
         time.sleep(0.05)
-    _kill_tree(proc)
+    kill_tree(proc)
     run = RunDirectory(run_dir)
     assert [r["generation"] for r in run.rows()] == [0] and run.load_checkpoint()[0]["generation"] == 2
     _resume_and_check_every_row(run_dir, 3)
@@ -334,7 +335,7 @@ def test_profile_adds_up_the_phases_of_the_metrics_rows(runs, capsys, preset, tm
     assert phases[busy]["median_per_generation"] == pytest.approx(np.median([r[f"time_{busy}"] for r in rows]))
     assert sum(p["seconds"] for p in phases.values()) == pytest.approx(total)
     assert result["idle_share"]["evaluators"] == pytest.approx(1 - phases["evaluate"]["share"])
-    assert result["staleness"] == {"p50": 0.0, "max": 0.0}
+    assert result["staleness"] == {"archive": {"p50": 0.0, "max": 0.0}, "learner": {"p50": 0.0, "max": 0.0}}
     assert main(["profile", summary["run_dir"]]) == 0
     assert f"sync: {GENERATIONS} generations, {GENERATIONS * B} evaluations" in capsys.readouterr().out
     assert main(["profile", str(tmp_path)]) == 1 and "not a run directory" in capsys.readouterr().err
@@ -364,15 +365,11 @@ def test_run_against_a_remote_archive_service(runs, tmp_path):
         server.stop()
 
 
-def _gacqd(*args: str) -> list[str]:
-    return [sys.executable, "-m", "services.cli", *args]
-
-
 def test_archive_serve_makes_the_archive_a_preset_needs(runs, tmp_path):
     """`gacqd archive serve --preset pga-me-sac`: Gaussian-head [64, 64] policies evaluated stochastically,
     so a SAC run can use it and a TD3 run is refused."""
     settings = [a for s in TINY for a in ("--set", s)]
-    proc = subprocess.Popen(_gacqd("archive", "serve", "--preset", "pga-me-sac", "--dir", str(tmp_path / "served"),
+    proc = subprocess.Popen(gacqd("archive", "serve", "--preset", "pga-me-sac", "--dir", str(tmp_path / "served"),
                                    "--port", "0", "--token", "secret", *settings),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -396,7 +393,7 @@ def test_kill_9_then_resume_loses_at_most_the_generation_in_flight(runs, tmp_pat
     run_dir = str(tmp_path / "killed")
     generations = 6
     settings = [a for s in TINY + ["checkpoint.replay_every=2"] if not s.startswith("budget.") for a in ("--set", s)]
-    command = _gacqd("run", "--preset", "pga-me-td3", "--task", "ant_uni", "--generations", str(generations),
+    command = gacqd("run", "--preset", "pga-me-td3", "--task", "ant_uni", "--generations", str(generations),
                      "--run-dir", run_dir, "--quiet", *settings)
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen(command, env=env, start_new_session=True, stdout=subprocess.PIPE,
@@ -407,13 +404,13 @@ def test_kill_9_then_resume_loses_at_most_the_generation_in_flight(runs, tmp_pat
         assert proc.poll() is None, proc.stdout.read()
         assert time.monotonic() < deadline, "the run made no progress"
         time.sleep(0.05)
-    _kill_tree(proc)  # the run's own processes (driver, Ray's, workers), by id
+    kill_tree(proc)  # the run's own processes (driver, Ray's, workers), by id
     before = run.rows()
     checkpoint_at = RunDirectory(run_dir).load_checkpoint()[0]["generation"]
     config_before = open(os.path.join(run_dir, "config.toml")).read()
     assert 3 <= len(before) < generations
 
-    resumed = subprocess.run(_gacqd("resume", run_dir, "--quiet"), env=env, capture_output=True, text=True,
+    resumed = subprocess.run(gacqd("resume", run_dir, "--quiet"), env=env, capture_output=True, text=True,
                              timeout=600)
     assert resumed.returncode == 0, resumed.stdout + resumed.stderr
     after = run.rows()
@@ -435,24 +432,6 @@ def test_kill_9_then_resume_loses_at_most_the_generation_in_flight(runs, tmp_pat
     store.close()
 
 
-def _kill_tree(proc: subprocess.Popen) -> None:
-    """SIGKILL a process this test started and all its descendants, by their ids, and wait for them."""
-    tree = [proc.pid] + [c.pid for c in psutil.Process(proc.pid).children(recursive=True)]
-    for pid in tree:
-        try:
-            os.kill(pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
-    proc.wait(timeout=30)
-    alive = []
-    for pid in tree:
-        try:
-            alive.append(psutil.Process(pid))
-        except psutil.NoSuchProcess:
-            pass
-    psutil.wait_procs(alive, timeout=30)
-
-
 def _start_ray_head(attempts: int = 3) -> tuple[subprocess.Popen, int]:
     """A loopback Ray head (`ray start --head --block`) on a free port, returned once its GCS server and raylet
     listen. The port is free when chosen but may be taken before Ray binds it: then the head exits, and
@@ -472,7 +451,7 @@ def _start_ray_head(attempts: int = 3) -> tuple[subprocess.Popen, int]:
             if any("gcs_server" in n for n in names) and any("raylet" in n for n in names):
                 return head, port
             time.sleep(0.1)
-        _kill_tree(head)
+        kill_tree(head)
     raise AssertionError(f"no Ray head came up in {attempts} attempts")
 
 
@@ -481,7 +460,7 @@ def test_run_joins_a_ray_cluster_by_address(tmp_path):
     head, port = _start_ray_head()
     try:
         settings = [a for s in TINY if not s.startswith("budget.") for a in ("--set", s)]
-        result = subprocess.run(_gacqd("run", "--preset", "pga-me-td3", "--generations", "2", "--address",
+        result = subprocess.run(gacqd("run", "--preset", "pga-me-td3", "--generations", "2", "--address",
                                        f"127.0.0.1:{port}", "--run-dir", str(tmp_path / "run"), "--quiet", *settings),
                                 capture_output=True, text=True, timeout=600)  # joins loopback by itself
         assert result.returncode == 0, result.stdout + result.stderr
@@ -489,23 +468,23 @@ def test_run_joins_a_ray_cluster_by_address(tmp_path):
         names = assert_loopback_only(psutil.Process(head.pid))
         assert any("gcs_server" in n for n in names), names
     finally:
-        _kill_tree(head)
+        kill_tree(head)
 
 
 def test_resume_refuses_a_directory_without_a_run(tmp_path):
-    result = subprocess.run(_gacqd("resume", str(tmp_path)), capture_output=True, text=True, timeout=120)
+    result = subprocess.run(gacqd("resume", str(tmp_path)), capture_output=True, text=True, timeout=120)
     assert result.returncode != 0 and "not a run directory" in result.stderr
 
 
 def test_run_cli_lists_presets_and_rejects_bad_overrides():
-    listed = subprocess.run(_gacqd("run", "--list-presets"), capture_output=True, text=True, timeout=120)
+    listed = subprocess.run(gacqd("run", "--list-presets"), capture_output=True, text=True, timeout=120)
     assert listed.returncode == 0
     assert [line.split()[0] for line in listed.stdout.splitlines()] == cfg.preset_names()
-    shown = subprocess.run(_gacqd("run", "--preset", "pga-me-sac", "--set", "task.episode_length=10", "--set",
+    shown = subprocess.run(gacqd("run", "--preset", "pga-me-sac", "--set", "task.episode_length=10", "--set",
                                   "batch_size=8", "--show-config"), capture_output=True, text=True, timeout=120)
     assert shown.returncode == 0
     parsed = cfg.from_dict(cfg.RunConfig, __import__("tomllib").loads(shown.stdout))
     assert (parsed.task.episode_length, parsed.batch_size, parsed.learner.actor_critic.algorithm) == (10, 8, "sac")
-    bad = subprocess.run(_gacqd("run", "--preset", "pga-me-td3", "--set", "learner.critic_stepz=3"),
+    bad = subprocess.run(gacqd("run", "--preset", "pga-me-td3", "--set", "learner.critic_stepz=3"),
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode != 0 and "unknown key 'learner.critic_stepz'" in bad.stderr

@@ -108,10 +108,10 @@ def test_a_worker_killed_mid_chunk_loses_no_submitted_episode(ray_session, walke
         seen = [finished]
         victim = pool.worker_pids()[0]
         outcome, start = {}, _cpu_seconds(victim)
-        poller = threading.Thread(target=lambda: outcome.setdefault("poll", pool.poll(chunks=4)), daemon=True)
+        poller = threading.Thread(target=lambda: outcome.setdefault("poll", pool.poll(chunks=80)), daemon=True)
         poller.start()
         deadline = time.monotonic() + 120
-        while _cpu_seconds(victim) - start < 0.2:  # the worker is computing the poll's chunks
+        while _cpu_seconds(victim) - start < 0.1:  # the worker is computing the poll's chunks (80: ~1 s)
             assert poller.is_alive() and time.monotonic() < deadline, "the poll ended before the kill"
             time.sleep(0.005)
         os.kill(victim, signal.SIGKILL)

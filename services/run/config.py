@@ -80,10 +80,15 @@ class EvaluationConfig:
     num_workers: int = 1  # evaluator actors; a generation's batch is split over them
     stochastic: bool = True  # Gaussian-head (SAC, DroQ) policies sample actions, as in the paper
     gpus_per_worker: float = -1.0  # -1: placed automatically (see services.run.coordinator.placement)
+    # the async pipeline's streaming evaluators (evaluators.streaming):
+    slots: int = 1024  # N: episode slots per worker, advanced together
+    chunk_steps: int = 25  # C: steps per compiled call; a finished episode's slot is refilled at the next
+    chunks_per_poll: int = 2  # chunks a worker runs per call, between which it refills slots from its queue
 
     def __post_init__(self) -> None:
-        if self.num_workers < 1:
-            raise ValueError(f"num_workers must be >= 1, got {self.num_workers}")
+        for name in ("num_workers", "slots", "chunk_steps", "chunks_per_poll"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -122,7 +127,7 @@ class RunConfig:
     mode: Literal["gac", "single-policy"] = "gac"
     seed: int = 0
     batch_size: int = 128  # B: offspring per generation (single-policy: parallel environments)
-    pipeline: Literal["sync"] = "sync"
+    pipeline: Literal["sync", "async"] = "sync"  # async: streaming evaluators beside a training learner
     task: TaskConfig = TaskConfig()
     archive: ArchiveConfig = ArchiveConfig()
     variation: VariationConfig = VariationConfig()
@@ -139,6 +144,8 @@ class RunConfig:
             raise ValueError("batch_size must be >= 2 with a learner (one slot is the greedy actor)")
         if self.mode == "single-policy":
             self.single_policy.loops_per_env_step(self.batch_size)  # the update ratio fits B environments
+            if self.pipeline != "sync":
+                raise ValueError("pipeline must be 'sync' for single-policy runs (async is for the GAC loop)")
 
     @property
     def needs_learner(self) -> bool:

@@ -48,17 +48,19 @@ METRICS_COLUMNS = (
     "time_select", "time_vary", "time_train", "time_evaluate", "time_insert", "time_learn", "time_checkpoint",
     "time_generation", "env_steps", "env_steps_per_s", "learner_steps_per_s",
     "critic_loss", "actor_loss", "alpha", "train_return", "replay_size",
+    "staleness_p50", "staleness_max", "slot_occupancy", "learner_busy",  # async only
 )
 CHECKPOINT = "checkpoint.msgpack"
 REPLAY_CHECKPOINT = "replay.msgpack"
 REPLAY_TREE = jax.tree.structure(ReplayState(Batch(*[0] * 5), 0, 0))
 
 
-def batch_split(config: RunConfig) -> dict[str, int]:
-    """Offspring per origin for one generation (after the first): the actor takes one of the PG slots."""
+def batch_split(config: RunConfig, with_actor: bool = True) -> dict[str, int]:
+    """Offspring per origin for one generation (after the first): the actor takes one of the PG slots
+    (`with_actor=False`: a batch made from a learner state whose actor is in an earlier batch already)."""
     b = config.batch_size
     n_ga = int(round((1.0 - config.variation.p_pg) * b))
-    n_actor = 1 if config.variation.actor_injection and b - n_ga > 0 else 0
+    n_actor = 1 if config.variation.actor_injection and b - n_ga > 0 and with_actor else 0
     return {"ga": n_ga, "pg": b - n_ga - n_actor, "actor": n_actor}
 
 
@@ -79,6 +81,25 @@ def ga_iso_line(x: np.ndarray, y: np.ndarray, iso_sigma: float, line_sigma: floa
     iso = rng.standard_normal(x.shape, np.float32) * iso_sigma
     line = rng.standard_normal((len(x), 1), np.float32) * line_sigma
     return (x + iso + line * (y - x)).astype(np.float32)
+
+
+class Offspring:
+    """One batch of offspring by origin, parts of it still being made on the learner (Ray object refs)."""
+
+    def __init__(self, groups: dict[str, Any], parent_ids: dict[str, np.ndarray]):
+        self.groups, self.parent_ids = groups, parent_ids
+
+    @property
+    def pending(self) -> list[ray.ObjectRef]:
+        return [v for v in self.groups.values() if isinstance(v, ray.ObjectRef)]
+
+    def wait(self) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+        """(genotypes by origin, [n, 2] parent ids by origin), in the batch's order: ga, pg, actor."""
+        for origin, value in self.groups.items():
+            if isinstance(value, ray.ObjectRef):
+                genotypes = ray.get(value)
+                self.groups[origin] = genotypes[None] if origin == "actor" else genotypes
+        return self.groups, self.parent_ids
 
 
 class RunDirectory:
@@ -214,41 +235,13 @@ class Coordinator:
         return row
 
     def _qd_generation(self, g: int, lap: Callable[[str], None]) -> dict:
-        c = self.config
-        k_init, k_vary, k_eval = self._keys(g)
-        if g == 0:
-            groups = {"init": np.asarray(self._network.init_genotypes(k_init, c.batch_size))}
-            parent_ids = {"init": np.full((c.batch_size, 2), -1, np.int64)}
-            lap("select")
-            lap("vary")
-        else:
-            split = batch_split(c)
-            n_ga, n_pg = split["ga"], split["pg"]
-            n_parents = 2 * n_ga + n_pg
-            rng = self._rng(g)
-            selected = self.archive.select(n_parents, seed=int(rng.integers(2**62))) if n_parents else None
-            lap("select")
-            pg_ref = actor_ref = None
-            if n_pg:
-                pg_ref = self.learner.vary.remote(selected["genotypes"][2 * n_ga:], np.asarray(k_vary))
-            if split["actor"]:
-                actor_ref = self.learner.actor.remote()
-            groups, parent_ids = {}, {}
-            if n_ga:
-                x, y = selected["genotypes"][:n_ga], selected["genotypes"][n_ga:2 * n_ga]
-                groups["ga"] = ga_iso_line(x, y, c.variation.iso_sigma, c.variation.line_sigma, rng)
-                parent_ids["ga"] = np.stack([selected["ids"][:n_ga], selected["ids"][n_ga:2 * n_ga]], axis=1)
-            if n_pg:
-                groups["pg"] = ray.get(pg_ref)
-                parent_ids["pg"] = np.stack([selected["ids"][2 * n_ga:], np.full(n_pg, -1)], axis=1)
-            if actor_ref is not None:
-                groups["actor"] = ray.get(actor_ref)[None]
-                parent_ids["actor"] = np.full((1, 2), -1, np.int64)
-            lap("vary")
+        offspring = self.make_offspring(g, lap)
+        groups, parent_ids = offspring.wait()
+        lap("vary")
         genotypes = np.concatenate(list(groups.values())).astype(np.float32)
-        result = self.pool.evaluate(genotypes, k_eval)
+        result = self.pool.evaluate(genotypes, self._keys(g)[2])
         lap("evaluate")
-        row = self._insert(g, genotypes, groups, parent_ids, result)
+        row = self._insert(g, genotypes, groups, parent_ids, result.evaluation, result.keys, result.slots)
         lap("insert")
         row["env_steps"] = int(np.sum(result.evaluation.episode_lengths))
         if self.learner is not None:
@@ -257,17 +250,51 @@ class Coordinator:
         lap("learn")
         return row
 
-    def _insert(self, g: int, genotypes: np.ndarray, groups: dict, parent_ids: dict, result) -> dict:
+    def make_offspring(self, index: int, lap: Callable[[str], None] = lambda phase: None,
+                       with_actor: bool = True) -> Offspring:
+        """Batch `index`'s B offspring, from the archive and learner as they are now: B random policies for
+        batch 0; else parents selected (uniform over filled cells), GA iso+line here, and, without waiting,
+        PG variation and the greedy actor on the learner (its calls run after those sent before them)."""
+        c = self.config
+        k_init, k_vary, _ = self._keys(index)
+        if index == 0:
+            lap("select")
+            return Offspring({"init": np.asarray(self._network.init_genotypes(k_init, c.batch_size))},
+                             {"init": np.full((c.batch_size, 2), -1, np.int64)})
+        split = batch_split(c, with_actor)
+        n_ga, n_pg = split["ga"], split["pg"]
+        n_parents = 2 * n_ga + n_pg
+        rng = self._rng(index)
+        selected = self.archive.select(n_parents, seed=int(rng.integers(2**62))) if n_parents else None
+        lap("select")
+        groups, parent_ids = {}, {}
+        if n_ga:
+            x, y = selected["genotypes"][:n_ga], selected["genotypes"][n_ga:2 * n_ga]
+            groups["ga"] = ga_iso_line(x, y, c.variation.iso_sigma, c.variation.line_sigma, rng)
+            parent_ids["ga"] = np.stack([selected["ids"][:n_ga], selected["ids"][n_ga:2 * n_ga]], axis=1)
+        if n_pg:
+            groups["pg"] = self.learner.vary.remote(selected["genotypes"][2 * n_ga:], np.asarray(k_vary))
+            parent_ids["pg"] = np.stack([selected["ids"][2 * n_ga:], np.full(n_pg, -1)], axis=1)
+        if split["actor"]:
+            groups["actor"] = self.learner.actor.remote()
+            parent_ids["actor"] = np.full((1, 2), -1, np.int64)
+        return Offspring(groups, parent_ids)
+
+    def _insert(self, g: int, genotypes: np.ndarray, groups: dict, parent_ids: dict, ev, keys: np.ndarray,
+                slots: np.ndarray | None) -> dict:
         """The generation's one insert (as QDax adds a whole batch at once): offspring of several operators
-        competing for a cell are decided together, and each addition counts for its own origin."""
+        competing for a cell are decided together, and each addition counts for its own origin. `ev` has the
+        batch's fitness and descriptors, `keys` its evaluation keys and `slots` its (slot, batch size), where a
+        replay can repeat them bit for bit (None for streamed episodes)."""
         origins = np.concatenate([np.full(len(v), ORIGINS.index(o), np.uint8) for o, v in groups.items()])
-        ev = result.evaluation
+        metadata = {"generation": g, "parents": np.concatenate(list(parent_ids.values())), "eval_key": keys}
+        if slots is not None:
+            metadata["eval_slot"] = slots
         row = {f"offspring_{origin}": int(np.sum(origins == ORIGINS.index(origin))) for origin in groups}
         request_id = f"{self.run_id}:{g}"
         try:
             reply = self.archive.insert(genotypes, ev.fitness, ev.descriptors, origins, request_id=request_id,
-                                        metadata={"generation": g, "parents": np.concatenate(list(parent_ids.values())),
-                                                  "eval_key": result.keys, "eval_slot": result.slots})
+                                        metadata=metadata)
         except RequestIdReused:
             # Resumed after this generation's insert had landed: its re-run selected from an archive that
             # already held it, so its offspring differ. The archive keeps the first batch (one per generation).
@@ -293,7 +320,8 @@ class Coordinator:
         lap("train")
         result = self.pool.evaluate(actor, k_eval)  # the greedy actor, measured (not counted as evaluations)
         lap("evaluate")
-        row = self._insert(g, actor, {"actor": actor}, {"actor": np.full((1, 2), -1, np.int64)}, result)
+        row = self._insert(g, actor, {"actor": actor}, {"actor": np.full((1, 2), -1, np.int64)}, result.evaluation,
+                           result.keys, result.slots)
         lap("insert")
         row.update(self._learner_row(trained))
         row["train_return"] = trained["mean_return"]
@@ -308,8 +336,14 @@ class Coordinator:
         if self.config.mode == "single-policy":
             trainer = self.trainer.compile.remote()
             return {"rollout": max(self.pool.warmup(1)), "trainer": ray.get(trainer)}
-        learner = self.learner.compile.remote(batch_split(self.config)["pg"]) if self.learner else None
-        seconds = {"rollout": max(self.pool.warmup(self.config.batch_size))}
+        parents = [batch_split(self.config)["pg"]]
+        if self.config.pipeline == "async":  # and the batches without the actor (see services.run.async_pipeline)
+            parents.append(batch_split(self.config, with_actor=False)["pg"])
+        learner = self.learner.compile.remote(*parents) if self.learner else None
+        if self.config.pipeline == "async":
+            seconds = {"rollout": self.pool.compile()}
+        else:
+            seconds = {"rollout": max(self.pool.warmup(self.config.batch_size))}
         if learner is not None:
             seconds["learner"] = ray.get(learner)
         return seconds
@@ -318,17 +352,27 @@ class Coordinator:
 
     def checkpoint(self) -> None:
         """Counters and the learner's networks and optimizers (+ the replay buffer every `replay_every`)."""
-        c = self.config.checkpoint
+        self.write_checkpoint(*self.start_checkpoint())
+
+    def start_checkpoint(self) -> tuple[dict, ray.ObjectRef | None]:
+        """A checkpoint of now, the learner's part still on its way: the counters and an object ref to the
+        learner's `state()` (it runs after the learner calls sent before it). `write_checkpoint` saves it."""
         checkpoint = {"generation": self.generation, "evaluations": self.evaluations, "elapsed": self.elapsed,
                       "run_id": self.run_id, "time": time.time(), "row": self._last_row}
-        replay = None
         service = self.learner or self.trainer
-        if service is not None:
-            with_replay = c.replay_every > 0 and self.generation % c.replay_every == 0
-            saved = ray.get(service.state.remote(include_replay=with_replay))
+        if service is None:
+            return checkpoint, None
+        c = self.config.checkpoint
+        with_replay = c.replay_every > 0 and self.generation % c.replay_every == 0
+        return checkpoint, service.state.remote(include_replay=with_replay)
+
+    def write_checkpoint(self, checkpoint: dict, learner_state: ray.ObjectRef | None) -> None:
+        replay = None
+        if learner_state is not None:
+            saved = ray.get(learner_state)
             checkpoint["learner"] = {**saved, "state": jax.tree.leaves(saved["state"]._replace(replay=None))}
             replay = saved["state"].replay  # None unless with_replay: it has a file of its own
-        if self.generation % self.config.checkpoint.archive_snapshot_every == 0:
+        if checkpoint["generation"] % self.config.checkpoint.archive_snapshot_every == 0:
             self.archive.snapshot()
         self.run.save_checkpoint(checkpoint, replay)
 
@@ -375,6 +419,11 @@ class Coordinator:
         return None
 
     def loop(self) -> str:
+        """Run to the budget; returns what stopped it."""
+        if self.config.pipeline == "async":
+            from services.run.async_pipeline import AsyncPipeline
+
+            return AsyncPipeline(self).run()
         while (reason := self.done()) is None:
             self.step()
         if self.generation % self.config.checkpoint.every:

@@ -2,10 +2,17 @@
 
 Each row has the generation's wall-clock seconds (`time_generation`) and its phases' (`time_select`,
 `time_vary`, `time_train`, `time_evaluate`, `time_insert`, `time_learn`, `time_checkpoint`); what the phases
-do not cover is the coordinator's own bookkeeping. In the `sync` pipeline the phases run one after another,
-so each service idles while the others work: the evaluators outside `evaluate`, the learner outside `vary`
-and `learn` (single-policy: outside `train`). Offspring are made from the archive and learner of their own
-generation, so their staleness is 0.
+do not cover is the coordinator's own bookkeeping.
+
+`sync`: the phases run one after another, so each service idles while the others work: the evaluators
+outside `evaluate`, the learner outside `vary` and `learn` (single-policy: outside `train`). Offspring are
+made from the archive and learner of their own generation, so their staleness is 0.
+
+`async`: the services work at once, and a phase is the time the coordinator waited for it (`evaluate`: for
+the workers' chunks, `vary`: for PG offspring, `learn`: for a learner that fell behind). What the services
+did comes from the rows' own counts: the evaluators' slot occupancy (steps of episodes over slot-steps
+advanced), the learner's busy share (train() seconds over wall-clock), and the staleness of every inserted
+offspring (the rows' counts per staleness value, of the archive and of the learner state they were made from).
 """
 
 from __future__ import annotations
@@ -22,8 +29,8 @@ PHASES = ("select", "vary", "train", "evaluate", "insert", "learn", "checkpoint"
 def profile(rows: list[dict], pipeline: str = "sync") -> dict:
     """Seconds per phase (total, share of the run's, median per generation), the services' idle shares,
     the run's rate, and the staleness distribution, from a run's metrics rows."""
-    if pipeline != "sync":
-        raise ValueError(f"profiles are for the sync pipeline so far, got {pipeline!r}")
+    if pipeline not in ("sync", "async"):
+        raise ValueError(f"pipeline must be 'sync' or 'async', got {pipeline!r}")
     if not rows:
         raise ValueError("the run has no metrics rows yet: no generation has finished")
     total = float(sum(r["time_generation"] for r in rows))
@@ -37,11 +44,34 @@ def profile(rows: list[dict], pipeline: str = "sync") -> dict:
     phases["other"] = {"seconds": total - covered, "share": (total - covered) / total,
                        "median_per_generation": float(np.median([r["time_generation"] - sum(
                            r.get(f"time_{p}", 0.0) for p in PHASES) for r in rows]))}
-    busy = {"evaluators": ("evaluate",), "learner": ("vary", "learn", "train")}
-    idle = {name: 1.0 - sum(phases.get(p, {"share": 0.0})["share"] for p in parts) for name, parts in busy.items()}
-    return {"pipeline": pipeline, "generations": len(rows), "evaluations": rows[-1]["evaluations"], "seconds": total,
-            "evaluations_per_s": rows[-1]["evaluations"] / total, "phases": phases, "idle_share": idle,
-            "staleness": {"p50": 0.0, "max": 0.0}}  # sync: made from the generation's own archive and learner
+    result = {"pipeline": pipeline, "generations": len(rows), "evaluations": rows[-1]["evaluations"],
+              "seconds": total, "evaluations_per_s": rows[-1]["evaluations"] / total, "phases": phases}
+    if pipeline == "sync":
+        busy = {"evaluators": ("evaluate",), "learner": ("vary", "learn", "train")}
+        result["idle_share"] = {name: 1.0 - sum(phases.get(p, {"share": 0.0})["share"] for p in parts)
+                                for name, parts in busy.items()}
+        # made from the generation's own archive and learner
+        result["staleness"] = {"archive": {"p50": 0.0, "max": 0.0}, "learner": {"p50": 0.0, "max": 0.0}}
+        return result
+    env_steps = sum(r["env_steps"] for r in rows)
+    slot_steps = sum(r["env_steps"] / r["slot_occupancy"] for r in rows if r.get("slot_occupancy"))
+    learner_seconds = sum(r["learner_busy"] * r["time_generation"] for r in rows if r.get("learner_busy") is not None)
+    result["idle_share"] = {"evaluator_slots": 1.0 - env_steps / slot_steps if slot_steps else 1.0,
+                            "learner": 1.0 - learner_seconds / total}
+    result["staleness"] = {part: staleness(rows, f"staleness_{part}") for part in ("archive", "learner")}
+    return result
+
+
+def staleness(rows: list[dict], key: str) -> dict:
+    """p50 and max of the staleness counts summed over the rows (`key`: counts per staleness value)."""
+    counts = np.zeros(max((len(r.get(key, [])) for r in rows), default=0), np.int64)
+    for r in rows:
+        row = np.asarray(r.get(key, []), np.int64)
+        counts[:len(row)] += row
+    if not counts.sum():
+        return {"p50": 0.0, "max": 0.0}
+    values = np.repeat(np.arange(len(counts)), counts)
+    return {"p50": float(np.median(values)), "max": float(values.max())}
 
 
 def format_profile(result: dict) -> str:
@@ -52,8 +82,8 @@ def format_profile(result: dict) -> str:
         lines.append(f"{phase:<12}{p['seconds']:>10.2f}{100 * p['share']:>7.1f}%{p['median_per_generation']:>11.3f}s")
     lines.append("")
     lines.append("idle: " + ", ".join(f"{name} {100 * share:.1f}%" for name, share in result["idle_share"].items()))
-    s = result["staleness"]
-    lines.append(f"staleness (generations): p50 {s['p50']:g}, max {s['max']:g}")
+    lines.append("staleness (generations): " + ", ".join(f"{part} p50 {s['p50']:g} max {s['max']:g}"
+                                                        for part, s in result["staleness"].items()))
     return "\n".join(lines)
 
 

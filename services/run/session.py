@@ -105,7 +105,13 @@ class Services:
                 worker_gpus = config.evaluation.gpus_per_worker
             evaluator = EvaluatorConfig(config.task.name, config.task.episode_length, config.policy_spec,
                                         stochastic=config.stochastic_evaluation)
-            self.pool = EvaluatorPool(evaluator, config.evaluation.num_workers, worker_gpus)
+            if config.pipeline == "async":
+                from evaluators.stream_pool import StreamingPool
+
+                e = config.evaluation
+                self.pool = StreamingPool(evaluator, e.num_workers, e.slots, e.chunk_steps, worker_gpus)
+            else:
+                self.pool = EvaluatorPool(evaluator, config.evaluation.num_workers, worker_gpus)
             obs_size, action_size = self.pool.evaluator.policy.obs_size, self.pool.evaluator.policy.action_size
             if config.mode == "single-policy":
                 self.trainer = self._single_policy_actor(config, learner_gpus)
@@ -238,6 +244,11 @@ def compile_ahead(coordinator: Coordinator, config: RunConfig) -> None:
     if config.mode == "single-policy":
         what = (f"the trainer ({b} {t.name} environments x {t.episode_length} steps with their updates) and "
                 f"the greedy actor's rollout")
+    elif config.pipeline == "async":
+        e = config.evaluation
+        what = (f"the {t.name} streaming chunk ({e.slots} slots x {e.chunk_steps} steps, episodes of "
+                f"{t.episode_length})")
+        what += " and the learner's train() and vary()" if coordinator.learner is not None else ""
     else:
         what = f"the {t.name} rollout ({b} policies x {t.episode_length} steps)"
         what += " and the learner's train() and vary()" if coordinator.learner is not None else ""

@@ -1,0 +1,285 @@
+"""The `async` pipeline: streaming evaluators, a learner that trains beside them, offspring made ahead.
+
+The coordinator's loop, with the services working at the same time instead of in turn:
+
+    make      while fewer than (slots + B) episodes are queued, running or waiting to be inserted, a batch of
+              B offspring: parents selected from the archive as it is, GA here, PG variation and the greedy
+              actor queued on the learner (so they use its parameters after every train() sent before); one
+              actor per learner state, so a batch made before the next train() has one more PG offspring
+    evaluate  every worker advances its N slots `chunks_per_poll` chunks per call (evaluators.stream_pool);
+              a finished or fallen episode's slot takes the next queued genotype; the next call is sent
+              before the coordinator does its own bookkeeping, so the workers do not wait for it
+    insert    every B finished evaluations (in the order they finished) are one insert, request id
+              RUN:GENERATION as in `sync`: a block of B evaluations is this pipeline's generation
+    learn     transitions go to the learner as the workers return them (object refs, ahead of the train
+              calls); each block queues one train() of G loops, so G keeps its meaning: G loops per B
+              evaluations. No new offspring are made while more than one block's train() is still to run,
+              so evaluations cannot run ahead of training (where the learner is slower, it sets the pace)
+
+Staleness, per offspring, in generations: the block it was inserted in minus the blocks the archive held when
+its parents were selected (`archive`), and minus the train() calls the learner had run when it made it
+(`learner`, PG offspring and the actor). Both are 0 in `sync`. Each metrics row has their counts.
+
+Resume is as in `sync`: a checkpoint holds the counters of a block and the learner state after that block's
+train(); episodes queued or running at a stop are dropped (they were not counted), and a block that had
+reached the archive after the last checkpoint is refused by its request id when it is run again.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import math
+import time
+from typing import NamedTuple
+
+import numpy as np
+import ray
+
+from archive_store.archive import ORIGINS
+from evaluators.rollout import Evaluation, policy_keys
+from services.run.coordinator import Coordinator, Offspring
+
+log = logging.getLogger("gacqd.run")
+
+
+class Episode(NamedTuple):
+    """An offspring in the streaming pool, with what is needed to insert it and to know how stale it was."""
+
+    genotype: np.ndarray  # [G] float32
+    origin: str
+    parents: np.ndarray  # [2] int64
+    key: np.ndarray  # [2] uint32
+    archive_generation: int  # blocks in the archive when its parents were selected
+    learner_version: int  # train() calls before it was made (the learner state it saw)
+
+
+class Making(NamedTuple):
+    offspring: Offspring
+    keys: np.ndarray  # [B, 2] uint32
+    archive_generation: int
+    learner_version: int
+
+
+class AsyncPipeline:
+    """Runs a coordinator's generations as blocks of B streamed evaluations (see the module docstring)."""
+
+    def __init__(self, coordinator: Coordinator):
+        self.co = coordinator
+        self.config, self.pool, self.learner = coordinator.config, coordinator.pool, coordinator.learner
+        self.batch_size = self.config.batch_size
+        self.chunks = self.config.evaluation.chunks_per_poll
+        self.episodes: dict[int, Episode] = {}  # in the pool, by episode id
+        self.finished: list[tuple[Episode, float, np.ndarray, int]] = []  # to insert, in the order they ended
+        self.making: list[Making] = []
+        self.next_id = 0
+        self.batches_made = coordinator.generation  # batch 0 (random policies) only for a fresh run
+        self.trains_sent = coordinator.generation  # one per block; the learner's state saw this many
+        self.actor_version = coordinator.generation - 1  # the learner state whose actor was injected last
+        self.trains: list[ray.ObjectRef] = []  # train() calls not yet seen to finish
+        self.adds: list[ray.ObjectRef] = []
+        self.pending_checkpoint: tuple[dict, ray.ObjectRef | None] | None = None
+        self.learner_metrics: dict = {}
+        self.learner_seconds = 0.0  # train() seconds finished since the last block
+        self.slot_steps = 0  # slot x steps advanced since the last block (busy or not)
+        self.times: collections.Counter[str] = collections.Counter()
+        self.session_start = time.perf_counter()
+        self.block_start = self.session_start
+        self.elapsed_at_start = coordinator.elapsed
+
+    # ---- budget -----------------------------------------------------------------------------------
+
+    def _may_make(self) -> int:
+        """Offspring the budget still allows to be made (beyond those made already)."""
+        b, B = self.config.budget, self.batch_size
+        if self.elapsed_at_start + time.perf_counter() - self.session_start >= b.seconds:
+            return 0
+        caps = [math.ceil(b.evaluations / B) * B] if b.evaluations else []
+        caps += [b.generations * B] if b.generations else []
+        if not caps:
+            return B  # time limit only
+        in_flight = len(self.episodes) + len(self.finished) + B * len(self.making)
+        return min(caps) - self.co.evaluations - in_flight
+
+    # ---- making offspring -------------------------------------------------------------------------
+
+    def _make(self) -> None:
+        """Start batches of offspring while the pool's queue is short and the learner keeps up."""
+        B = self.batch_size
+        while True:
+            waiting = len(self.episodes) + len(self.finished) + B * len(self.making)
+            fresh = self.batches_made == 0
+            if not fresh and self.co.generation == 0:  # nothing to select from before the first block is in
+                return
+            if waiting >= self.pool.capacity + B or self._may_make() < B or self._learner_behind():
+                return
+            start = time.perf_counter()
+            # One greedy actor per learner state: batches made before the next train() give its slot to PG.
+            with_actor = self.actor_version < self.trains_sent
+            offspring = self.co.make_offspring(self.batches_made, with_actor=with_actor)
+            if with_actor:
+                self.actor_version = self.trains_sent
+            keys = policy_keys(self.co._keys(self.batches_made)[2], B)
+            self.making.append(Making(offspring, keys, self.co.generation, self.trains_sent))
+            self.batches_made += 1
+            self.times["select"] += time.perf_counter() - start
+
+    def _learner_behind(self) -> bool:
+        """Whether more than one block's train() is still to run (finished ones are collected here)."""
+        if self.trains:
+            done, self.trains = ray.wait(self.trains, num_returns=len(self.trains), timeout=0)
+            for metrics in ray.get(done):
+                self.learner_metrics = metrics
+                self.learner_seconds += metrics["train_seconds"]
+        return len(self.trains) > 1
+
+    def _submit(self, wait: bool) -> None:
+        """Hand the batches whose offspring are all made to the pool, in the order they were made (the
+        learner makes them in that order too); with `wait`, wait for the first one if it is not ready."""
+        while self.making:
+            making = self.making[0]
+            pending = making.offspring.pending
+            if pending and ray.wait(pending, num_returns=len(pending), timeout=0)[1]:
+                if not wait:
+                    return
+                start = time.perf_counter()
+                ray.wait(pending, num_returns=len(pending))
+                self.times["vary"] += time.perf_counter() - start
+                wait = False
+            self.making.pop(0)
+            groups, parent_ids = making.offspring.wait()
+            ids = np.arange(self.next_id, self.next_id + self.batch_size)
+            self.next_id += self.batch_size
+            genotypes = np.concatenate(list(groups.values())).astype(np.float32)
+            origins = [o for o, v in groups.items() for _ in range(len(v))]
+            parents = np.concatenate(list(parent_ids.values()))
+            for i, genotype, origin, parent, key in zip(ids.tolist(), genotypes, origins, parents, making.keys):
+                self.episodes[i] = Episode(genotype, origin, parent, key, making.archive_generation,
+                                           making.learner_version)
+            self.pool.submit(ids, genotypes, making.keys)
+
+    # ---- the loop ---------------------------------------------------------------------------------
+
+    def run(self) -> str:
+        """Blocks until a budget is reached; returns what stopped the run."""
+        calls = None
+        reason = None
+        per_call = self.config.evaluation.chunk_steps * self.chunks * self.pool.num_slots
+        while reason is None:
+            self._make()
+            self._submit(wait=calls is None and not self.pool.outstanding)
+            if calls is None:
+                if self.pool.outstanding:
+                    calls = self.pool.start(self.chunks)
+                    continue
+                reason = self._idle()
+                continue
+            start = time.perf_counter()
+            busy = len(calls)
+            finished, rows = self.pool.collect(calls)
+            self.times["evaluate"] += time.perf_counter() - start
+            self.slot_steps += busy * per_call
+            self._submit(wait=False)
+            calls = self.pool.start(self.chunks) if self.pool.outstanding else None  # the workers go on
+            self._write_ready_checkpoint()
+            if self.learner is not None and rows:
+                self.adds.append(self.learner.add.remote(rows))
+            for i, fitness, descriptor, length in zip(*finished):
+                self.finished.append((self.episodes.pop(i), float(fitness), descriptor, int(length)))
+            while len(self.finished) >= self.batch_size and reason is None:
+                self._block()
+                reason = self.co.done()
+        self._finish()
+        return reason
+
+    def _idle(self) -> str | None:
+        """Nothing is evaluating: wait for the learner if it holds things up, or say why the run ends."""
+        behind = self._learner_behind()  # collects the trains that finished
+        pending = [ref for m in self.making for ref in m.offspring.pending] + self.trains
+        if pending:
+            start = time.perf_counter()
+            ray.wait(pending, num_returns=1)
+            self.times["learn" if not self.making else "vary"] += time.perf_counter() - start
+            return None
+        if self.making or (self._may_make() >= self.batch_size and not behind):
+            return None
+        return self.co.done() or f"time limit {self.config.budget.time_limit}"  # budget used, block unfilled
+
+    def _block(self) -> None:
+        """The next B finished evaluations: one insert, one train() queued, a metrics row, a checkpoint."""
+        co, B, g = self.co, self.batch_size, self.co.generation
+        block, self.finished = self.finished[:B], self.finished[B:]
+        block.sort(key=lambda e: ORIGINS.index(e[0].origin))  # grouped by origin, in ORIGINS order
+        episodes = [e[0] for e in block]
+        groups = {o: np.stack([e.genotype for e in episodes if e.origin == o])
+                  for o in ORIGINS if any(e.origin == o for e in episodes)}
+        parent_ids = {o: np.stack([e.parents for e in episodes if e.origin == o]) for o in groups}
+        evaluation = Evaluation(np.array([e[1] for e in block], np.float32), np.stack([e[2] for e in block]),
+                                np.array([e[3] for e in block], np.int32))
+        start = time.perf_counter()
+        row = co._insert(g, np.concatenate(list(groups.values())), groups, parent_ids, evaluation,
+                         np.stack([e.key for e in episodes]), None)
+        self.times["insert"] += time.perf_counter() - start
+        start = time.perf_counter()
+        if self.learner is not None:
+            if self.adds:
+                done, self.adds = ray.wait(self.adds, num_returns=len(self.adds), timeout=0)
+                ray.get(done)  # an add that failed fails the run here
+            self.trains.append(self.learner.train.remote())
+            self.trains_sent += 1
+            self._learner_behind()  # collects the metrics of trains that finished
+        self.times["learn"] += time.perf_counter() - start
+        co.generation += 1
+        co.evaluations += B
+        metrics = co.archive.metrics()
+        now = time.perf_counter()
+        seconds = now - self.block_start
+        self.block_start = now
+        co.elapsed += seconds
+        row.update(self._staleness(g, episodes))
+        row.update(co._learner_row(self.learner_metrics) if self.learner_metrics else {})
+        env_steps = int(evaluation.episode_lengths.sum())
+        row.update({"generation": g, "evaluations": co.evaluations, "time": co.elapsed, "time_generation": seconds,
+                    "env_steps": env_steps, "env_steps_per_s": env_steps / seconds if seconds > 0 else None,
+                    "slot_occupancy": env_steps / self.slot_steps if self.slot_steps else None,
+                    "learner_busy": self.learner_seconds / seconds if seconds > 0 else None,
+                    **{k: metrics[k] for k in ("qd_score", "coverage", "max_fitness", "mean_fitness", "num_elites")},
+                    **{f"time_{phase}": self.times[phase] for phase in
+                       ("select", "vary", "evaluate", "insert", "learn", "checkpoint")}})
+        self.times.clear()
+        self.slot_steps, self.learner_seconds = 0, 0.0
+        co._last_row = row
+        if co.generation % self.config.checkpoint.every == 0:
+            # The learner's part comes after this block's train(); one not written by then is replaced.
+            self.pending_checkpoint = co.start_checkpoint()
+        co.run.append_row(row)
+        co.on_generation(row)
+
+    def _staleness(self, g: int, episodes: list[Episode]) -> dict:
+        archive = np.array([g - e.archive_generation for e in episodes if e.origin != "init"], np.int64)
+        learner = np.array([g - e.learner_version for e in episodes if e.origin in ("pg", "actor")], np.int64)
+        return {"staleness_p50": float(np.median(archive)) if len(archive) else 0.0,
+                "staleness_max": int(archive.max()) if len(archive) else 0,
+                "staleness_archive": np.bincount(archive).tolist() if len(archive) else [],
+                "staleness_learner": np.bincount(learner).tolist() if len(learner) else []}
+
+    def _write_ready_checkpoint(self, wait: bool = False) -> None:
+        if self.pending_checkpoint is None:
+            return
+        ref = self.pending_checkpoint[1]
+        if ref is not None and not wait and not ray.wait([ref], timeout=0)[0]:
+            return  # the learner is still training this block: written when it is done, or replaced
+        start = time.perf_counter()
+        self.co.write_checkpoint(*self.pending_checkpoint)
+        self.pending_checkpoint = None
+        self.times["checkpoint"] += time.perf_counter() - start
+
+    def _finish(self) -> None:
+        """The learner's calls done and the run's state checkpointed; unfinished episodes are dropped."""
+        if self.learner is not None:
+            ray.get(self.adds + self.trains)
+        self.pending_checkpoint = self.co.start_checkpoint()
+        self._write_ready_checkpoint(wait=True)
+        dropped = len(self.episodes) + len(self.finished) + self.batch_size * len(self.making)
+        if dropped:
+            log.info("%d offspring made but not inserted are dropped (not counted as evaluations)", dropped)

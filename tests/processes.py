@@ -1,0 +1,33 @@
+"""The processes a test starts: the CLI's command line, and stopping a process tree by its ids."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+
+import psutil
+
+
+def gacqd(*args: str) -> list[str]:
+    """The command line of `gacqd ARGS` with this interpreter."""
+    return [sys.executable, "-m", "services.cli", *args]
+
+
+def kill_tree(proc: subprocess.Popen) -> None:
+    """SIGKILL a process this test started and all its descendants, by their ids, and wait for them."""
+    tree = [proc.pid] + [c.pid for c in psutil.Process(proc.pid).children(recursive=True)]
+    for pid in tree:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    proc.wait(timeout=30)
+    alive = []
+    for pid in tree:
+        try:
+            alive.append(psutil.Process(pid))
+        except psutil.NoSuchProcess:
+            pass
+    psutil.wait_procs(alive, timeout=30)

@@ -1,0 +1,155 @@
+"""The async pipeline end to end: real Ray, streaming workers, the learner, the archive server on loopback.
+
+Every offspring made is inserted once, with the result of its own episode; its transitions reach the
+learner once; a run killed with SIGKILL resumes without losing or double-counting evaluations.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import time
+
+import jax
+import numpy as np
+import pytest
+from processes import gacqd, kill_tree
+
+from archive_store.archive import ORIGINS
+from archive_store.store import ArchiveStore
+from evaluators.rollout import EvaluatorConfig, build_evaluator
+from evaluators.stream_pool import StreamingPool
+from services.archive.client import ArchiveClient
+from services.run import config as cfg
+from services.run.coordinator import RunDirectory
+from services.run.profile import profile
+from services.run.session import execute
+
+# walker2d: random policies fall at different steps (slots are recycled), and its episodes are not chaotic
+# enough over T steps for the streamed results to drift from the fixed rollout's beyond float rounding
+B, T, BLOCKS, TASK = 16, 20, 16, "walker2d_uni"  # 256 evaluations
+ASYNC = [f"task.name={TASK}", f"task.episode_length={T}", f"batch_size={B}", "archive.cvt_cells=32", "learner.num_loops=3",
+         "learner.pg_steps=3", "learner.replay_capacity=20000", "learner.actor_critic.critic_hidden=[32, 32]",
+         "pipeline=async", "evaluation.slots=8", "evaluation.chunk_steps=5", "evaluation.chunks_per_poll=2",
+         "checkpoint.archive_snapshot_every=1000", f"budget.generations={BLOCKS}", "budget.evaluations=0"]
+
+
+@pytest.fixture(scope="module")
+def recorded_run(ray_session, tmp_path_factory):
+    """An async run of BLOCKS x B evaluations, with every insert and every submission to the pool recorded
+    (the real calls go on unchanged)."""
+    inserts, submitted = [], []
+    insert, submit = ArchiveClient.insert, StreamingPool.submit
+
+    def recording_insert(self, genotypes, fitness, descriptors, origin="ga", metadata=None, request_id=None):
+        inserts.append({"genotypes": np.array(genotypes), "fitness": np.array(fitness),
+                        "descriptors": np.array(descriptors), "origins": np.array(origin),
+                        "keys": np.array(metadata["eval_key"]), "request_id": request_id})
+        return insert(self, genotypes, fitness, descriptors, origin, metadata, request_id)
+
+    def recording_submit(self, ids, genotypes, keys):
+        submitted.append(np.array(genotypes))
+        return submit(self, ids, genotypes, keys)
+
+    patch = pytest.MonkeyPatch()
+    patch.setattr(ArchiveClient, "insert", recording_insert)
+    patch.setattr(StreamingPool, "submit", recording_submit)
+    config = cfg.resolve("pga-me-td3", ASYNC + ["checkpoint.replay_every=1"])
+    try:
+        summary = execute(config, str(tmp_path_factory.mktemp("async") / "run"), quiet=True)
+    finally:
+        patch.undo()
+    return config, summary, inserts, np.concatenate(submitted)
+
+
+def test_every_offspring_is_inserted_once_with_its_own_episode(recorded_run):
+    config, summary, inserts, submitted = recorded_run
+    run = RunDirectory(summary["run_dir"])
+    rows = run.rows()
+    assert summary["stopped_by"] == f"{BLOCKS} generations" and summary["evaluations"] == BLOCKS * B
+    assert [r["generation"] for r in rows] == list(range(BLOCKS))
+    assert [r["evaluations"] for r in rows] == [B * (g + 1) for g in range(BLOCKS)]
+    run_id = run.open()[1]["run_id"]
+    assert [i["request_id"] for i in inserts] == [f"{run_id}:{g}" for g in range(BLOCKS)]  # one insert a block
+    assert all(len(i["fitness"]) == B for i in inserts)
+    inserted = np.concatenate([i["genotypes"] for i in inserts])
+    # every genotype handed to the pool is inserted, and none twice (as sets of rows: a bijection)
+    np.testing.assert_array_equal(inserted[np.lexsort(inserted.T)], submitted[np.lexsort(submitted.T)])
+    assert len(np.unique(inserted, axis=0)) == BLOCKS * B
+
+    # each with the result of its own episode: the fixed rollout of that genotype under its key
+    evaluator = build_evaluator(EvaluatorConfig(TASK, T, config.policy_spec))
+    lengths = []
+    for i, row in zip(inserts, rows):
+        fixed, _ = jax.device_get(evaluator(i["genotypes"], i["keys"].astype(np.uint32)))
+        # Another compiled program (a chunk of 8 slots) rounds differently, and contacts amplify it over the
+        # steps: ~1e-3 here, and a foot at the contact threshold may flip at one step. Another episode's
+        # result differs by O(1).
+        np.testing.assert_allclose(i["fitness"], fixed.fitness, rtol=1e-2, atol=1e-2)
+        np.testing.assert_allclose(i["descriptors"], fixed.descriptors, atol=1 / T + 1e-6)
+        assert row["env_steps"] == int(fixed.episode_lengths.sum())
+        lengths.append(fixed.episode_lengths)
+        counts = {o: int(np.sum(i["origins"] == ORIGINS.index(o))) for o in ORIGINS}
+        assert {o: row.get(f"offspring_{o}", 0) for o in ORIGINS} == counts
+        assert sum(row["staleness_archive"]) == B - counts["init"]
+        assert sum(row["staleness_learner"]) == counts["pg"] + counts["actor"]
+    assert rows[0]["offspring_init"] == B and all("offspring_init" not in r for r in rows[1:])
+    assert 1 < len(np.unique(np.concatenate(lengths))) and np.min(lengths) < T  # falls at several steps
+
+    # the transitions of every step reached the learner once (no step of an unfinished episode is left)
+    checkpoint, replay = run.load_checkpoint()
+    assert checkpoint["generation"] == BLOCKS and replay["generation"] == BLOCKS
+    assert int(replay["leaves"][-1]) == sum(r["env_steps"] for r in rows)  # the buffer's size
+
+
+def test_the_profile_of_an_async_run_counts_its_staleness_and_occupancy(recorded_run):
+    _, summary, _, _ = recorded_run
+    rows = RunDirectory(summary["run_dir"]).rows()
+    result = profile(rows, "async")
+    archive = np.concatenate([np.repeat(np.arange(len(r["staleness_archive"])), r["staleness_archive"]) for r in rows])
+    assert result["staleness"]["archive"] == {"p50": float(np.median(archive)), "max": float(archive.max())}
+    assert archive.max() >= 1  # offspring were made while others were still evaluating
+    slot_steps = sum(r["env_steps"] / r["slot_occupancy"] for r in rows)
+    assert result["idle_share"]["evaluator_slots"] == pytest.approx(1 - sum(r["env_steps"] for r in rows) / slot_steps)
+    assert 0 < result["idle_share"]["evaluator_slots"] < 1
+    assert result["evaluations_per_s"] == pytest.approx(BLOCKS * B / sum(r["time_generation"] for r in rows))
+
+
+def test_kill_9_then_resume_loses_and_double_counts_no_evaluation(ray_session, tmp_path):
+    run_dir = str(tmp_path / "killed")
+    settings = [a for s in ASYNC if not s.startswith("budget.") for a in ("--set", s)]
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen(gacqd("run", "--preset", "pga-me-td3", "--generations", str(BLOCKS), "--run-dir",
+                                  run_dir, "--quiet", *settings), env=env, start_new_session=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    run = RunDirectory(run_dir)
+    deadline = time.monotonic() + 600
+    while len(run.rows()) < 4:
+        assert proc.poll() is None, proc.stdout.read()
+        assert time.monotonic() < deadline, "the run made no progress"
+        time.sleep(0.02)
+    kill_tree(proc)
+    before = run.rows()
+    checkpoint_at = run.load_checkpoint()[0]["generation"]
+    assert 4 <= len(before) < BLOCKS and checkpoint_at <= len(before)
+
+    resumed = subprocess.run(gacqd("resume", run_dir, "--quiet"), env=env, capture_output=True, text=True,
+                             timeout=600)
+    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
+    after = run.rows()
+    assert [r["generation"] for r in after] == list(range(BLOCKS))
+    assert [r["evaluations"] for r in after] == [B * (g + 1) for g in range(BLOCKS)]
+    assert after[:checkpoint_at] == before[:checkpoint_at]  # the rows up to the checkpoint are kept as they were
+    checkpoint = run.load_checkpoint()[0]
+    assert checkpoint["generation"] == BLOCKS and checkpoint["evaluations"] == BLOCKS * B
+    run_id = run.open()[1]["run_id"]
+    store = ArchiveStore(run.archive)  # its snapshot (written at the stop) remembers every request id it applied
+    try:
+        applied = {request_id: result for request_id, (result, _) in store.recent.items()}
+        # one insert per block at most (a block that landed before the kill is refused when run again), each of
+        # at most B evaluations, and no other insert
+        assert store.seq == len(applied) and set(applied) <= {f"{run_id}:{g}" for g in range(BLOCKS)}
+        assert all(len(result.status) <= B for result in applied.values())
+        assert store.archive.num_elites == after[-1]["num_elites"]
+    finally:
+        store.close()
