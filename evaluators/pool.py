@@ -8,6 +8,7 @@ restarted by Ray and its share re-run on the new process, so a batch is never lo
 from __future__ import annotations
 
 import dataclasses
+import logging
 import os
 import time
 from typing import Any
@@ -18,6 +19,18 @@ import ray
 
 from evaluators.rollout import Evaluation, EvaluatorConfig, Transitions, build_evaluator, policy_keys
 
+log = logging.getLogger("gacqd.evaluators")
+PLACEMENTS = ("spread", "pack")
+RESTART_WAIT_S = 300  # how long a lost worker's share waits for Ray to restart it
+
+
+def scheduling_strategy(placement: str) -> str:
+    """Ray's scheduling strategy for evaluator workers: "spread" over the nodes (one per node while there are
+    nodes enough), or "pack" them (Ray's default: fill a node before the next)."""
+    if placement not in PLACEMENTS:
+        raise ValueError(f"placement must be one of {list(PLACEMENTS)}, got {placement!r}")
+    return "SPREAD" if placement == "spread" else "DEFAULT"
+
 
 class EvaluatorWorker:
     """One evaluator process: builds the rollout once and compiles it once per batch shape."""
@@ -26,10 +39,14 @@ class EvaluatorWorker:
         self.config = config
         self.evaluator = build_evaluator(config)
 
-    @ray.method(num_returns=2)
-    def evaluate(self, genotypes: np.ndarray, keys: np.ndarray) -> tuple[Evaluation, Transitions]:
-        """Roll out `genotypes` with per-policy `keys`; both results are host arrays."""
-        return jax.device_get(self.evaluator(genotypes, keys))
+    @ray.method(num_returns=3)
+    def evaluate(self, genotypes: np.ndarray, keys: np.ndarray) -> tuple[Evaluation, Transitions, tuple[int, str]]:
+        """Roll out `genotypes` with per-policy `keys`; both results are host arrays, then (pid, node id)."""
+        return *jax.device_get(self.evaluator(genotypes, keys)), self.where()
+
+    def where(self) -> tuple[int, str]:
+        """(process id, Ray node id) of this worker."""
+        return os.getpid(), ray.get_runtime_context().get_node_id()
 
     def warmup(self, batch_size: int) -> float:
         """Compile (or load from the cache) the rollout for `batch_size`; returns the seconds it took."""
@@ -77,7 +94,7 @@ class EvaluatorPool:
     """
 
     def __init__(self, config: EvaluatorConfig, num_workers: int = 1, gpus_per_worker: float | None = None,
-                 cpus_per_worker: float = 1.0, max_restarts: int = 3):
+                 cpus_per_worker: float = 1.0, max_restarts: int = 3, placement: str = "spread"):
         if num_workers < 1:
             raise ValueError(f"num_workers must be >= 1, got {num_workers}")
         if not ray.is_initialized():
@@ -89,14 +106,17 @@ class EvaluatorPool:
         self.config = config
         self.num_workers = num_workers
         self.gpus_per_worker = gpus_per_worker
+        self.max_restarts = max_restarts
         self.evaluator = build_evaluator(config)  # local and never compiled: checks batches, tells sizes
         env_vars = {"XLA_PYTHON_CLIENT_PREALLOCATE": "false"}
         if gpus_per_worker == 0:
             env_vars["JAX_PLATFORMS"] = "cpu"
         actor = ray.remote(EvaluatorWorker).options(
             num_cpus=cpus_per_worker, num_gpus=gpus_per_worker, max_restarts=max_restarts,
-            max_task_retries=max_restarts, runtime_env={"env_vars": env_vars})
+            max_task_retries=max_restarts, runtime_env={"env_vars": env_vars},
+            scheduling_strategy=scheduling_strategy(placement))
         self._workers = [actor.remote(config) for _ in range(num_workers)]
+        self._where: list[tuple[int, str] | None] = [None] * num_workers  # (pid, node) last seen per worker
 
     @property
     def genotype_size(self) -> int:
@@ -112,18 +132,44 @@ class EvaluatorPool:
         keys = policy_keys(key, len(genotypes))
         shares = self.split(len(genotypes))
         bounds = np.cumsum([0] + shares)
-        scores, transitions = [], []
-        for worker, lo, hi in zip(self._workers, bounds[:-1], bounds[1:]):
-            score_ref, transitions_ref = worker.evaluate.remote(genotypes[lo:hi], keys[lo:hi])
-            scores.append(score_ref)
-            transitions.append(transitions_ref)
-        try:
-            parts: list[Evaluation] = ray.get(scores)
-        except ray.exceptions.RayActorError as err:
-            raise EvaluatorPoolError(f"an evaluator worker died more often than its restarts allow: {err}") from err
+        calls = [worker.evaluate.remote(genotypes[lo:hi], keys[lo:hi])
+                 for worker, lo, hi in zip(self._workers, bounds[:-1], bounds[1:])]
+        parts, where = [], []
+        for w, (lo, hi) in enumerate(zip(bounds[:-1], bounds[1:])):
+            deaths, start = 0, time.monotonic()
+            while True:
+                try:
+                    parts.append(ray.get(calls[w][0]))
+                    where.append(ray.get(calls[w][2]))
+                    break
+                except ray.exceptions.RayActorError as err:  # lost, or unreachable until Ray sees its node gone
+                    unreachable = isinstance(err, ray.exceptions.ActorUnavailableError)
+                    deaths += not unreachable
+                    if deaths > self.max_restarts or time.monotonic() - start > RESTART_WAIT_S:
+                        raise EvaluatorPoolError(f"evaluator worker {w} was lost more often than its restarts "
+                                                 f"allow, or not restarted within {RESTART_WAIT_S} s: {err}") from err
+                    log.warning("evaluator worker %d is %s (%s); its share of the batch is sent again", w,
+                                "unreachable" if unreachable else "lost", type(err).__name__)
+                    time.sleep(1.0)
+                    calls[w] = self._workers[w].evaluate.remote(genotypes[lo:hi], keys[lo:hi])
+        self._note_restarts(where)
+        transitions = [call[1] for call in calls]
         evaluation = Evaluation(*(np.concatenate(field) for field in zip(*parts)))
         slots = np.concatenate([np.stack([np.arange(n), np.full(n, n)], axis=1) for n in shares]).astype(np.int64)
         return PoolResult(evaluation, transitions, shares, keys, slots)
+
+    def _note_restarts(self, where: list[tuple[int, str]]) -> None:
+        for w, (seen, now) in enumerate(zip(self._where, where)):
+            if seen is not None and seen != now:
+                log.warning("evaluator worker %d was lost (pid %d on node %s) and restarted by Ray (pid %d on node %s); "
+                            "its share of the batch was evaluated again there: the batch is complete, nothing is "
+                            "counted twice", w, seen[0], seen[1][:12], now[0], now[1][:12])
+            self._where[w] = now
+
+    def placement(self) -> list[tuple[int, str]]:
+        """(pid, Ray node id) of every worker now."""
+        self._where = ray.get([w.where.remote() for w in self._workers])
+        return list(self._where)
 
     def warmup(self, batch_size: int) -> list[float]:
         """Compile every worker's rollout for its share of `batch_size`; seconds per worker."""

@@ -23,6 +23,7 @@ import jax
 import numpy as np
 import ray
 
+from evaluators.pool import scheduling_strategy
 from evaluators.rollout import EvaluatorConfig, build_evaluator
 from evaluators.streaming import Finished, StreamingEvaluator
 
@@ -74,12 +75,17 @@ class StreamingWorker:
     def pid(self) -> int:
         return os.getpid()
 
+    def where(self) -> tuple[int, str]:
+        """(process id, Ray node id) of this worker."""
+        return os.getpid(), ray.get_runtime_context().get_node_id()
+
 
 class StreamingPool:
     """W streaming workers on the current Ray cluster; the caller's episodes in, finished episodes out."""
 
     def __init__(self, config: EvaluatorConfig, num_workers: int = 1, num_slots: int = 1024, chunk_steps: int = 25,
-                 gpus_per_worker: float | None = None, cpus_per_worker: float = 1.0, max_restarts: int = 3):
+                 gpus_per_worker: float | None = None, cpus_per_worker: float = 1.0, max_restarts: int = 3,
+                 placement: str = "spread"):
         if num_workers < 1:
             raise ValueError(f"num_workers must be >= 1, got {num_workers}")
         if not ray.is_initialized():
@@ -94,7 +100,8 @@ class StreamingPool:
         # gives them to the restarted worker itself.
         actor = ray.remote(StreamingWorker).options(num_cpus=cpus_per_worker, num_gpus=gpus_per_worker,
                                                     max_restarts=max_restarts, max_task_retries=0,
-                                                    runtime_env={"env_vars": env_vars})
+                                                    runtime_env={"env_vars": env_vars},
+                                                    scheduling_strategy=scheduling_strategy(placement))
         self.config, self.num_slots, self.chunk_steps = config, num_slots, chunk_steps
         self.evaluator = build_evaluator(config)  # local, never compiled: checks batches, tells sizes
         self._workers = [actor.remote(config, num_slots, chunk_steps) for _ in range(num_workers)]
@@ -173,8 +180,8 @@ class StreamingPool:
         held = self._held[w]
         self._held[w] = {}
         self.restarts += 1
-        log.warning("evaluator worker %d died (%s); restarted, its %d unfinished episodes submitted to it again",
-                    w, type(err).__name__, len(held))
+        log.warning("evaluator worker %d was lost (%s) and is restarted by Ray; its %d unfinished episodes are "
+                    "submitted to it again (none is lost or finished twice)", w, type(err).__name__, len(held))
         if held:
             ids = np.fromiter(held, np.int64)
             genotypes = np.stack([held[i][0] for i in ids.tolist()])
@@ -192,6 +199,10 @@ class StreamingPool:
 
     def worker_pids(self) -> list[int]:
         return ray.get([w.pid.remote() for w in self._workers])
+
+    def placement(self) -> list[tuple[int, str]]:
+        """(pid, Ray node id) of every worker now."""
+        return ray.get([w.where.remote() for w in self._workers])
 
     def shutdown(self) -> None:
         for worker in self._workers:

@@ -73,6 +73,14 @@ class LearnerService:
         """The greedy actor's genotype."""
         return np.asarray(self.learner.actor_genotype(self._state))
 
+    def where(self) -> tuple[int, str]:
+        """(process id, Ray node id) of this learner."""
+        import os
+
+        import ray
+
+        return os.getpid(), ray.get_runtime_context().get_node_id()
+
     def gpu_ids(self) -> list[int]:
         """The GPUs Ray gave this actor (its CUDA_VISIBLE_DEVICES)."""
         import ray
@@ -103,5 +111,8 @@ def start_learner(config: LearnerConfig, obs_size: int, action_size: int, seed: 
     env_vars = {"XLA_PYTHON_CLIENT_PREALLOCATE": "false"}
     if num_gpus == 0:
         env_vars["JAX_PLATFORMS"] = "cpu"
-    actor = ray.remote(LearnerService).options(num_cpus=1, num_gpus=num_gpus, runtime_env={"env_vars": env_vars})
+    # Restarted by Ray if its process or node is lost (fresh, until the coordinator restores a checkpoint);
+    # the calls in flight then fail, so the coordinator knows.
+    actor = ray.remote(LearnerService).options(num_cpus=1, num_gpus=num_gpus, max_restarts=3, max_task_retries=0,
+                                               runtime_env={"env_vars": env_vars})
     return actor.remote(config, obs_size, action_size, seed)

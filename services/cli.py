@@ -131,6 +131,9 @@ def _archive_serve(args: argparse.Namespace) -> int:
         config = cfg.resolve(args.preset or DEFAULT_PRESET, overrides, task=args.task)
     except cfg.ConfigError as err:
         raise SystemExit(f"gacqd archive serve: {err}") from None
+    problem = exposure_problem(args.host, bool(args.token), bool(args.tls_cert or args.tls_key), args.insecure)
+    if problem:
+        raise SystemExit(f"gacqd archive serve: {problem}")
     described = bool(args.preset or args.task or args.set or args.episode_length)
     if ArchiveStore.exists(args.dir):
         store = ArchiveStore(args.dir)
@@ -270,7 +273,7 @@ def _run(args: argparse.Namespace) -> int:
     _log(f"gacqd run: {config.preset} on {config.task.name} (T={config.task.episode_length}, B={config.batch_size})"
          f" -> {run_dir}")
     return _report(execute(config, run_dir, address=args.address, archive=args.archive, token=args.token,
-                           quiet=args.quiet))
+                           tls=_client_tls(args), quiet=args.quiet))
 
 
 def _resume(args: argparse.Namespace) -> int:
@@ -281,7 +284,12 @@ def _resume(args: argparse.Namespace) -> int:
     _service_logging()
     _log(f"gacqd resume: {config.preset} on {config.task.name} <- {args.run_dir}")
     return _report(execute(config, args.run_dir, resume=True, address=args.address, archive=args.archive,
-                           token=args.token, quiet=args.quiet))
+                           token=args.token, tls=_client_tls(args), quiet=args.quiet))
+
+
+def _client_tls(args: argparse.Namespace) -> bool | str | None:
+    """The archive client's TLS from --tls / --tls-ca: None (plaintext), True (system roots) or a PEM path."""
+    return args.tls_ca or (True if args.tls else None)
 
 
 def _service_logging() -> None:
@@ -355,6 +363,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--token", default=None, help="bearer token clients must send")
     p.add_argument("--tls-cert", default=None, help="PEM certificate (with --tls-key: serve TLS)")
     p.add_argument("--tls-key", default=None)
+    p.add_argument("--insecure", action="store_true",
+                   help="allow a non-loopback --host with neither --token nor TLS (anyone who can reach it may write)")
     p.add_argument("--max-streams", type=int, default=None,
                    help="open Watch streams at most (default: half the 16 worker threads, so unary calls are served)")
     shape = p.add_mutually_exclusive_group()
@@ -475,7 +485,23 @@ def _service_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--archive", default=None, metavar="HOST:PORT",
                    help="a running archive service (default: one embedded in the run directory)")
     p.add_argument("--token", default=None, help="bearer token of the archive service")
+    p.add_argument("--tls", action="store_true", help="reach the archive service over TLS with the system's roots")
+    p.add_argument("--tls-ca", default=None, help="reach the archive service over TLS trusting this PEM certificate")
     p.add_argument("--quiet", action="store_true", help="plain log lines instead of the live progress line")
+
+
+def exposure_problem(host: str, token: bool, tls: bool, insecure: bool) -> str | None:
+    """Why serving on `host` would be unsafe, or None: beyond loopback a token or TLS is needed, or --insecure."""
+    import ipaddress
+
+    try:
+        loopback = host == "localhost" or ipaddress.ip_address(host).is_loopback
+    except ValueError:  # a host name: it may resolve beyond loopback
+        loopback = False
+    if loopback or token or tls or insecure:
+        return None
+    return (f"--host {host} is reachable beyond this machine, and with neither --token nor --tls-cert/--tls-key "
+            "anyone who can reach it may read and write the archive: give a token or TLS, or --insecure")
 
 
 def _positive_int(text: str) -> int:

@@ -82,8 +82,10 @@ class NamespaceCluster:
 
     def env(self) -> dict[str, str]:
         """The environment of every process of the cluster and of its drivers (token auth on)."""
-        return {**os.environ, "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": self.token, "PYTHONUNBUFFERED": "1",
-                "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
+        env = {**os.environ, "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": self.token, "PYTHONUNBUFFERED": "1"}
+        # what keeps a local Ray on loopback refuses multi-node clusters; inside a namespace Ray binds its address
+        env.pop("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", None)
+        return env
 
     def command(self, node: int, argv: list[str]) -> list[str]:
         """`argv` run inside node `node`'s namespace."""
@@ -118,7 +120,7 @@ class NamespaceCluster:
             _ip("-n", ns, "link", "set", "lo", "up")
         self.namespaces = nodes + [self.switch]  # node i is namespaces[i]
 
-    def _start_node(self, node: int) -> None:
+    def _start_node(self, node: int, replace: bool = False) -> None:
         common = ["--block", "--disable-usage-stats", f"--node-ip-address={self.host(node)}",
                   f"--temp-dir={self.tmp}/n{node}"]
         if node == 0:
@@ -127,10 +129,14 @@ class NamespaceCluster:
         else:
             args = ["start", f"--address={self.address}", f"--num-cpus={self.worker_cpus}", "--num-gpus=0",
                     *common]
-        log = open(os.path.join(self.tmp, f"node{node}.log"), "w")
-        self.nodes.append(subprocess.Popen(self.command(node, [RAY_CLI, *args]), env=self.env(), stdout=log,
-                                           stderr=subprocess.STDOUT, start_new_session=True))
+        log = open(os.path.join(self.tmp, f"node{node}.log"), "a")
+        proc = subprocess.Popen(self.command(node, [RAY_CLI, *args]), env=self.env(), stdout=log,
+                                stderr=subprocess.STDOUT, start_new_session=True)
         log.close()
+        if replace:
+            self.nodes[node] = proc
+        else:
+            self.nodes.append(proc)
         if node == 0:
             self._wait_for_port(0, 6379)
 
@@ -176,6 +182,11 @@ class NamespaceCluster:
         """SIGKILL node `node`'s `ray start`, raylet and workers (the processes it started), by their ids."""
         kill_tree(self.nodes[node].pid)
         self.nodes[node].wait(timeout=30)
+
+    def restart_node(self, node: int) -> None:
+        """Start a killed worker node again (a fresh raylet on the same address) and wait for it to join."""
+        self._start_node(node, replace=True)
+        self.wait_for_nodes(1 + self.workers)
 
     def log(self, node: int) -> str:
         with open(os.path.join(self.tmp, f"node{node}.log")) as f:

@@ -70,3 +70,32 @@ def test_help_imports_nothing_heavy():
     for command in ([], ["run"], ["archive", "serve"], ["compare"], ["replay"]):
         shown = subprocess.run([gacqd, *command, "--help"], capture_output=True, text=True, timeout=60)
         assert shown.returncode == 0 and shown.stdout.startswith("usage: gacqd")
+
+
+@pytest.mark.parametrize("host", ["0.0.0.0", "10.87.0.1", "archive.example"])
+def test_archive_serve_beyond_loopback_needs_a_token_or_tls(host, tmp_path, capsys):
+    """Refused before anything is created or bound: the message names the host and the ways out."""
+    with pytest.raises(SystemExit, match=f"--host {host} is reachable beyond this machine.*--token.*--insecure"):
+        main(["archive", "serve", "--dir", str(tmp_path / "a"), "--host", host, "--port", "0"])
+    assert not os.path.exists(tmp_path / "a")
+
+
+def test_which_hosts_need_a_token_or_tls():
+    from services.cli import exposure_problem
+
+    assert exposure_problem("127.0.0.1", False, False, False) is None
+    assert exposure_problem("::1", False, False, False) is None
+    assert exposure_problem("localhost", False, False, False) is None
+    assert exposure_problem("0.0.0.0", True, False, False) is None  # a token
+    assert exposure_problem("0.0.0.0", False, True, False) is None  # TLS
+    assert exposure_problem("0.0.0.0", False, False, True) is None  # --insecure, said out loud
+    assert "--insecure" in exposure_problem("0.0.0.0", False, False, False)
+
+
+def test_run_and_resume_take_the_archive_clients_tls_options():
+    from services.cli import build_parser
+
+    for command in (["run", "--preset", "map-elites"], ["resume", "somewhere"]):
+        args = build_parser().parse_args([*command, "--archive", "h:1", "--tls-ca", "ca.pem"])
+        assert args.tls_ca == "ca.pem" and not args.tls
+        assert build_parser().parse_args([*command, "--tls"]).tls

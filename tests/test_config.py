@@ -117,7 +117,8 @@ def test_toml_round_trip(name):
 def _other_value(key: str, value) -> tuple[str, object]:
     """A valid value of `key` other than `value`: the literal `--set` takes, and the value it means."""
     special = {"mode": "single-policy", "task.name": "hopper_uni", "archive.grid": "10x10",
-               "budget.time_limit": "90m", "learner.actor_critic.algorithm": "sac"}
+               "budget.time_limit": "90m", "learner.actor_critic.algorithm": "sac", "pipeline": "async",
+               "evaluation.placement": "pack"}
     if key in special:
         return f'"{special[key]}"', special[key]
     if isinstance(value, bool):
@@ -137,7 +138,7 @@ def test_every_key_can_be_set_to_another_value_alone():
     config = cfg.RunConfig()
     before = dict(cfg.keys(config))
     for key, value in before.items():
-        literal, expected = ('"async"', "async") if key == "pipeline" else _other_value(key, value)
+        literal, expected = _other_value(key, value)
         after = dict(cfg.keys(cfg.override(config, key, literal)))
         assert after[key] == expected != value, key
         assert {k for k in before if after[k] != before[k]} == {key}, key
@@ -148,6 +149,8 @@ def test_pipeline_values_are_checked_by_name():
         cfg.override(cfg.RunConfig(), "pipeline", '"streaming"')
     with pytest.raises(cfg.ConfigError, match="pipeline must be 'sync' for single-policy runs"):
         cfg.resolve("td3", ["pipeline=async"])
+    with pytest.raises(cfg.ConfigError, match=r"placement must be one of \['spread', 'pack'\]"):
+        cfg.override(cfg.RunConfig(), "evaluation.placement", "strict_spread")
     with pytest.raises(cfg.ConfigError, match="slots must be >= 1"):
         cfg.override(cfg.RunConfig(), "evaluation.slots", "0")
 

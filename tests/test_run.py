@@ -351,16 +351,23 @@ def test_run_against_a_remote_archive_service(runs, tmp_path):
     from archive_store.tessellation import CVT
     from services.archive.server import ArchiveServer, create_store
 
+    cert, key = tmp_path / "cert.pem", tmp_path / "key.pem"  # over TLS, as `gacqd run --archive --tls-ca` does
+    subprocess.run(["openssl", "req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1",
+                    "-nodes", "-keyout", str(key), "-out", str(cert), "-days", "1", "-subj", "/CN=localhost",
+                    "-addext", "subjectAltName=DNS:localhost,IP:127.0.0.1"], check=True, capture_output=True)
     config = cfg.resolve("map-elites", TINY)
     store = create_store(str(tmp_path / "served"), "ant_uni", CVT(32, 4, seed=0), T, config.policy_spec.to_dict())
-    server = ArchiveServer(store, token="secret")
+    server = ArchiveServer(store, token="secret", tls=(cert.read_bytes(), key.read_bytes()))
     try:
-        summary = execute(config, str(tmp_path / "run"), archive=server.address, token="secret", quiet=True)
+        with pytest.raises(Exception, match="UNAVAILABLE"):  # a plaintext client is refused at once
+            execute(config, str(tmp_path / "plain"), archive=server.address, token="secret", quiet=True)
+        summary = execute(config, str(tmp_path / "run"), archive=server.address, token="secret", tls=str(cert),
+                          quiet=True)
         assert store.archive.num_elites == RunDirectory(summary["run_dir"]).rows()[-1]["num_elites"] > 0
         assert not os.path.exists(os.path.join(summary["run_dir"], "archive"))  # nothing embedded
         sac = cfg.resolve("pga-me-sac", TINY)  # Gaussian-head policies: not this archive's
         with pytest.raises(ValueError, match="holds policy="):
-            execute(sac, str(tmp_path / "mismatch"), archive=server.address, token="secret", quiet=True)
+            execute(sac, str(tmp_path / "mismatch"), archive=server.address, token="secret", tls=str(cert), quiet=True)
     finally:
         server.stop()
 

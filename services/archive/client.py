@@ -9,6 +9,7 @@ elites this client already holds.
 from __future__ import annotations
 
 import collections
+import logging
 import time
 import uuid
 from typing import Iterator
@@ -24,17 +25,20 @@ from services.archive.server import DEFAULT_MAX_MESSAGE_BYTES, HEALTH_SERVICE, S
 from services.archive.wire import encode
 
 RETRYABLE = (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED)
+log = logging.getLogger("gacqd.archive")
 
 
 class ArchiveClient:
     """Client of `gacqd.archive.v1.Archive` at `address` ("host:port").
 
     `tls`: None (plain), True (system roots) or the PEM bytes / path of the CA certificate to trust.
+    `reconnect_s`: how long a call keeps retrying (the same request, so an insert keeps its request id) while
+    the service is unreachable, as while it restarts; 0: `retries` quick retries only.
     """
 
     def __init__(self, address: str, token: str | None = None, tls: bool | bytes | str | None = None,
                  timeout: float = 30.0, retries: int = 3, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
-                 genotype_cache: int | None = None):
+                 genotype_cache: int | None = None, reconnect_s: float = 0.0):
         options = [("grpc.max_receive_message_length", max_message_bytes),
                    ("grpc.max_send_message_length", max_message_bytes)]
         if tls is None:
@@ -50,6 +54,7 @@ class ArchiveClient:
         self.address = address
         self.timeout = timeout
         self.retries = retries
+        self.reconnect_s = reconnect_s
         self._metadata = (("authorization", f"Bearer {token}"),) if token else ()
         self._info: dict | None = None
         self._tessellation: Tessellation | None = None
@@ -63,15 +68,23 @@ class ArchiveClient:
         rpc = self._channel.unary_unary(f"/{SERVICE}/{method}")
         body = encode(request)
         attempts = 1 + (self.retries if retry else 0)
-        for attempt in range(attempts):
+        start, attempt = time.monotonic(), 0
+        while True:
             try:
                 reply = rpc(body, timeout=timeout or self.timeout, metadata=self._metadata)
+                if attempt >= attempts:
+                    log.warning("the archive service at %s answered again after %.1f s; %s was retried as the same "
+                                "request", self.address, time.monotonic() - start, method)
                 return unpack_trusted(reply)
             except grpc.RpcError as err:
-                if err.code() not in RETRYABLE or attempt == attempts - 1:
+                attempt += 1
+                waited = time.monotonic() - start
+                if err.code() not in RETRYABLE or not retry or (attempt >= attempts and waited >= self.reconnect_s):
                     raise
-                time.sleep(min(2.0, 0.1 * 2**attempt))
-        raise AssertionError("unreachable")
+                if attempt == attempts:
+                    log.warning("the archive service at %s is unreachable (%s); retrying %s as the same request "
+                                "for up to %.0f s", self.address, err.code().name, method, self.reconnect_s)
+                time.sleep(min(2.0, 0.1 * 2 ** min(attempt - 1, 5)))
 
     def close(self) -> None:
         self._channel.close()

@@ -81,6 +81,7 @@ class AsyncPipeline:
         self.pending_checkpoint: tuple[dict, ray.ObjectRef | None] | None = None
         self.learner_metrics: dict = {}
         self.learner_seconds = 0.0  # train() seconds finished since the last block
+        self.learner_steps_lost = 0  # critic steps lost with a lost learner since the last block
         self.slot_steps = 0  # slot x steps advanced since the last block (busy or not)
         self.times: collections.Counter[str] = collections.Counter()
         self.session_start = time.perf_counter()
@@ -128,10 +129,25 @@ class AsyncPipeline:
         """Whether more than one block's train() is still to run (finished ones are collected here)."""
         if self.trains:
             done, self.trains = ray.wait(self.trains, num_returns=len(self.trains), timeout=0)
-            for metrics in ray.get(done):
+            for metrics in self._from_learner(done) or []:
                 self.learner_metrics = metrics
                 self.learner_seconds += metrics["train_seconds"]
         return len(self.trains) > 1
+
+    def _from_learner(self, refs: list[ray.ObjectRef]) -> list | None:
+        """`ray.get(refs)` of learner calls; None if the learner was lost, after it is restored."""
+        try:
+            return ray.get(refs)
+        except ray.exceptions.RayActorError as err:
+            self._learner_lost(err)
+            return None
+
+    def _learner_lost(self, err: Exception) -> None:
+        """The learner's process or node was lost: it is restored from the last checkpoint, and its calls in
+        flight are given up (the batches it was making are dropped: they were never evaluations)."""
+        self.learner_steps_lost += self.co.learner_lost(err)
+        self.making, self.trains, self.adds, self.pending_checkpoint = [], [], [], None
+        self.actor_version = -1
 
     def _submit(self, wait: bool) -> None:
         """Hand the batches whose offspring are all made to the pool, in the order they were made (the
@@ -146,6 +162,8 @@ class AsyncPipeline:
                 ray.wait(pending, num_returns=len(pending))
                 self.times["vary"] += time.perf_counter() - start
                 wait = False
+            if pending and self._from_learner(pending) is None:
+                return  # the learner was lost: every batch in the making is dropped
             self.making.pop(0)
             groups, parent_ids = making.offspring.wait()
             ids = np.arange(self.next_id, self.next_id + self.batch_size)
@@ -224,7 +242,7 @@ class AsyncPipeline:
         if self.learner is not None:
             if self.adds:
                 done, self.adds = ray.wait(self.adds, num_returns=len(self.adds), timeout=0)
-                ray.get(done)  # an add that failed fails the run here
+                self._from_learner(done)  # an add that failed for another reason fails the run here
             self.trains.append(self.learner.train.remote())
             self.trains_sent += 1
             self._learner_behind()  # collects the metrics of trains that finished
@@ -243,11 +261,12 @@ class AsyncPipeline:
                     "env_steps": env_steps, "env_steps_per_s": env_steps / seconds if seconds > 0 else None,
                     "slot_occupancy": env_steps / self.slot_steps if self.slot_steps else None,
                     "learner_busy": self.learner_seconds / seconds if seconds > 0 else None,
+                    "learner_steps_lost": self.learner_steps_lost,
                     **{k: metrics[k] for k in ("qd_score", "coverage", "max_fitness", "mean_fitness", "num_elites")},
                     **{f"time_{phase}": self.times[phase] for phase in
                        ("select", "vary", "evaluate", "insert", "learn", "checkpoint")}})
         self.times.clear()
-        self.slot_steps, self.learner_seconds = 0, 0.0
+        self.slot_steps, self.learner_seconds, self.learner_steps_lost = 0, 0.0, 0
         co._last_row = row
         if co.generation % self.config.checkpoint.every == 0:
             # The learner's part comes after this block's train(); one not written by then is replaced.
@@ -270,6 +289,8 @@ class AsyncPipeline:
         if ref is not None and not wait and not ray.wait([ref], timeout=0)[0]:
             return  # the learner is still training this block: written when it is done, or replaced
         start = time.perf_counter()
+        if ref is not None and self._from_learner([ref]) is None:
+            return  # the learner was lost before it gave this block's state: the next checkpoint will do
         self.co.write_checkpoint(*self.pending_checkpoint)
         self.pending_checkpoint = None
         self.times["checkpoint"] += time.perf_counter() - start
@@ -277,7 +298,7 @@ class AsyncPipeline:
     def _finish(self) -> None:
         """The learner's calls done and the run's state checkpointed; unfinished episodes are dropped."""
         if self.learner is not None:
-            ray.get(self.adds + self.trains)
+            self._from_learner(self.adds + self.trains)
         self.pending_checkpoint = self.co.start_checkpoint()
         self._write_ready_checkpoint(wait=True)
         dropped = len(self.episodes) + len(self.finished) + self.batch_size * len(self.making)

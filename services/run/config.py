@@ -80,6 +80,7 @@ class EvaluationConfig:
     num_workers: int = 1  # evaluator actors; a generation's batch is split over them
     stochastic: bool = True  # Gaussian-head (SAC, DroQ) policies sample actions, as in the paper
     gpus_per_worker: float = -1.0  # -1: placed automatically (see services.run.coordinator.placement)
+    placement: Literal["spread", "pack"] = "spread"  # evaluator workers over a cluster's nodes
     # the async pipeline's streaming evaluators (evaluators.streaming):
     slots: int = 1024  # N: episode slots per worker, advanced together
     chunk_steps: int = 25  # C: steps per compiled call; a finished episode's slot is refilled at the next

@@ -49,6 +49,7 @@ METRICS_COLUMNS = (
     "time_generation", "env_steps", "env_steps_per_s", "learner_steps_per_s",
     "critic_loss", "actor_loss", "alpha", "train_return", "replay_size",
     "staleness_p50", "staleness_max", "slot_occupancy", "learner_busy",  # async only
+    "learner_steps_lost",
 )
 CHECKPOINT = "checkpoint.msgpack"
 REPLAY_CHECKPOINT = "replay.msgpack"
@@ -235,8 +236,12 @@ class Coordinator:
         return row
 
     def _qd_generation(self, g: int, lap: Callable[[str], None]) -> dict:
-        offspring = self.make_offspring(g, lap)
-        groups, parent_ids = offspring.wait()
+        lost = 0
+        try:
+            groups, parent_ids = self.make_offspring(g, lap).wait()
+        except ray.exceptions.RayActorError as err:  # the learner was lost while it made them
+            lost += self.learner_lost(err)
+            groups, parent_ids = self.make_offspring(g).wait()  # the same parents: the archive has not changed
         lap("vary")
         genotypes = np.concatenate(list(groups.values())).astype(np.float32)
         result = self.pool.evaluate(genotypes, self._keys(g)[2])
@@ -245,10 +250,19 @@ class Coordinator:
         lap("insert")
         row["env_steps"] = int(np.sum(result.evaluation.episode_lengths))
         if self.learner is not None:
-            added = self.learner.add.remote(result.transitions)  # straight from the object store
-            row.update(self._learner_row(ray.get([added, self.learner.train.remote()])[1]))
+            try:
+                metrics = self._learn(result.transitions)
+            except ray.exceptions.RayActorError as err:
+                lost += self.learner_lost(err)
+                metrics = self._learn(result.transitions)  # the transitions are still in the object store
+            row.update(self._learner_row(metrics))
+            row["learner_steps_lost"] = lost
         lap("learn")
         return row
+
+    def _learn(self, transitions: list[ray.ObjectRef]) -> dict:
+        added = self.learner.add.remote(transitions)  # straight from the object store
+        return ray.get([added, self.learner.train.remote()])[1]
 
     def make_offspring(self, index: int, lap: Callable[[str], None] = lambda phase: None,
                        with_actor: bool = True) -> Offspring:
@@ -390,6 +404,10 @@ class Coordinator:
         self.generation, self.evaluations = checkpoint["generation"], checkpoint["evaluations"]
         self.elapsed = checkpoint["elapsed"]
         self._last_row = rows[-1] if rows else None
+        self._restore_learner(checkpoint, replay)
+        return self.generation
+
+    def _restore_learner(self, checkpoint: dict, replay: dict | None) -> None:
         service = self.learner or self.trainer
         if service is not None and "learner" in checkpoint:
             template = ray.get(service.state.remote(include_replay=False))
@@ -403,7 +421,32 @@ class Coordinator:
                 state = state._replace(replay=jax.tree.unflatten(REPLAY_TREE, replay["leaves"]))
                 log.info("replay buffer restored from generation %d", replay["generation"])
             ray.get(service.restore.remote({**checkpoint["learner"], "state": state}))
-        return self.generation
+
+    def learner_lost(self, err: Exception) -> int:
+        """The learner's process or node was lost (`err`): Ray restarts the actor fresh, and it is given the
+        last checkpoint's state. Returns the critic steps lost (those trained since that checkpoint)."""
+        service, deadline = self.learner or self.trainer, time.monotonic() + 300
+        while True:  # calls fail while Ray restarts the actor
+            try:
+                ray.get(service.where.remote())
+                break
+            except ray.exceptions.RayActorError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.5)
+        checkpoint, replay = self.run.load_checkpoint()
+        if checkpoint is not None and "learner" in checkpoint:
+            at = checkpoint["generation"]
+            self._restore_learner(checkpoint, replay)
+        else:
+            at = 0  # no checkpoint yet: the restarted learner starts afresh
+        c = self.config.learner
+        lost = (self.generation - at) * c.num_loops * c.critic_steps
+        kept = f"the replay buffer of generation {replay['generation']}" if replay else "an empty replay buffer"
+        log.warning("the learner was lost at generation %d (%s); Ray restarted it and it continues from the checkpoint "
+                    "of generation %d with %s: %d critic steps lost", self.generation, type(err).__name__, at, kept,
+                    lost)
+        return lost
 
     # ---- the loop ----------------------------------------------------------------------------------
 

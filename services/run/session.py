@@ -22,6 +22,7 @@ from services.run.config import RunConfig
 from services.run.coordinator import Coordinator, RunDirectory, eta_seconds, placement
 
 log = logging.getLogger("gacqd.run")
+ARCHIVE_RECONNECT_S = 120.0  # how long a run waits for a remote archive service that stopped answering
 
 
 def default_run_dir(config: RunConfig) -> str:
@@ -77,11 +78,11 @@ class Services:
     """The processes one run uses, started (or joined) together and stopped together."""
 
     def __init__(self, config: RunConfig, run: RunDirectory, address: str | None = None,
-                 archive: str | None = None, token: str | None = None):
+                 archive: str | None = None, token: str | None = None, tls: bool | str | None = None):
         import ray
 
         from evaluators.pool import EvaluatorPool
-        from evaluators.rollout import EvaluatorConfig
+        from evaluators.rollout import EvaluatorConfig, build_evaluator
         from services.archive.client import ArchiveClient
         from services.run.runtime import connect_ray, start_local_ray
 
@@ -94,33 +95,45 @@ class Services:
         self.pool = self.learner = self.trainer = None
         try:
             if archive:
-                self.archive = ArchiveClient(archive, token=token)
+                self.archive = ArchiveClient(archive, token=token, tls=tls)
             else:
                 self.server = self._embedded_archive(config, run)
                 self.archive = ArchiveClient(self.server.address)
             self._check_archive(config)
+            if archive:  # once it answered: a restarted service is waited for, its requests retried under their ids
+                self.archive.reconnect_s = ARCHIVE_RECONNECT_S
             cluster_gpus = ray.cluster_resources().get("GPU", 0.0)
-            learner_gpus, worker_gpus = placement(cluster_gpus, config.evaluation.num_workers)
-            if config.evaluation.gpus_per_worker >= 0:
-                worker_gpus = config.evaluation.gpus_per_worker
+            e = config.evaluation
+            learner_gpus, worker_gpus = placement(cluster_gpus, e.num_workers)
+            if e.gpus_per_worker >= 0:
+                worker_gpus = e.gpus_per_worker
             evaluator = EvaluatorConfig(config.task.name, config.task.episode_length, config.policy_spec,
                                         stochastic=config.stochastic_evaluation)
-            if config.pipeline == "async":
-                from evaluators.stream_pool import StreamingPool
-
-                e = config.evaluation
-                self.pool = StreamingPool(evaluator, e.num_workers, e.slots, e.chunk_steps, worker_gpus)
-            else:
-                self.pool = EvaluatorPool(evaluator, config.evaluation.num_workers, worker_gpus)
-            obs_size, action_size = self.pool.evaluator.policy.obs_size, self.pool.evaluator.policy.action_size
+            policy = build_evaluator(evaluator).policy
+            # The learner first: placed by Ray's default (the driver's node where it fits, a GPU node when it
+            # asks for a GPU), so the evaluators spread over the nodes left
             if config.mode == "single-policy":
                 self.trainer = self._single_policy_actor(config, learner_gpus)
             elif config.needs_learner:
                 from learner.service import start_learner
 
-                self.learner = start_learner(config.learner, obs_size, action_size, config.seed, learner_gpus)
-            log.info("placement: learner %.2f GPU, %d evaluator workers x %.2f GPU (cluster: %.1f GPUs)",
-                     learner_gpus, config.evaluation.num_workers, worker_gpus, cluster_gpus)
+                self.learner = start_learner(config.learner, policy.obs_size, policy.action_size, config.seed,
+                                             learner_gpus)
+            if config.pipeline == "async":
+                from evaluators.stream_pool import StreamingPool
+
+                self.pool = StreamingPool(evaluator, e.num_workers, e.slots, e.chunk_steps, worker_gpus,
+                                          placement=e.placement)
+            else:
+                self.pool = EvaluatorPool(evaluator, e.num_workers, worker_gpus, placement=e.placement)
+            log.info("placement: learner %.2f GPU, %d evaluator workers x %.2f GPU (cluster: %.1f GPUs, %d nodes)",
+                     learner_gpus, e.num_workers, worker_gpus, cluster_gpus,
+                     sum(node["Alive"] for node in ray.nodes()))
+            for w, (pid, node) in enumerate(self.pool.placement()):
+                log.info("evaluator worker %d: pid %d on node %s", w, pid, node)
+            if self.learner is not None:
+                pid, node = ray.get(self.learner.where.remote())
+                log.info("learner: pid %d on node %s", pid, node)
         except BaseException:
             self.close()
             raise
@@ -199,7 +212,8 @@ def archive_mismatch(info: dict, config: RunConfig) -> str | None:
 
 
 def execute(config: RunConfig, run_dir: str, resume: bool = False, address: str | None = None,
-            archive: str | None = None, token: str | None = None, quiet: bool = False) -> dict:
+            archive: str | None = None, token: str | None = None, quiet: bool = False,
+            tls: bool | str | None = None) -> dict:
     """Run (or resume) to the budget; returns a summary with the paths of the results."""
     import jax
 
@@ -207,7 +221,7 @@ def execute(config: RunConfig, run_dir: str, resume: bool = False, address: str 
     jax.config.update("jax_platforms", "cpu")
     run = RunDirectory(run_dir)
     info = run.open()[1] if resume else run.create(config)
-    services = Services(config, run, address, archive, token)
+    services = Services(config, run, address, archive, token, tls)
     progress = Progress(config, quiet)
     try:
         coordinator = Coordinator(config, run, info, services.archive, services.pool, services.learner,

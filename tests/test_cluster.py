@@ -1,0 +1,210 @@
+"""Cluster mode on a real multi-node Ray cluster: a head and two worker nodes in network namespaces.
+
+Every run is a `gacqd run --address` driver inside the head's namespace, with tiny episodes. The faults are
+real: processes killed with SIGKILL by their ids (a node's raylet and workers, the learner, the archive
+server, the driver), and each run must finish with every generation and the exact evaluation count.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+
+import psutil
+import pytest
+from cluster import NamespaceCluster, kill_tree, netns_available
+
+from archive_store.store import ArchiveStore
+from services.run.coordinator import RunDirectory
+
+REASON = netns_available()
+pytestmark = pytest.mark.skipif(REASON is not None, reason=f"no network namespaces here: {REASON}")
+
+B, T = 8, 10
+TINY = [f"task.episode_length={T}", f"batch_size={B}", "archive.cvt_cells=32", "learner.num_loops=3",
+        "learner.pg_steps=3", "learner.replay_capacity=5000", "learner.actor_critic.critic_hidden=[32, 32]",
+        "evaluation.num_workers=2", "budget.evaluations=0"]
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    with NamespaceCluster(workers=2, head_cpus=1, worker_cpus=2) as c:
+        yield c
+
+
+def _settings(extra: list[str] = ()) -> list[str]:
+    return [a for s in [*TINY, *extra] for a in ("--set", s)]
+
+
+def _gacqd(*args: str) -> list[str]:
+    return [sys.executable, "-m", "services.cli", *args]
+
+
+class Run:
+    """A `gacqd` driver in node 0's namespace, its output in a file."""
+
+    def __init__(self, cluster: NamespaceCluster, args: list[str], log_path: str):
+        self.log_path = log_path
+        self.log_file = open(log_path, "w")
+        self.proc = subprocess.Popen(cluster.command(0, _gacqd(*args)), env=cluster.env(), stdout=self.log_file,
+                                     stderr=subprocess.STDOUT, start_new_session=True)
+
+    def output(self) -> str:
+        with open(self.log_path) as f:
+            return f.read()
+
+    def wait_for(self, what, timeout: float = 600) -> None:
+        deadline = time.monotonic() + timeout
+        while not what():
+            assert self.proc.poll() is None, f"the run ended early:\n{self.output()[-4000:]}"
+            assert time.monotonic() < deadline, f"timed out:\n{self.output()[-4000:]}"
+            time.sleep(0.1)
+
+    def finish(self, timeout: float = 600) -> str:
+        try:
+            assert self.proc.wait(timeout=timeout) == 0, self.output()[-6000:]
+        finally:
+            kill_tree(self.proc.pid)
+            self.log_file.close()
+        return self.output()
+
+
+def _check_complete(run_dir: str, generations: int) -> list[dict]:
+    rows = RunDirectory(run_dir).rows()
+    assert [r["generation"] for r in rows] == list(range(generations))
+    assert [r["evaluations"] for r in rows] == [B * (g + 1) for g in range(generations)]
+    checkpoint = RunDirectory(run_dir).load_checkpoint()[0]
+    assert checkpoint["generation"] == generations and checkpoint["evaluations"] == generations * B
+    return rows
+
+
+def _placed(output: str) -> dict[str, object]:
+    workers = {int(w): (int(pid), node) for w, pid, node in
+               re.findall(r"evaluator worker (\d+): pid (\d+) on node ([0-9a-f]+)", output)}
+    learner = re.findall(r"learner: pid (\d+) on node ([0-9a-f]+)", output)
+    return {"workers": workers, "learner": (int(learner[0][0]), learner[0][1]) if learner else None}
+
+
+def test_the_coordinator_killed_then_resumed_against_the_same_cluster(cluster, tmp_path):
+    """Evaluators spread over both worker nodes; the driver killed with SIGKILL mid-run takes its actors
+    with it; `gacqd resume --address` on the same cluster finishes the run with every generation once."""
+    run_dir, generations = str(tmp_path / "run"), 40
+    run = Run(cluster, ["run", "--preset", "pga-me-td3", "--address", cluster.address, "--generations",
+                        str(generations), "--run-dir", run_dir, "--quiet", *_settings()], str(tmp_path / "run.log"))
+    run.wait_for(lambda: len(RunDirectory(run_dir).rows()) >= 2)
+    kill_tree(run.proc.pid)
+    run.proc.wait(timeout=30)
+    run.log_file.close()
+    assert len(RunDirectory(run_dir).rows()) < generations
+    placed = _placed(run.output())
+    nodes = cluster.node_ids()
+    assert sorted(nodes[node] for _, node in placed["workers"].values()) == [1, 2]  # one per worker node
+
+    resumed = Run(cluster, ["resume", run_dir, "--address", cluster.address, "--quiet"], str(tmp_path / "resume.log"))
+    output = resumed.finish()
+    assert "resuming" in output
+    _check_complete(run_dir, generations)
+
+
+@pytest.mark.parametrize("pipeline", ["sync", "async"])
+def test_an_evaluator_node_killed_mid_run(cluster, tmp_path, pipeline):
+    """Worker node 2's raylet and workers killed by their ids: its evaluator is restarted on node 1 and its
+    share (sync) or its unfinished episodes (async) run again; every generation completes, none is counted
+    twice, and one log line says what happened."""
+    run_dir, generations = str(tmp_path / "run"), 40
+    extra = [f"pipeline={pipeline}", "evaluation.slots=8", "evaluation.chunk_steps=5"]
+    run = Run(cluster, ["run", "--preset", "pga-me-td3", "--address", cluster.address, "--generations",
+                        str(generations), "--run-dir", run_dir, "--quiet", *_settings(extra)], str(tmp_path / "run.log"))
+    try:
+        run.wait_for(lambda: len(RunDirectory(run_dir).rows()) >= 2)
+        cluster.kill_node(2)
+        output = run.finish()
+    finally:
+        cluster.restart_node(2)
+    nodes = cluster.node_ids()
+    placed = _placed(output)
+    on_node_2 = [w for w, (_, node) in placed["workers"].items() if node not in nodes]  # node 2 has a new id now
+    assert len(on_node_2) == 1 and len(placed["workers"]) == 2, output[-4000:]  # one worker on each node
+    _check_complete(run_dir, generations)
+    if pipeline == "sync":
+        lost = re.findall(r"evaluator worker (\d+) was lost \(pid (\d+) on node [0-9a-f]+\) and restarted by Ray "
+                          r"\(pid \d+ on node ([0-9a-f]+)\); its share of the batch was evaluated again", output)
+        assert [(int(w), int(pid)) for w, pid, _ in lost] == [(on_node_2[0], placed["workers"][on_node_2[0]][0])]
+        node_1 = [n for n, i in nodes.items() if i == 1][0]
+        assert node_1.startswith(lost[0][2])  # restarted on the node left
+    else:
+        lost = re.findall(r"evaluator worker (\d+) was lost \(\w+\) and is restarted by Ray; its \d+ unfinished "
+                          r"episodes are submitted to it again", output)
+        assert [int(w) for w in lost] == on_node_2, output[-4000:]
+    store = ArchiveStore(os.path.join(run_dir, "archive"))
+    try:
+        assert store.seq <= generations and len(store.recent) == store.seq  # one insert per generation at most
+    finally:
+        store.close()
+
+
+def test_the_archive_server_killed_and_restarted_on_its_directory(cluster, tmp_path):
+    """An external archive service (token, on the head's address) killed with SIGKILL mid-run and started
+    again on the same directory: the coordinator waits for it, retries its request under the same id, and
+    the archive holds one insert per generation."""
+    archive_dir, run_dir, generations = str(tmp_path / "archive"), str(tmp_path / "run"), 30
+    token, port = "archive-secret", 50700 + os.getpid() % 200
+    serve = ["archive", "serve", "--dir", archive_dir, "--preset", "pga-me-td3", "--host", cluster.host(0),
+             "--port", str(port), "--token", token, *_settings()]
+
+    def start_server(name: str) -> subprocess.Popen:
+        server = subprocess.Popen(cluster.command(0, _gacqd(*serve)), env=cluster.env(), stdout=subprocess.PIPE,
+                                  stderr=open(tmp_path / f"{name}.log", "w"), text=True, start_new_session=True)
+        assert server.stdout.readline().startswith("listening"), (tmp_path / f"{name}.log").read_text()
+        return server
+
+    server = start_server("server")
+    try:
+        run = Run(cluster, ["run", "--preset", "pga-me-td3", "--address", cluster.address, "--archive",
+                            f"{cluster.host(0)}:{port}", "--token", token, "--generations", str(generations),
+                            "--run-dir", run_dir, "--quiet", *_settings()], str(tmp_path / "run.log"))
+        run.wait_for(lambda: len(RunDirectory(run_dir).rows()) >= 3)
+        kill_tree(server.pid)
+        time.sleep(3)  # the run's next insert or select fails meanwhile
+        server = start_server("server-again")
+        output = run.finish()
+    finally:
+        server.send_signal(signal.SIGTERM)
+        server.wait(timeout=60)
+    rows = _check_complete(run_dir, generations)
+    assert re.search(r"the archive service at \S+ is unreachable \(UNAVAILABLE\); retrying \w+ as the same request",
+                     output), output[-4000:]
+    assert re.search(r"the archive service at \S+ answered again after [\d.]+ s", output)
+    store = ArchiveStore(archive_dir)
+    try:
+        run_id = RunDirectory(run_dir).open()[1]["run_id"]
+        assert store.seq == len(store.recent) and set(store.recent) <= {f"{run_id}:{g}" for g in range(generations)}
+        assert store.archive.num_elites == rows[-1]["num_elites"]
+    finally:
+        store.close()
+
+
+@pytest.mark.parametrize("pipeline", ["sync", "async"])
+def test_the_learner_killed_mid_run(cluster, tmp_path, pipeline):
+    """The learner's process killed with SIGKILL: Ray restarts it, the coordinator gives it the last
+    checkpoint and says how many critic steps were lost; the run finishes every generation."""
+    run_dir, generations = str(tmp_path / "run"), 40
+    extra = ["checkpoint.every=4", f"pipeline={pipeline}", "evaluation.slots=8", "evaluation.chunk_steps=5"]
+    run = Run(cluster, ["run", "--preset", "pga-me-td3", "--address", cluster.address, "--generations",
+                        str(generations), "--run-dir", run_dir, "--quiet", *_settings(extra)], str(tmp_path / "run.log"))
+    run.wait_for(lambda: len(RunDirectory(run_dir).rows()) >= 6)
+    learner_pid = _placed(run.output())["learner"][0]
+    os.kill(learner_pid, signal.SIGKILL)
+    output = run.finish()
+    rows = _check_complete(run_dir, generations)
+    lost = re.findall(r"the learner was lost at generation (\d+) \(\w+\); Ray restarted it and it continues from the "
+                      r"checkpoint of generation (\d+) with an empty replay buffer: (\d+) critic steps lost", output)
+    assert len(lost) == 1, output[-4000:]
+    at, checkpoint, steps = map(int, lost[0])
+    assert checkpoint % 4 == 0 and checkpoint <= at and steps == (at - checkpoint) * 3 * 2  # G = 3, G_critic = 2
+    assert sum(r.get("learner_steps_lost", 0) for r in rows) == steps
+    assert not psutil.pid_exists(learner_pid)
