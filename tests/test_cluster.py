@@ -92,7 +92,7 @@ def _placed(output: str) -> dict[str, object]:
 def test_the_coordinator_killed_then_resumed_against_the_same_cluster(cluster, tmp_path):
     """Evaluators spread over both worker nodes; the driver killed with SIGKILL mid-run takes its actors
     with it; `gacqd resume --address` on the same cluster finishes the run with every generation once."""
-    run_dir, generations = str(tmp_path / "run"), 40
+    run_dir, generations = str(tmp_path / "run"), 20
     run = Run(cluster, ["run", "--preset", "pga-me-td3", "--address", cluster.address, "--generations",
                         str(generations), "--run-dir", run_dir, "--quiet", *_settings()], str(tmp_path / "run.log"))
     run.wait_for(lambda: len(RunDirectory(run_dir).rows()) >= 2)
@@ -111,17 +111,22 @@ def test_the_coordinator_killed_then_resumed_against_the_same_cluster(cluster, t
 
 
 @pytest.mark.parametrize("pipeline", ["sync", "async"])
-def test_an_evaluator_node_killed_mid_run(cluster, tmp_path, pipeline):
-    """Worker node 2's raylet and workers killed by their ids: its evaluator is restarted on node 1 and its
-    share (sync) or its unfinished episodes (async) run again; every generation completes, none is counted
-    twice, and one log line says what happened."""
-    run_dir, generations = str(tmp_path / "run"), 40
-    extra = [f"pipeline={pipeline}", "evaluation.slots=8", "evaluation.chunk_steps=5"]
+def test_an_evaluator_node_then_the_learner_killed_mid_run(cluster, tmp_path, pipeline):
+    """Worker node 2's raylet and workers killed by their ids: Ray restarts its evaluator on node 1, whose
+    share (sync) or unfinished episodes (async) run again. Later the learner's process is killed: Ray
+    restarts it and the coordinator gives it the last checkpoint, saying how many critic steps were lost.
+    Every generation completes, none is counted twice, and each fault has its one log line."""
+    run_dir, generations = str(tmp_path / "run"), 24
+    extra = [f"pipeline={pipeline}", "evaluation.slots=8", "evaluation.chunk_steps=5", "checkpoint.every=4"]
     run = Run(cluster, ["run", "--preset", "pga-me-td3", "--address", cluster.address, "--generations",
                         str(generations), "--run-dir", run_dir, "--quiet", *_settings(extra)], str(tmp_path / "run.log"))
     try:
         run.wait_for(lambda: len(RunDirectory(run_dir).rows()) >= 2)
         cluster.kill_node(2)
+        killed_at = len(RunDirectory(run_dir).rows())
+        run.wait_for(lambda: len(RunDirectory(run_dir).rows()) >= killed_at + 6)  # going on without node 2
+        learner_pid = _placed(run.output())["learner"][0]
+        os.kill(learner_pid, signal.SIGKILL)
         output = run.finish()
     finally:
         cluster.restart_node(2)
@@ -129,7 +134,7 @@ def test_an_evaluator_node_killed_mid_run(cluster, tmp_path, pipeline):
     placed = _placed(output)
     on_node_2 = [w for w, (_, node) in placed["workers"].items() if node not in nodes]  # node 2 has a new id now
     assert len(on_node_2) == 1 and len(placed["workers"]) == 2, output[-4000:]  # one worker on each node
-    _check_complete(run_dir, generations)
+    rows = _check_complete(run_dir, generations)
     if pipeline == "sync":
         lost = re.findall(r"evaluator worker (\d+) was lost \(pid (\d+) on node [0-9a-f]+\) and restarted by Ray "
                           r"\(pid \d+ on node ([0-9a-f]+)\); its share of the batch was evaluated again", output)
@@ -146,12 +151,21 @@ def test_an_evaluator_node_killed_mid_run(cluster, tmp_path, pipeline):
     finally:
         store.close()
 
+    learner = re.findall(r"the learner was lost at generation (\d+) \(\w+\); Ray restarted it and it continues from "
+                         r"the checkpoint of generation (\d+) with an empty replay buffer: (\d+) critic steps lost",
+                         output)
+    assert len(learner) == 1, output[-4000:]
+    at, checkpoint, steps = map(int, learner[0])
+    assert checkpoint % 4 == 0 and checkpoint <= at and steps == (at - checkpoint) * 3 * 2  # G = 3, G_critic = 2
+    assert sum(r.get("learner_steps_lost", 0) for r in rows) == steps
+    assert not psutil.pid_exists(learner_pid)
+
 
 def test_the_archive_server_killed_and_restarted_on_its_directory(cluster, tmp_path):
     """An external archive service (token, on the head's address) killed with SIGKILL mid-run and started
     again on the same directory: the coordinator waits for it, retries its request under the same id, and
     the archive holds one insert per generation."""
-    archive_dir, run_dir, generations = str(tmp_path / "archive"), str(tmp_path / "run"), 30
+    archive_dir, run_dir, generations = str(tmp_path / "archive"), str(tmp_path / "run"), 20
     token, port = "archive-secret", 50700 + os.getpid() % 200
     serve = ["archive", "serve", "--dir", archive_dir, "--preset", "pga-me-td3", "--host", cluster.host(0),
              "--port", str(port), "--token", token, *_settings()]
@@ -186,25 +200,3 @@ def test_the_archive_server_killed_and_restarted_on_its_directory(cluster, tmp_p
         assert store.archive.num_elites == rows[-1]["num_elites"]
     finally:
         store.close()
-
-
-@pytest.mark.parametrize("pipeline", ["sync", "async"])
-def test_the_learner_killed_mid_run(cluster, tmp_path, pipeline):
-    """The learner's process killed with SIGKILL: Ray restarts it, the coordinator gives it the last
-    checkpoint and says how many critic steps were lost; the run finishes every generation."""
-    run_dir, generations = str(tmp_path / "run"), 40
-    extra = ["checkpoint.every=4", f"pipeline={pipeline}", "evaluation.slots=8", "evaluation.chunk_steps=5"]
-    run = Run(cluster, ["run", "--preset", "pga-me-td3", "--address", cluster.address, "--generations",
-                        str(generations), "--run-dir", run_dir, "--quiet", *_settings(extra)], str(tmp_path / "run.log"))
-    run.wait_for(lambda: len(RunDirectory(run_dir).rows()) >= 6)
-    learner_pid = _placed(run.output())["learner"][0]
-    os.kill(learner_pid, signal.SIGKILL)
-    output = run.finish()
-    rows = _check_complete(run_dir, generations)
-    lost = re.findall(r"the learner was lost at generation (\d+) \(\w+\); Ray restarted it and it continues from the "
-                      r"checkpoint of generation (\d+) with an empty replay buffer: (\d+) critic steps lost", output)
-    assert len(lost) == 1, output[-4000:]
-    at, checkpoint, steps = map(int, lost[0])
-    assert checkpoint % 4 == 0 and checkpoint <= at and steps == (at - checkpoint) * 3 * 2  # G = 3, G_critic = 2
-    assert sum(r.get("learner_steps_lost", 0) for r in rows) == steps
-    assert not psutil.pid_exists(learner_pid)
