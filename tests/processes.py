@@ -6,6 +6,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 
 import psutil
 
@@ -13,6 +14,15 @@ import psutil
 def gacqd(*args: str) -> list[str]:
     """The command line of `gacqd ARGS` with this interpreter."""
     return [sys.executable, "-m", "services.cli", *args]
+
+
+def wait_for_rows(proc: subprocess.Popen, run, rows: int, timeout: float = 600) -> None:
+    """Wait until the run directory `run` (a RunDirectory) holds `rows` metrics rows, while `proc` runs."""
+    deadline = time.monotonic() + timeout
+    while len(run.rows()) < rows:
+        assert proc.poll() is None, proc.stdout.read()
+        assert time.monotonic() < deadline, "the run made no progress"
+        time.sleep(0.02)
 
 
 def kill_tree(proc: subprocess.Popen) -> None:

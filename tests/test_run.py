@@ -18,7 +18,7 @@ import numpy as np
 import psutil
 import pytest
 from PIL import Image
-from processes import gacqd, kill_tree
+from processes import gacqd, kill_tree, wait_for_rows
 from sockets import assert_loopback_only, listening_sockets
 
 from archive_store.archive import ORIGINS
@@ -406,11 +406,7 @@ def test_kill_9_then_resume_loses_at_most_the_generation_in_flight(runs, tmp_pat
     proc = subprocess.Popen(command, env=env, start_new_session=True, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
     run = RunDirectory(run_dir)
-    deadline = time.monotonic() + 600
-    while len(run.rows()) < 3:
-        assert proc.poll() is None, proc.stdout.read()
-        assert time.monotonic() < deadline, "the run made no progress"
-        time.sleep(0.05)
+    wait_for_rows(proc, run, 3)
     kill_tree(proc)  # the run's own processes (driver, Ray's, workers), by id
     before = run.rows()
     checkpoint_at = RunDirectory(run_dir).load_checkpoint()[0]["generation"]
