@@ -23,11 +23,10 @@ run: $(STAMP)
 	$(BIN)/gacqd run --preset pga-me-td3 --task ant_uni --generations 30 \
 		--set task.episode_length=100 --set batch_size=32 --set learner.num_loops=150 --run-dir $(RUN_DIR)
 
-# Three pytest processes, a test file each at a time (a file's module fixtures stay in one process, each
-# process has its own loopback Ray): compiling is mostly single-threaded and the cluster and fault tests
-# spend much of their time waiting on processes, so three keep two cores busy.
+# Two pytest processes, a test file each at a time (a file's module fixtures stay in one process, each
+# process has its own loopback Ray): compiling is mostly single-threaded, so the two cores both work.
 test: $(STAMP)
-	$(BIN)/python -m pytest -n 3 --dist loadfile --durations=15
+	$(BIN)/python -m pytest -n 2 --dist loadfile --durations=15
 
 clean:
 	rm -rf $(VENV) .cache
