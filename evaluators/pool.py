@@ -17,7 +17,7 @@ import jax
 import numpy as np
 import ray
 
-from evaluators.rollout import Evaluation, EvaluatorConfig, Transitions, build_evaluator, policy_keys
+from evaluators.rollout import BatchEvaluator, Evaluation, EvaluatorConfig, Transitions, build_evaluator, policy_keys
 
 log = logging.getLogger("gacqd.evaluators")
 PLACEMENTS = ("spread", "pack")
@@ -94,7 +94,8 @@ class EvaluatorPool:
     """
 
     def __init__(self, config: EvaluatorConfig, num_workers: int = 1, gpus_per_worker: float | None = None,
-                 cpus_per_worker: float = 1.0, max_restarts: int = 3, placement: str = "spread"):
+                 cpus_per_worker: float = 1.0, max_restarts: int = 3, placement: str = "spread",
+                 local: BatchEvaluator | None = None):
         if num_workers < 1:
             raise ValueError(f"num_workers must be >= 1, got {num_workers}")
         if not ray.is_initialized():
@@ -107,7 +108,7 @@ class EvaluatorPool:
         self.num_workers = num_workers
         self.gpus_per_worker = gpus_per_worker
         self.max_restarts = max_restarts
-        self.evaluator = build_evaluator(config)  # local and never compiled: checks batches, tells sizes
+        self.evaluator = local or build_evaluator(config)  # local and never compiled: checks batches, tells sizes
         env_vars = {"XLA_PYTHON_CLIENT_PREALLOCATE": "false"}
         if gpus_per_worker == 0:
             env_vars["JAX_PLATFORMS"] = "cpu"

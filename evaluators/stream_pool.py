@@ -24,7 +24,7 @@ import numpy as np
 import ray
 
 from evaluators.pool import scheduling_strategy
-from evaluators.rollout import EvaluatorConfig, build_evaluator
+from evaluators.rollout import BatchEvaluator, EvaluatorConfig, build_evaluator
 from evaluators.streaming import Finished, StreamingEvaluator
 
 log = logging.getLogger("gacqd.evaluators")
@@ -85,7 +85,7 @@ class StreamingPool:
 
     def __init__(self, config: EvaluatorConfig, num_workers: int = 1, num_slots: int = 1024, chunk_steps: int = 25,
                  gpus_per_worker: float | None = None, cpus_per_worker: float = 1.0, max_restarts: int = 3,
-                 placement: str = "spread"):
+                 placement: str = "spread", local: BatchEvaluator | None = None):
         if num_workers < 1:
             raise ValueError(f"num_workers must be >= 1, got {num_workers}")
         if not ray.is_initialized():
@@ -103,7 +103,7 @@ class StreamingPool:
                                                     runtime_env={"env_vars": env_vars},
                                                     scheduling_strategy=scheduling_strategy(placement))
         self.config, self.num_slots, self.chunk_steps = config, num_slots, chunk_steps
-        self.evaluator = build_evaluator(config)  # local, never compiled: checks batches, tells sizes
+        self.evaluator = local or build_evaluator(config)  # local, never compiled: checks batches, tells sizes
         self._workers = [actor.remote(config, num_slots, chunk_steps) for _ in range(num_workers)]
         self._held: list[dict[int, tuple[np.ndarray, np.ndarray]]] = [{} for _ in self._workers]
         self.restarts = 0

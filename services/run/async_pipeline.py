@@ -120,7 +120,7 @@ class AsyncPipeline:
             offspring = self.co.make_offspring(self.batches_made, with_actor=with_actor)
             if with_actor:
                 self.actor_version = self.trains_sent
-            keys = policy_keys(self.co._keys(self.batches_made)[2], B)
+            keys = policy_keys(self.co.keys(self.batches_made)[2], B)
             self.making.append(Making(offspring, keys, self.co.generation, self.trains_sent))
             self.batches_made += 1
             self.times["select"] += time.perf_counter() - start
@@ -235,7 +235,7 @@ class AsyncPipeline:
         evaluation = Evaluation(np.array([e[1] for e in block], np.float32), np.stack([e[2] for e in block]),
                                 np.array([e[3] for e in block], np.int32))
         start = time.perf_counter()
-        row = co._insert(g, np.concatenate(list(groups.values())), groups, parent_ids, evaluation,
+        row = co.insert_batch(g, np.concatenate(list(groups.values())), groups, parent_ids, evaluation,
                          np.stack([e.key for e in episodes]), None)
         self.times["insert"] += time.perf_counter() - start
         start = time.perf_counter()
@@ -255,7 +255,7 @@ class AsyncPipeline:
         self.block_start = now
         co.elapsed += seconds
         row.update(self._staleness(g, episodes))
-        row.update(co._learner_row(self.learner_metrics) if self.learner_metrics else {})
+        row.update(co.learner_row(self.learner_metrics) if self.learner_metrics else {})
         env_steps = int(evaluation.episode_lengths.sum())
         row.update({"generation": g, "evaluations": co.evaluations, "time": co.elapsed, "time_generation": seconds,
                     "env_steps": env_steps, "env_steps_per_s": env_steps / seconds if seconds > 0 else None,
@@ -267,7 +267,7 @@ class AsyncPipeline:
                        ("select", "vary", "evaluate", "insert", "learn", "checkpoint")}})
         self.times.clear()
         self.slot_steps, self.learner_seconds, self.learner_steps_lost = 0, 0.0, 0
-        co._last_row = row
+        co.last_row = row
         if co.generation % self.config.checkpoint.every == 0:
             # The learner's part comes after this block's train(); one not written by then is replaced.
             self.pending_checkpoint = co.start_checkpoint()

@@ -180,7 +180,7 @@ class Coordinator:
         self.archive, self.pool, self.learner, self.trainer = archive, pool, learner, trainer
         self.on_generation = on_generation or (lambda row: None)
         self.generation = 0  # generations completed
-        self._last_row: dict | None = None  # the metrics row of generation `generation - 1`
+        self.last_row: dict | None = None  # the metrics row of generation `generation - 1`
         self.evaluations = 0
         self.elapsed = 0.0  # wall-clock seconds over every session of the run
         self._base_key = jax.random.PRNGKey(config.seed)
@@ -188,7 +188,7 @@ class Coordinator:
 
     # ---- randomness: a pure function of (seed, generation), so a resumed run needs no RNG state ----
 
-    def _keys(self, generation: int) -> tuple[jax.Array, jax.Array, jax.Array]:
+    def keys(self, generation: int) -> tuple[jax.Array, jax.Array, jax.Array]:
         return tuple(jax.random.split(jax.random.fold_in(self._base_key, generation), 3))
 
     def _rng(self, generation: int) -> np.random.Generator:
@@ -223,7 +223,7 @@ class Coordinator:
                     **{k: metrics[k] for k in ("qd_score", "coverage", "max_fitness", "mean_fitness", "num_elites")},
                     **times})
         row.update(time_checkpoint=0.0, time_generation=time.perf_counter() - start, time=self.elapsed)
-        self._last_row = row  # a checkpoint carries it: a run stopped before its row is written keeps it
+        self.last_row = row  # a checkpoint carries it: a run stopped before its row is written keeps it
         if self.generation % self.config.checkpoint.every == 0:
             self.checkpoint()
             lap("checkpoint")
@@ -244,9 +244,9 @@ class Coordinator:
             groups, parent_ids = self.make_offspring(g).wait()  # the same parents: the archive has not changed
         lap("vary")
         genotypes = np.concatenate(list(groups.values())).astype(np.float32)
-        result = self.pool.evaluate(genotypes, self._keys(g)[2])
+        result = self.pool.evaluate(genotypes, self.keys(g)[2])
         lap("evaluate")
-        row = self._insert(g, genotypes, groups, parent_ids, result.evaluation, result.keys, result.slots)
+        row = self.insert_batch(g, genotypes, groups, parent_ids, result.evaluation, result.keys, result.slots)
         lap("insert")
         row["env_steps"] = int(np.sum(result.evaluation.episode_lengths))
         if self.learner is not None:
@@ -255,7 +255,7 @@ class Coordinator:
             except ray.exceptions.RayActorError as err:
                 lost += self.learner_lost(err)
                 metrics = self._learn(result.transitions)  # the transitions are still in the object store
-            row.update(self._learner_row(metrics))
+            row.update(self.learner_row(metrics))
             row["learner_steps_lost"] = lost
         lap("learn")
         return row
@@ -270,7 +270,7 @@ class Coordinator:
         batch 0; else parents selected (uniform over filled cells), GA iso+line here, and, without waiting,
         PG variation and the greedy actor on the learner (its calls run after those sent before them)."""
         c = self.config
-        k_init, k_vary, _ = self._keys(index)
+        k_init, k_vary, _ = self.keys(index)
         if index == 0:
             lap("select")
             return Offspring({"init": np.asarray(self._network.init_genotypes(k_init, c.batch_size))},
@@ -294,7 +294,7 @@ class Coordinator:
             parent_ids["actor"] = np.full((1, 2), -1, np.int64)
         return Offspring(groups, parent_ids)
 
-    def _insert(self, g: int, genotypes: np.ndarray, groups: dict, parent_ids: dict, ev, keys: np.ndarray,
+    def insert_batch(self, g: int, genotypes: np.ndarray, groups: dict, parent_ids: dict, ev, keys: np.ndarray,
                 slots: np.ndarray | None) -> dict:
         """The generation's one insert (as QDax adds a whole batch at once): offspring of several operators
         competing for a cell are decided together, and each addition counts for its own origin. `ev` has the
@@ -321,23 +321,23 @@ class Coordinator:
         return row
 
     @staticmethod
-    def _learner_row(metrics: dict) -> dict:
+    def learner_row(metrics: dict) -> dict:
         row = {k: metrics[k] for k in ("critic_loss", "actor_loss", "alpha", "replay_size") if k in metrics}
         if metrics.get("train_seconds"):
             row["learner_steps_per_s"] = metrics["critic_steps"] / metrics["train_seconds"]
         return row
 
     def _single_policy_generation(self, g: int, lap: Callable[[str], None]) -> dict:
-        _, _, k_eval = self._keys(g)
+        _, _, k_eval = self.keys(g)
         trained = ray.get(self.trainer.train.remote())
         actor = ray.get(self.trainer.actor.remote())[None]
         lap("train")
         result = self.pool.evaluate(actor, k_eval)  # the greedy actor, measured (not counted as evaluations)
         lap("evaluate")
-        row = self._insert(g, actor, {"actor": actor}, {"actor": np.full((1, 2), -1, np.int64)}, result.evaluation,
+        row = self.insert_batch(g, actor, {"actor": actor}, {"actor": np.full((1, 2), -1, np.int64)}, result.evaluation,
                            result.keys, result.slots)
         lap("insert")
-        row.update(self._learner_row(trained))
+        row.update(self.learner_row(trained))
         row["train_return"] = trained["mean_return"]
         row["env_steps"] = trained["env_steps"]
         return row
@@ -372,7 +372,7 @@ class Coordinator:
         """A checkpoint of now, the learner's part still on its way: the counters and an object ref to the
         learner's `state()` (it runs after the learner calls sent before it). `write_checkpoint` saves it."""
         checkpoint = {"generation": self.generation, "evaluations": self.evaluations, "elapsed": self.elapsed,
-                      "run_id": self.run_id, "time": time.time(), "row": self._last_row}
+                      "run_id": self.run_id, "time": time.time(), "row": self.last_row}
         service = self.learner or self.trainer
         if service is None:
             return checkpoint, None
@@ -403,7 +403,7 @@ class Coordinator:
             return 0
         self.generation, self.evaluations = checkpoint["generation"], checkpoint["evaluations"]
         self.elapsed = checkpoint["elapsed"]
-        self._last_row = rows[-1] if rows else None
+        self.last_row = rows[-1] if rows else None
         self._restore_learner(checkpoint, replay)
         return self.generation
 

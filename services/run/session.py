@@ -109,7 +109,8 @@ class Services:
                 worker_gpus = e.gpus_per_worker
             evaluator = EvaluatorConfig(config.task.name, config.task.episode_length, config.policy_spec,
                                         stochastic=config.stochastic_evaluation)
-            policy = build_evaluator(evaluator).policy
+            local = build_evaluator(evaluator)  # one model load in the driver, shared with the pool
+            policy = local.policy
             # The learner first: placed by Ray's default (the driver's node where it fits, a GPU node when it
             # asks for a GPU), so the evaluators spread over the nodes left
             if config.mode == "single-policy":
@@ -123,9 +124,9 @@ class Services:
                 from evaluators.stream_pool import StreamingPool
 
                 self.pool = StreamingPool(evaluator, e.num_workers, e.slots, e.chunk_steps, worker_gpus,
-                                          placement=e.placement)
+                                          placement=e.placement, local=local)
             else:
-                self.pool = EvaluatorPool(evaluator, e.num_workers, worker_gpus, placement=e.placement)
+                self.pool = EvaluatorPool(evaluator, e.num_workers, worker_gpus, placement=e.placement, local=local)
             log.info("placement: learner %.2f GPU, %d evaluator workers x %.2f GPU (cluster: %.1f GPUs, %d nodes)",
                      learner_gpus, e.num_workers, worker_gpus, cluster_gpus,
                      sum(node["Alive"] for node in ray.nodes()))
