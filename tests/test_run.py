@@ -279,6 +279,37 @@ def test_sigterm_between_the_checkpoint_and_the_metrics_row_keeps_the_row(ray_se
     _resume_and_check_every_row(run_dir, 3)
 
 
+def test_killed_between_the_replay_and_the_checkpoint_the_older_replay_is_restored(tmp_path, monkeypatch):
+    """The replay buffer is written before its checkpoint: a kill between the two leaves a replay newer than
+    the checkpoint, which would hold the transitions of generations that run again. Resume takes the newest
+    replay at or before the checkpoint, and the next complete checkpoint removes the others."""
+    import services.run.coordinator as coordinator
+    from learner.replay import Batch, ReplayState
+
+    run = RunDirectory(str(tmp_path / "run"))
+    run.create(cfg.resolve("pga-me-td3", TINY))
+    replay = {g: ReplayState(Batch(*[np.full((4, 2), g, np.float32)] * 5), g, g) for g in (2, 4)}
+    run.save_checkpoint({"generation": 2}, replay[2])
+    run.save_checkpoint({"generation": 3}, None)
+    write = coordinator.atomic_write
+
+    def killed_before_the_checkpoint(path, data):
+        if path.endswith(coordinator.CHECKPOINT):
+            raise KeyboardInterrupt  # as a kill: the replay file is on disk, the checkpoint is not
+        write(path, data)
+
+    monkeypatch.setattr(coordinator, "atomic_write", killed_before_the_checkpoint)
+    with pytest.raises(KeyboardInterrupt):
+        run.save_checkpoint({"generation": 4}, replay[4])
+    monkeypatch.undo()
+    checkpoint, restored = run.load_checkpoint()
+    assert checkpoint["generation"] == 3 and restored["generation"] == 2
+    assert [int(np.asarray(x).flat[0]) for x in restored["leaves"]] == [2] * 7
+    run.save_checkpoint({"generation": 4}, replay[4])
+    assert run.load_checkpoint()[1]["generation"] == 4
+    assert sorted(os.listdir(run.checkpoints)) == [coordinator.CHECKPOINT, "replay-4.msgpack"]
+
+
 @pytest.mark.parametrize("replay_every", [None, 1], ids=["default", "replay-every-1"])
 def test_checkpoint_then_restore_brings_the_learner_back_bit_for_bit(ray_session, tmp_path, replay_every):
     """`Coordinator.checkpoint` after two generations, `restore` into a fresh learner of another seed: the

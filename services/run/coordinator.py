@@ -52,7 +52,7 @@ METRICS_COLUMNS = (
     "learner_steps_lost",
 )
 CHECKPOINT = "checkpoint.msgpack"
-REPLAY_CHECKPOINT = "replay.msgpack"
+REPLAY_PREFIX = "replay-"  # replay-GENERATION.msgpack
 REPLAY_TREE = jax.tree.structure(ReplayState(Batch(*[0] * 5), 0, 0))
 
 
@@ -156,19 +156,39 @@ class RunDirectory:
             csv.DictWriter(f, METRICS_COLUMNS, extrasaction="ignore").writerow(row)
 
     def save_checkpoint(self, checkpoint: dict, replay: Any | None) -> None:
-        if replay is not None:  # first, so a checkpoint never points at a newer replay than it saw
-            atomic_write(os.path.join(self.checkpoints, REPLAY_CHECKPOINT),
+        """The checkpoint, and with it (every `replay_every`) the replay buffer in a file of its generation.
+        The replay file is written first and the older ones removed only once the checkpoint is: a run killed
+        in between leaves a replay newer than its checkpoint, which `load_checkpoint` passes over."""
+        if replay is not None:
+            atomic_write(self._replay_path(checkpoint["generation"]),
                          pack({"generation": checkpoint["generation"], "leaves": jax.tree.leaves(replay)}))
         atomic_write(os.path.join(self.checkpoints, CHECKPOINT), pack(checkpoint))
+        kept = self._replay_generation(checkpoint["generation"])
+        for generation in self._replay_generations():
+            if generation != kept:
+                os.remove(self._replay_path(generation))
 
     def load_checkpoint(self) -> tuple[dict | None, dict | None]:
-        def read(name):
-            path = os.path.join(self.checkpoints, name)
-            if not os.path.exists(path):
-                return None
+        """The last checkpoint and the newest replay buffer saved at or before it (None for either missing)."""
+        def read(path):
             with open(path, "rb") as f:
                 return unpack_trusted(f.read())
-        return read(CHECKPOINT), read(REPLAY_CHECKPOINT)
+        path = os.path.join(self.checkpoints, CHECKPOINT)
+        if not os.path.exists(path):
+            return None, None
+        checkpoint = read(path)
+        generation = self._replay_generation(checkpoint["generation"])
+        return checkpoint, None if generation is None else read(self._replay_path(generation))
+
+    def _replay_path(self, generation: int) -> str:
+        return os.path.join(self.checkpoints, f"{REPLAY_PREFIX}{generation}.msgpack")
+
+    def _replay_generations(self) -> list[int]:
+        names = (n for n in os.listdir(self.checkpoints) if n.startswith(REPLAY_PREFIX) and n.endswith(".msgpack"))
+        return sorted(int(n[len(REPLAY_PREFIX):-len(".msgpack")]) for n in names)
+
+    def _replay_generation(self, at: int) -> int | None:
+        return max((g for g in self._replay_generations() if g <= at), default=None)
 
 
 class Coordinator:
