@@ -14,6 +14,7 @@ over the steps taken; transitions come back per chunk as rows tagged with their 
 from __future__ import annotations
 
 import collections
+import functools
 import time
 from typing import Any, NamedTuple
 
@@ -64,7 +65,7 @@ class ChunkResult(NamedTuple):
 
 def make_chunk(task: Task, policy: PolicyNetwork, episode_length: int, chunk_steps: int, stochastic: bool = False,
                substep_unroll: int = 1):
-    """(`init(num_slots) -> Slots`, jitted `chunk(slots, start [N] bool, genotypes [N, G], keys [N, 2]) ->
+    """(jitted `init(num_slots) -> Slots`, jitted `chunk(slots, start [N] bool, genotypes [N, G], keys [N, 2]) ->
     (Slots, ChunkResult, ChunkRows)`), the slots donated. `start` marks the free slots given a new episode."""
     if episode_length < 1 or chunk_steps < 1:
         raise ValueError(f"episode_length and chunk_steps must be >= 1, got {episode_length} and {chunk_steps}")
@@ -75,6 +76,7 @@ def make_chunk(task: Task, policy: PolicyNetwork, episode_length: int, chunk_ste
         data = task.reset(reset_key)
         return data, task.observe(data), action_key
 
+    @functools.partial(jax.jit, static_argnums=0)  # one program: op by op, MJX's reset is ~1,000 compiles
     def init(num_slots: int) -> Slots:
         genotypes = jnp.zeros((num_slots, policy.genotype_size), jnp.float32)
         keys = jnp.zeros((num_slots, 2), jnp.uint32)

@@ -29,6 +29,28 @@ def walker():
     return evaluator, streaming, genotypes, keys
 
 
+def test_slots_are_made_by_one_compiled_program(walker):
+    """A streaming worker's slots come from one compiled program: run op by op, MJX's reset was ~1,000
+    compilations (47 s to start each worker on this CPU, cache or not)."""
+    import jax.monitoring
+
+    evaluator = walker[0]
+    requests = []
+
+    def count(name: str, **_) -> None:
+        if name == "/jax/compilation_cache/compile_requests_use_cache":  # one per program compiled or loaded
+            requests.append(name)
+
+    jax.monitoring.register_event_listener(count)
+    start = time.monotonic()
+    try:
+        StreamingEvaluator(evaluator.task, evaluator.policy, T_MIXED, SLOTS + 1, CHUNK)  # a slot count not compiled yet
+    finally:
+        jax.monitoring.unregister_event_listener(count)
+    assert len(requests) <= 2, f"{len(requests)} programs compiled to make the slots"
+    assert time.monotonic() - start < 30
+
+
 def _episodes_from_rows(streamed, n: int, horizon: int, obs_size: int) -> dict[str, np.ndarray]:
     """The chunks' rows put back into [n, T] episodes by their (episode, step) tags, and how often each
     step was seen."""
