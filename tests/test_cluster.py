@@ -89,67 +89,99 @@ def _placed(output: str) -> dict[str, object]:
     return {"workers": workers, "learner": (int(learner[0][0]), learner[0][1]) if learner else None}
 
 
-def test_the_coordinator_killed_then_resumed_against_the_same_cluster(cluster, tmp_path):
-    """Evaluators spread over both worker nodes; the driver killed with SIGKILL mid-run takes its actors
-    with it; `gacqd resume --address` on the same cluster finishes the run with every generation once."""
-    run_dir, generations = str(tmp_path / "run"), 20
-    run = Run(cluster, ["run", "--preset", "pga-me-td3", "--address", cluster.address, "--generations",
-                        str(generations), "--run-dir", run_dir, "--quiet", *_settings()], str(tmp_path / "run.log"))
-    run.wait_for(lambda: len(RunDirectory(run_dir).rows()) >= 2)
-    kill_tree(run.proc.pid)
-    run.proc.wait(timeout=30)
-    run.log_file.close()
-    assert len(RunDirectory(run_dir).rows()) < generations
-    placed = _placed(run.output())
-    nodes = cluster.node_ids()
-    assert sorted(nodes[node] for _, node in placed["workers"].values()) == [1, 2]  # one per worker node
+class ArchiveServer:
+    """`gacqd archive serve` on the head's address with a token, in node 0's namespace; `kill` and `start`
+    again on the same directory."""
 
-    resumed = Run(cluster, ["resume", run_dir, "--address", cluster.address, "--quiet"], str(tmp_path / "resume.log"))
-    output = resumed.finish()
-    assert "resuming" in output
-    _check_complete(run_dir, generations)
+    def __init__(self, cluster: NamespaceCluster, tmp_path, settings: list[str]):
+        self.cluster, self.tmp_path, self.starts = cluster, tmp_path, 0
+        self.token, self.port = "archive-secret", 50700 + os.getpid() % 200
+        self.address = f"{cluster.host(0)}:{self.port}"
+        self.argv = ["archive", "serve", "--dir", str(tmp_path / "archive"), "--preset", "pga-me-td3", "--host",
+                     cluster.host(0), "--port", str(self.port), "--token", self.token, *settings]
+        self.proc: subprocess.Popen | None = None
+
+    def start(self) -> None:
+        log_path = self.tmp_path / f"archive-{self.starts}.log"
+        self.starts += 1
+        self.proc = subprocess.Popen(self.cluster.command(0, _gacqd(*self.argv)), env=self.cluster.env(),
+                                     stdout=subprocess.PIPE, stderr=open(log_path, "w"), text=True,
+                                     start_new_session=True)
+        assert self.proc.stdout.readline().startswith("listening"), log_path.read_text()
+
+    def kill(self) -> None:
+        kill_tree(self.proc.pid)
+        self.proc.wait(timeout=30)
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            self.proc.wait(timeout=60)
 
 
 @pytest.mark.parametrize("pipeline", ["sync", "async"])
-def test_an_evaluator_node_then_the_learner_killed_mid_run(cluster, tmp_path, pipeline):
-    """Worker node 2's raylet and workers killed by their ids: Ray restarts its evaluator on node 1, whose
-    share (sync) or unfinished episodes (async) run again. Later the learner's process is killed: Ray
-    restarts it and the coordinator gives it the last checkpoint, saying how many critic steps were lost.
-    Every generation completes, none is counted twice, and each fault has its one log line."""
-    run_dir, generations = str(tmp_path / "run"), 24
+def test_the_coordinator_a_node_the_learner_and_the_archive_server_lost_in_one_run(cluster, tmp_path, pipeline):
+    """One run on the cluster, an external archive service (token, on the head's address), four faults in turn:
+
+    1. the driver killed with SIGKILL (its actors go with it): `gacqd resume --address` on the same cluster;
+    2. worker node 2's raylet and workers killed by their ids: Ray restarts its evaluator on node 1, whose share
+       (sync) or unfinished episodes (async) run again;
+    3. the learner's process killed: Ray restarts it and the coordinator gives it the last checkpoint, saying
+       how many critic steps were lost;
+    4. the archive server killed and started again on its directory: the coordinator waits for it and retries
+       its request under the same id.
+
+    Evaluators land one on each worker node; every generation completes, none is counted twice, the archive
+    holds one insert per generation at most, and each fault has its one log line."""
+    run_dir, generations = str(tmp_path / "run"), 30
     extra = [f"pipeline={pipeline}", "evaluation.slots=8", "evaluation.chunk_steps=5", "checkpoint.every=4"]
-    run = Run(cluster, ["run", "--preset", "pga-me-td3", "--address", cluster.address, "--generations",
-                        str(generations), "--run-dir", run_dir, "--quiet", *_settings(extra)], str(tmp_path / "run.log"))
+    server = ArchiveServer(cluster, tmp_path, _settings())
+    services = ["--address", cluster.address, "--archive", server.address, "--token", server.token]
+    rows = lambda: len(RunDirectory(run_dir).rows())  # noqa: E731
+    server.start()
     try:
-        run.wait_for(lambda: len(RunDirectory(run_dir).rows()) >= 2)
-        cluster.kill_node(2)
-        killed_at = len(RunDirectory(run_dir).rows())
-        run.wait_for(lambda: len(RunDirectory(run_dir).rows()) >= killed_at + 6)  # going on without node 2
-        learner_pid = _placed(run.output())["learner"][0]
-        os.kill(learner_pid, signal.SIGKILL)
+        run = Run(cluster, ["run", "--preset", "pga-me-td3", *services, "--generations", str(generations),
+                            "--run-dir", run_dir, "--quiet", *_settings(extra)], str(tmp_path / "run.log"))
+        run.wait_for(lambda: rows() >= 6)  # past the first checkpoint (generation 4)
+        kill_tree(run.proc.pid)  # 1. the coordinator
+        run.proc.wait(timeout=30)
+        run.log_file.close()
+        nodes = cluster.node_ids()
+        assert sorted(nodes[node] for _, node in _placed(run.output())["workers"].values()) == [1, 2]
+
+        run = Run(cluster, ["resume", run_dir, *services, "--quiet"], str(tmp_path / "resume.log"))
+        resumed_at = rows()
+        run.wait_for(lambda: rows() >= resumed_at + 2)
+        placed = _placed(run.output())
+        assert sorted(nodes[node] for _, node in placed["workers"].values()) == [1, 2]
+        on_node_2 = [w for w, (_, node) in placed["workers"].items() if nodes[node] == 2]
+        cluster.kill_node(2)  # 2. a worker node
+        killed_at = rows()
+        run.wait_for(lambda: rows() >= killed_at + 4)  # going on without node 2
+        learner_pid = placed["learner"][0]
+        os.kill(learner_pid, signal.SIGKILL)  # 3. the learner
+        run.wait_for(lambda: "the learner was lost" in run.output())
+        lost_at = rows()
+        run.wait_for(lambda: rows() >= lost_at + 2)
+        server.kill()  # 4. the archive server
+        time.sleep(3)  # the run's next insert or select fails meanwhile
+        server.start()
         output = run.finish()
     finally:
         cluster.restart_node(2)
-    nodes = cluster.node_ids()
-    placed = _placed(output)
-    on_node_2 = [w for w, (_, node) in placed["workers"].items() if node not in nodes]  # node 2 has a new id now
-    assert len(on_node_2) == 1 and len(placed["workers"]) == 2, output[-4000:]  # one worker on each node
+        server.stop()
+    assert re.search(r"resuming \S+ at generation (4|8|12) ", output), output[-4000:]  # from a checkpoint, not afresh
     rows = _check_complete(run_dir, generations)
+    node_1 = [n for n, i in nodes.items() if i == 1][0]
     if pipeline == "sync":
         lost = re.findall(r"evaluator worker (\d+) was lost \(pid (\d+) on node [0-9a-f]+\) and restarted by Ray "
                           r"\(pid \d+ on node ([0-9a-f]+)\); its share of the batch was evaluated again", output)
         assert [(int(w), int(pid)) for w, pid, _ in lost] == [(on_node_2[0], placed["workers"][on_node_2[0]][0])]
-        node_1 = [n for n, i in nodes.items() if i == 1][0]
         assert node_1.startswith(lost[0][2])  # restarted on the node left
     else:
         lost = re.findall(r"evaluator worker (\d+) was lost \(\w+\) and is restarted by Ray; its \d+ unfinished "
                           r"episodes are submitted to it again", output)
         assert [int(w) for w in lost] == on_node_2, output[-4000:]
-    store = ArchiveStore(os.path.join(run_dir, "archive"))
-    try:
-        assert store.seq <= generations and len(store.recent) == store.seq  # one insert per generation at most
-    finally:
-        store.close()
 
     learner = re.findall(r"the learner was lost at generation (\d+) \(\w+\); Ray restarted it and it continues from "
                          r"the checkpoint of generation (\d+) with an empty replay buffer: (\d+) critic steps lost",
@@ -160,43 +192,14 @@ def test_an_evaluator_node_then_the_learner_killed_mid_run(cluster, tmp_path, pi
     assert sum(r.get("learner_steps_lost", 0) for r in rows) == steps
     assert not psutil.pid_exists(learner_pid)
 
-
-def test_the_archive_server_killed_and_restarted_on_its_directory(cluster, tmp_path):
-    """An external archive service (token, on the head's address) killed with SIGKILL mid-run and started
-    again on the same directory: the coordinator waits for it, retries its request under the same id, and
-    the archive holds one insert per generation."""
-    archive_dir, run_dir, generations = str(tmp_path / "archive"), str(tmp_path / "run"), 20
-    token, port = "archive-secret", 50700 + os.getpid() % 200
-    serve = ["archive", "serve", "--dir", archive_dir, "--preset", "pga-me-td3", "--host", cluster.host(0),
-             "--port", str(port), "--token", token, *_settings()]
-
-    def start_server(name: str) -> subprocess.Popen:
-        server = subprocess.Popen(cluster.command(0, _gacqd(*serve)), env=cluster.env(), stdout=subprocess.PIPE,
-                                  stderr=open(tmp_path / f"{name}.log", "w"), text=True, start_new_session=True)
-        assert server.stdout.readline().startswith("listening"), (tmp_path / f"{name}.log").read_text()
-        return server
-
-    server = start_server("server")
-    try:
-        run = Run(cluster, ["run", "--preset", "pga-me-td3", "--address", cluster.address, "--archive",
-                            f"{cluster.host(0)}:{port}", "--token", token, "--generations", str(generations),
-                            "--run-dir", run_dir, "--quiet", *_settings()], str(tmp_path / "run.log"))
-        run.wait_for(lambda: len(RunDirectory(run_dir).rows()) >= 3)
-        kill_tree(server.pid)
-        time.sleep(3)  # the run's next insert or select fails meanwhile
-        server = start_server("server-again")
-        output = run.finish()
-    finally:
-        server.send_signal(signal.SIGTERM)
-        server.wait(timeout=60)
-    rows = _check_complete(run_dir, generations)
     assert re.search(r"the archive service at \S+ is unreachable \(UNAVAILABLE\); retrying \w+ as the same request",
                      output), output[-4000:]
     assert re.search(r"the archive service at \S+ answered again after [\d.]+ s", output)
-    store = ArchiveStore(archive_dir)
+    store = ArchiveStore(str(tmp_path / "archive"))
     try:
         run_id = RunDirectory(run_dir).open()[1]["run_id"]
-        assert store.seq == len(store.recent) and set(store.recent) <= {f"{run_id}:{g}" for g in range(generations)}
+        assert store.seq == len(store.recent) <= generations  # one insert per generation at most, none twice
+        assert set(store.recent) <= {f"{run_id}:{g}" for g in range(generations)}
         assert store.archive.num_elites == rows[-1]["num_elites"]
     finally:
         store.close()
