@@ -25,8 +25,9 @@ run: $(STAMP)
 
 # Two pytest processes, a test file each at a time (a file's module fixtures stay in one process, each
 # process has its own loopback Ray): compiling is mostly single-threaded, so the two cores both work.
+# Files are handed out slowest first (tests/conftest.py), not by their number of tests.
 test: $(STAMP)
-	$(BIN)/python -m pytest -n 2 --dist loadfile --durations=15
+	$(BIN)/python -m pytest -n 2 --dist loadfile --no-loadscope-reorder --durations=15
 
 clean:
 	rm -rf $(VENV) .cache

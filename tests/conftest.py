@@ -18,6 +18,17 @@ settings.register_profile("derandomized", derandomize=True, print_blob=True)
 settings.load_profile("derandomized")
 
 
+# The files that take longest on a fresh clone first, so that make test's two processes (`-n 2 --dist loadfile
+# --no-loadscope-reorder`, each taking the next file as it finishes one) end at about the same time.
+SLOWEST_FIRST = ("test_run.py", "test_cluster.py", "test_resume.py", "test_tasks.py", "test_async.py",
+                 "test_streaming.py", "test_rollout.py", "test_learner.py", "test_pool.py")
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    rank = {name: i for i, name in enumerate(SLOWEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: each file keeps its order
+
+
 @pytest.fixture(scope="session")
 def ray_session():
     """The session's Ray (2 CPUs, 127.0.0.1 only); every test that needs Ray shares it."""
