@@ -11,7 +11,7 @@ from scipy import stats
 
 from services.cli import build_parser
 from services.run.compare import (compare, curve, format_table, group_runs, load_run, pairwise_tests, plot_curves,
-                                  summary)
+                                  summary, variation_utility)
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
@@ -261,7 +261,7 @@ def test_compare_command_end_to_end(run_dirs, tmp_path, capsys):
     assert "Wilcoxon rank-sum" in printed and "pga-me-droq" in printed
     with open(os.path.join(out, "compare.json")) as f:
         saved = json.load(f)
-    assert set(saved) == {"summary", "tests", "plots"}
+    assert set(saved) == {"summary", "tests", "utility", "plots"}
     assert len(saved["summary"]) == len(FINALS) * 2 and len(saved["tests"]) == 4 * 2
     assert sorted(saved["plots"]) == sorted(os.path.join(out, f"{t}_T1000_{m}.png") for t in ("ant_uni", "hopper_uni")
                                             for m in ("qd_score", "coverage"))
@@ -303,3 +303,47 @@ def test_compare_writes_null_for_undefined_finals(tmp_path):
     assert np.isnan(result["summary"][0]["median"]) and result["tests"] == []
     with open(tmp_path / "out" / "compare.json") as f:
         assert json.load(f)["summary"][0]["median"] is None
+
+
+def _with_origins(path: str, offspring: dict[str, int], added: dict[str, list[int]]) -> str:
+    """Give every row after the first `offspring_ORIGIN` and the generation's `added_ORIGIN` (absent when 0, as
+    the coordinator writes them); generation 0 is the random batch, with additions of its own."""
+    file = os.path.join(path, "metrics.jsonl")
+    with open(file) as f:
+        rows = [json.loads(line) for line in f]
+    rows[0].update(offspring_init=BATCH, added_init=BATCH // 2)
+    for g, row in enumerate(rows[1:], 1):
+        row.update({f"offspring_{o}": n for o, n in offspring.items()})
+        row.update({f"added_{o}": a[g - 1] for o, a in added.items() if a[g - 1]})
+    with open(file, "w") as f:
+        f.write("".join(json.dumps(r) + "\n" for r in rows))
+    return path
+
+
+def test_variation_utility_is_the_share_of_each_operators_offspring_added(tmp_path, capsys):
+    """Per operator: added / offspring over the generations after the first (the initial batch's additions are
+    no operator's), and additions per generation; medians and quartiles over seeds; operators never used and
+    generation 0 left out."""
+    offspring = {"ga": 32, "pg": 31, "actor": 1}
+    added = {0: {"ga": [4, 2, 0, 2], "pg": [8, 4, 4, 0], "actor": [1, 0, 0, 1]},
+             1: {"ga": [8, 8, 0, 0], "pg": [2, 0, 0, 2], "actor": [0, 0, 0, 0]},
+             2: {"ga": [0, 0, 0, 4], "pg": [0, 0, 1, 0], "actor": [1, 1, 1, 1]}}
+    finals = {"qd_score": 1.0, "coverage": 1.0, "max_fitness": 1.0}
+    dirs = [_with_origins(write_run(tmp_path, "pga-me-td3", "ant_uni", seed, finals), offspring, added[seed])
+            for seed in added]
+    dirs.append(write_run(tmp_path, "map-elites", "ant_uni", 0, finals))  # no operator counts: no rows
+    rows = {r["origin"]: r for r in variation_utility(group_runs(load_run(d) for d in dirs))}
+    assert list(rows) == ["ga", "pg", "actor"]
+    assert all(r["preset"] == "pga-me-td3" and r["n"] == 3 for r in rows.values())
+    for origin, row in rows.items():
+        shares = [100 * sum(added[seed][origin]) / (4 * offspring[origin]) for seed in added]
+        per_generation = [sum(added[seed][origin]) / 4 for seed in added]
+        assert row["utility_median"] == pytest.approx(np.median(shares))
+        assert (row["utility_q1"], row["utility_q3"]) == pytest.approx(tuple(np.percentile(shares, [25, 75])))
+        assert row["added_per_generation_median"] == pytest.approx(np.median(per_generation))
+        assert row["offspring_per_generation_median"] == offspring[origin]
+    assert rows["actor"]["utility_median"] == 50.0  # seeds: 2, 0 and 4 of 4 actors added
+
+    assert compare(dirs, str(tmp_path / "report"))["utility"] == list(rows.values())
+    text = format_table([], [], list(rows.values()))
+    assert "Variation utility" in text and "50.00" in text and "actor" in text

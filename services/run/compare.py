@@ -6,7 +6,9 @@ problems and are never compared with each other. Runs of one preset whose config
 sweep: `learner.num_loops`) are split, each group named by the preset and the keys that set it apart,
 `pga-me-td3 (learner.num_loops=500)`; the seed, budget and checkpoint keys never split a group. As in Lim, Flageat and Cully, *Understanding the Synergies
 between Quality-Diversity and Deep Reinforcement Learning*: medians and interquartile ranges over seeds,
-and Wilcoxon rank-sum tests on the final values with a Bonferroni correction.
+and Wilcoxon rank-sum tests on the final values with a Bonferroni correction; and its variation-utility
+table (the share of each operator's offspring that entered the archive, from the rows' `offspring_ORIGIN`
+and `added_ORIGIN`).
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ import numpy as np
 from scipy import stats
 
 DEFAULT_METRICS = ("qd_score", "coverage", "max_fitness")
+UTILITY_ORIGINS = ("ga", "pg", "actor")  # the variation operators whose offspring the utility table counts
 X_AXES = ("evaluations", "time")  # the curves' two x axes
 GRID_POINTS = 200
 _REQUIRED = ("generation", "evaluations", "time")  # numbers on every line
@@ -230,6 +233,31 @@ def pairwise_tests(groups: Groups, metrics: Sequence[str] = DEFAULT_METRICS) -> 
     return rows
 
 
+def variation_utility(groups: Groups) -> list[dict]:
+    """Per task and T, preset and variation operator (GA, PG, the greedy actor): the share of its offspring that
+    entered the archive (the paper's variation utility, %) and its additions per generation, medians and
+    quartiles over seeds, over the generations after the first (generation 0 is the random initial batch).
+    Operators a preset never used are left out."""
+    rows = []
+    for (task, episode_length), members in _by_setting(groups).items():
+        for preset, runs in members:
+            for origin in UTILITY_ORIGINS:
+                offspring = np.array([np.nansum(run.rows.get(f"offspring_{origin}", np.zeros(1))[1:]) for run in runs])
+                if not offspring.any():
+                    continue
+                added = np.array([np.nansum(run.rows.get(f"added_{origin}", np.zeros(1))[1:]) for run in runs])
+                generations = np.array([max(len(run.rows["generation"]) - 1, 1) for run in runs])
+                share = np.where(offspring > 0, 100 * added / np.maximum(offspring, 1), np.nan)
+                per_generation = added / generations
+                rows.append({"task": task, "episode_length": episode_length, "preset": preset, "origin": origin,
+                             "n": len(runs), "utility_median": float(np.nanmedian(share)),
+                             "utility_q1": float(np.nanpercentile(share, 25)),
+                             "utility_q3": float(np.nanpercentile(share, 75)),
+                             "added_per_generation_median": float(np.median(per_generation)),
+                             "offspring_per_generation_median": float(np.median(offspring / generations))})
+    return rows
+
+
 def curve(runs: Sequence[Run], metric: str, x: str, points: int = GRID_POINTS
           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(grid, median, q1, q3) of `metric` against `x` ("evaluations" or "time") over the runs.
@@ -295,8 +323,8 @@ def _fixed_width(headers: Sequence[str], rows: list[list[str]], text_columns: in
     return "\n".join(lines)
 
 
-def format_table(summary_rows: list[dict], test_rows: list[dict]) -> str:
-    """The summary and the tests as plain fixed-width tables for a terminal."""
+def format_table(summary_rows: list[dict], test_rows: list[dict], utility_rows: Sequence[dict] = ()) -> str:
+    """The summary, the tests and the variation utility as plain fixed-width tables for a terminal."""
     text = "Final values over seeds (median, quartiles; evaluations: median final count)\n" + _fixed_width(
         ["task", "T", "metric", "preset", "n", "median", "q1", "q3", "evaluations"],
         [[r["task"], str(r["episode_length"]), r["metric"], r["preset"], str(r["n"]), _number(r["median"], ".2f"), _number(r["q1"], ".2f"),
@@ -307,6 +335,15 @@ def format_table(summary_rows: list[dict], test_rows: list[dict]) -> str:
                                 [[r["task"], str(r["episode_length"]), r["metric"], r["a"], r["b"], str(r["n_a"]), str(r["n_b"]),
                                   _number(r["statistic"], "+.3f"), _number(r["p"], ".3g"),
                                   _number(r["p_bonferroni"], ".3g")] for r in test_rows], 5))
+    if utility_rows:
+        text += ("\n\nVariation utility: % of an operator's offspring added to the archive, and additions per "
+                 "generation (medians over seeds, generations after the first)\n"
+                 + _fixed_width(["task", "T", "preset", "operator", "n", "utility %", "q1", "q3", "added/gen",
+                                 "offspring/gen"],
+                                [[r["task"], str(r["episode_length"]), r["preset"], r["origin"], str(r["n"]),
+                                  _number(r["utility_median"], ".2f"), _number(r["utility_q1"], ".2f"),
+                                  _number(r["utility_q3"], ".2f"), _number(r["added_per_generation_median"], ".2f"),
+                                  _number(r["offspring_per_generation_median"], ".1f")] for r in utility_rows], 4))
     return text
 
 
@@ -324,13 +361,14 @@ def compare(run_dirs: Sequence[str | os.PathLike], out_dir: str,
             metrics: Sequence[str] = DEFAULT_METRICS) -> dict:
     """Load, group, summarize, test and plot; also writes `out_dir/compare.json` (NaN as null).
 
-    Returns {"summary": summary rows, "tests": test rows, "plots": PNG paths}.
+    Returns {"summary": summary rows, "tests": test rows, "utility": variation-utility rows, "plots": PNG paths}.
     """
     if not run_dirs:
         raise ValueError("no run directories given")
     metrics = tuple(dict.fromkeys(metrics))
     groups = group_runs(load_run(d) for d in run_dirs)
-    result = {"summary": summary(groups, metrics), "tests": pairwise_tests(groups, metrics)}
+    result = {"summary": summary(groups, metrics), "tests": pairwise_tests(groups, metrics),
+              "utility": variation_utility(groups)}
     result["plots"] = plot_curves(groups, out_dir, metrics)
     with open(os.path.join(out_dir, "compare.json"), "w", encoding="utf-8") as f:
         json.dump(_jsonable(result), f, indent=2, allow_nan=False)
@@ -347,7 +385,7 @@ def command(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(_jsonable(result), indent=2, allow_nan=False))
         return 0
-    print(format_table(result["summary"], result["tests"]))
+    print(format_table(result["summary"], result["tests"], result["utility"]))
     print(f"\nwrote {os.path.join(args.out, 'compare.json')} and {len(result['plots'])} plot(s):")
     for path in result["plots"]:
         print(f"  {path}")
