@@ -9,7 +9,7 @@ metrics are already in --export (a finished run brought back from an earlier mac
 runner stops the run in progress with SIGTERM (it checkpoints) when the time is up and starts no run it
 cannot finish. Finished runs' config, metrics and plots are copied to --export/STUDY/RUN (what is
 committed); once every run of the study is there, `gacqd compare` writes its tables and figures to
---export/STUDY/compare.
+--export/compare/STUDY (beside the run directories, so `gacqd compare --export/STUDY/*` works too).
 """
 
 from __future__ import annotations
@@ -66,24 +66,28 @@ def studies(evaluations: int = EVALUATIONS) -> dict[str, list[Run]]:
     }
 
 
-def evaluations_done(run_dir: str) -> int:
-    """The evaluation count of a run directory's last metrics row (0 if none)."""
+def last_row(run_dir: str) -> dict | None:
+    """The last metrics row of a run directory (None if it has none)."""
     try:
         with open(os.path.join(run_dir, "metrics.jsonl")) as f:
             lines = [line for line in f if line.strip()]
     except FileNotFoundError:
-        return 0
-    return json.loads(lines[-1])["evaluations"] if lines else 0
+        return None
+    return json.loads(lines[-1]) if lines else None
+
+
+def evaluations_done(run_dir: str) -> int:
+    row = last_row(run_dir)
+    return row["evaluations"] if row else 0
 
 
 def finished(run_dir: str, run: Run, evaluations: int) -> bool:
-    if evaluations_done(run_dir) >= evaluations:
-        return True
-    if run.seconds is None or not os.path.exists(os.path.join(run_dir, "metrics.jsonl")):
+    """Its evaluation budget reached, or its time cap (the run stopped within a generation of it)."""
+    row = last_row(run_dir)
+    if row is None:
         return False
-    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
-        last = json.loads(f.read().splitlines()[-1])
-    return last["time"] >= run.seconds - last["time_generation"]  # the time cap ended it
+    return row["evaluations"] >= evaluations or (run.seconds is not None
+                                                 and row["time"] >= run.seconds - row["time_generation"])
 
 
 def command(run: Run, run_dir: str, evaluations: int, extra: list[str]) -> list[str]:
@@ -137,7 +141,7 @@ def run_study(study: str, root: str, deadline: float | None, export_dir: str | N
     if export_dir and all(s == "done" for s in status.values()):
         dirs = [os.path.join(export_dir, study, r.name) for r in runs]
         subprocess.run([sys.executable, "-m", "services.cli", "compare", *dirs, "--out",
-                        os.path.join(export_dir, study, "compare")], cwd=REPO, check=True)
+                        os.path.join(export_dir, "compare", study)], cwd=REPO, check=True)
     return status
 
 
