@@ -35,24 +35,37 @@ class Transitions(NamedTuple):
     valid: np.ndarray  # [B, T] bool: the step happened (no termination before it)
 
 
-RolloutFn = Callable[[jax.Array, jax.Array], tuple[Evaluation, Transitions]]
+RolloutFn = Callable[[jax.Array, jax.Array, jax.Array | None], tuple[Evaluation, Transitions]]
+
+
+def episode_keys(key: jax.Array, start_key: jax.Array | None) -> tuple[jax.Array, jax.Array]:
+    """An episode's (reset key, action key) from its own key: the start state is drawn from `start_key` when
+    one is given (every episode of a run from the same state, the paper's setting), else from its own key."""
+    reset_key, action_key = jax.random.split(key)
+    return (reset_key if start_key is None else start_key), action_key
 
 
 def make_rollout(task: Task, policy: PolicyNetwork, episode_length: int, stochastic: bool = False,
                  substep_unroll: int = 1) -> RolloutFn:
-    """Jitted `rollout(genotypes [B, G] float32, keys [B, 2] uint32) -> (Evaluation, Transitions)`.
+    """Jitted `rollout(genotypes [B, G] float32, keys [B, 2] uint32, start_key [2] uint32 | None) ->
+    (Evaluation, Transitions)`.
 
-    Each policy's episode depends only on its genotype and its key, up to XLA's rounding in its slot of the
-    compiled batch: the same key in the same slot of a batch of the same size gives the same bits.
-    `stochastic` samples Gaussian-head actions (SAC policies); otherwise actions are the policy's mean.
-    `substep_unroll` physics steps run per loop iteration (speed only).
+    Each policy's episode depends only on its genotype, its key and the start key, up to XLA's rounding in its
+    slot of the compiled batch: the same keys in the same slot of a batch of the same size give the same bits.
+    With a `start_key` every episode starts from the state it draws (see `episode_keys`); the per-episode key
+    still draws the actions of stochastic policies. `stochastic` samples Gaussian-head actions (SAC
+    policies); otherwise actions are the policy's mean. `substep_unroll` physics steps run per loop
+    iteration (speed only).
+
+    The descriptor is the mean feet contact of the states the episode's actions were taken in (s_0 ... s_L-1,
+    as QDax's `state_desc`), the fitness the sum of the rewards of its steps (the one it fell at included).
     """
     if episode_length < 1:
         raise ValueError(f"episode_length must be >= 1, got {episode_length}")
 
-    def episode(genotype: jax.Array, key: jax.Array):
+    def episode(genotype: jax.Array, key: jax.Array, start_key: jax.Array | None):
         params = policy.unravel(genotype)
-        reset_key, action_key = jax.random.split(key)
+        reset_key, action_key = episode_keys(key, start_key)
         data = task.reset(reset_key)
         obs0 = task.observe(data)
 
@@ -60,11 +73,11 @@ def make_rollout(task: Task, policy: PolicyNetwork, episode_length: int, stochas
             data, obs, alive = carry
             act_key = jax.random.fold_in(action_key, t) if stochastic else None
             action = policy.act(params, obs, act_key)
+            contact = task.feet_contact(data)  # of the state the action is taken in
             data, out = task.step(data, action, substep_unroll)
             valid = alive
             record = (jnp.where(valid, action, 0.0), jnp.where(valid, out.obs, 0.0),
-                      jnp.where(valid, out.reward, 0.0), out.terminated & valid, valid,
-                      out.feet_contact & valid)
+                      jnp.where(valid, out.reward, 0.0), out.terminated & valid, valid, contact & valid)
             return (data, out.obs, alive & ~out.terminated), record
 
         (_, _, alive_at_end), (actions, next_obs, rewards, terminations, valid, contacts) = jax.lax.scan(
@@ -82,17 +95,18 @@ def make_rollout(task: Task, policy: PolicyNetwork, episode_length: int, stochas
         )
         return evaluation, transitions
 
-    return jax.jit(jax.vmap(episode))
+    return jax.jit(jax.vmap(episode, in_axes=(0, 0, None)))
 
 
 class BatchEvaluator:
-    """A task, a policy network and an episode length, with the rollout compiled once per batch shape.
+    """A task, a policy network, an episode length and a start, with the rollout compiled once per batch shape.
 
-    Calls are validated at this edge: genotypes must be a [B, genotype_size] float32 array.
+    Calls are validated at this edge: genotypes must be a [B, genotype_size] float32 array. `start_key` (a raw
+    [2] uint32 key): every episode starts from the state it draws; None: each from its own key's.
     """
 
     def __init__(self, task: Task, policy: PolicyNetwork, episode_length: int, stochastic: bool = False,
-                 substep_unroll: int = 1):
+                 substep_unroll: int = 1, start_key: tuple[int, int] | None = None):
         if (policy.obs_size, policy.action_size) != (task.obs_size, task.action_size):
             raise ValueError(
                 f"policy sizes (obs {policy.obs_size}, action {policy.action_size}) do not match task "
@@ -101,6 +115,7 @@ class BatchEvaluator:
         self.policy = policy
         self.episode_length = int(episode_length)
         self.substep_unroll = substep_unroll
+        self.start_key = None if start_key is None else check_start_key(start_key)
         self._rollout = make_rollout(task, policy, self.episode_length, stochastic, substep_unroll)
 
     @property
@@ -126,11 +141,20 @@ class BatchEvaluator:
         if keys.shape != (genotypes.shape[0], 2) or keys.dtype != jnp.uint32:
             raise ValueError(f"keys must be uint32 of shape [{genotypes.shape[0]}, 2], got "
                              f"{keys.dtype} {list(keys.shape)}")
-        return self._rollout(jnp.asarray(genotypes), keys)
+        start_key = None if self.start_key is None else jnp.asarray(self.start_key)
+        return self._rollout(jnp.asarray(genotypes), keys, start_key)
 
     def evaluate(self, genotypes, key: jax.Array) -> tuple[Evaluation, Transitions]:
         """Evaluate with per-policy keys split from one key; returns host (numpy) arrays."""
         return jax.device_get(self(genotypes, policy_keys(key, len(genotypes))))
+
+
+def check_start_key(start_key) -> np.ndarray:
+    """`start_key` as a raw [2] uint32 key, or a ValueError naming what it is instead."""
+    key = np.asarray(start_key)
+    if key.shape != (2,) or not np.issubdtype(key.dtype, np.integer) or key.min() < 0 or key.max() >= 2**32:
+        raise ValueError(f"start_key must be 2 unsigned 32-bit integers (a raw PRNGKey), got {start_key!r}")
+    return key.astype(np.uint32)
 
 
 def policy_keys(key: jax.Array, n: int) -> np.ndarray:
@@ -147,6 +171,9 @@ class EvaluatorConfig:
     policy: PolicySpec = PolicySpec()
     stochastic: bool = False
     solver: SolverSettings = SolverSettings()
+    # The key every episode's start state is drawn from (the paper's one start state per run); None: each
+    # episode's own key draws its start (a fresh random start per evaluation).
+    start_key: tuple[int, int] | None = None
     # Physics sub-steps per compiled loop iteration (speed vs compile time; the same results). None: all of
     # an env step's on a GPU (ant_uni B=128 on an H100: 1.64 s vs 1.79 s), one on a CPU (half the compile).
     substep_unroll: int | None = None
@@ -156,6 +183,8 @@ class EvaluatorConfig:
             raise ValueError(f"task must be one of {list(TASKS)}, got {self.task!r}")
         if int(self.episode_length) < 1:
             raise ValueError(f"episode_length must be >= 1, got {self.episode_length}")
+        if self.start_key is not None:
+            object.__setattr__(self, "start_key", tuple(int(k) for k in check_start_key(self.start_key)))
 
 
 def build_evaluator(config: EvaluatorConfig) -> BatchEvaluator:
@@ -163,4 +192,4 @@ def build_evaluator(config: EvaluatorConfig) -> BatchEvaluator:
     task = make_task(config.task, config.solver)
     policy = PolicyNetwork(config.policy, task.obs_size, task.action_size)
     unroll = config.substep_unroll or (task.spec.frame_skip if jax.default_backend() == "gpu" else 1)
-    return BatchEvaluator(task, policy, config.episode_length, config.stochastic, unroll)
+    return BatchEvaluator(task, policy, config.episode_length, config.stochastic, unroll, config.start_key)

@@ -47,7 +47,7 @@ class StreamingWorker:
     def __init__(self, config: EvaluatorConfig, num_slots: int, chunk_steps: int):
         evaluator = build_evaluator(config)
         self.stream = StreamingEvaluator(evaluator.task, evaluator.policy, config.episode_length, num_slots,
-                                         chunk_steps, config.stochastic, evaluator.substep_unroll)
+                                         chunk_steps, config.stochastic, evaluator.substep_unroll, config.start_key)
 
     def compile(self) -> float:
         return self.stream.compile()

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evaluators.rollout import Evaluation
+from evaluators.rollout import Evaluation, check_start_key, episode_keys
 from evaluators.tasks import Task
 from learner.networks import PolicyNetwork
 
@@ -65,14 +65,15 @@ class ChunkResult(NamedTuple):
 
 def make_chunk(task: Task, policy: PolicyNetwork, episode_length: int, chunk_steps: int, stochastic: bool = False,
                substep_unroll: int = 1):
-    """(jitted `init(num_slots) -> Slots`, jitted `chunk(slots, start [N] bool, genotypes [N, G], keys [N, 2]) ->
-    (Slots, ChunkResult, ChunkRows)`), the slots donated. `start` marks the free slots given a new episode."""
+    """(jitted `init(num_slots) -> Slots`, jitted `chunk(slots, start [N] bool, genotypes [N, G], keys [N, 2],
+    start_key [2] | None) -> (Slots, ChunkResult, ChunkRows)`), the slots donated. `start` marks the free slots
+    given a new episode; `start_key` is the rollout's (`evaluators.rollout.episode_keys`)."""
     if episode_length < 1 or chunk_steps < 1:
         raise ValueError(f"episode_length and chunk_steps must be >= 1, got {episode_length} and {chunk_steps}")
     num_feet = len(task.foot_geoms)
 
-    def fresh(genotype: jax.Array, key: jax.Array):
-        reset_key, action_key = jax.random.split(key)  # as the fixed rollout splits an episode's key
+    def fresh(genotype: jax.Array, key: jax.Array, start_key: jax.Array | None):
+        reset_key, action_key = episode_keys(key, start_key)  # as the fixed rollout
         data = task.reset(reset_key)
         return data, task.observe(data), action_key
 
@@ -80,13 +81,13 @@ def make_chunk(task: Task, policy: PolicyNetwork, episode_length: int, chunk_ste
     def init(num_slots: int) -> Slots:
         genotypes = jnp.zeros((num_slots, policy.genotype_size), jnp.float32)
         keys = jnp.zeros((num_slots, 2), jnp.uint32)
-        data, obs, action_key = jax.vmap(fresh)(genotypes, keys)
+        data, obs, action_key = jax.vmap(fresh, in_axes=(0, 0, None))(genotypes, keys, None)
         return Slots(data, obs, genotypes, action_key, jnp.zeros(num_slots, jnp.int32), jnp.zeros(num_slots, bool),
                      jnp.zeros(num_slots, bool), jnp.zeros((num_slots, episode_length), jnp.float32),
                      jnp.zeros((num_slots, episode_length, num_feet), bool))
 
-    def slot_chunk(slot: Slots, start: jax.Array, genotype: jax.Array, key: jax.Array):
-        data, obs, action_key = fresh(genotype, key)
+    def slot_chunk(slot: Slots, start: jax.Array, genotype: jax.Array, key: jax.Array, start_key: jax.Array | None):
+        data, obs, action_key = fresh(genotype, key, start_key)
         pick = lambda new, old: jnp.where(start, new, old)  # noqa: E731
         slot = Slots(jax.tree.map(pick, data, slot.data), pick(obs, slot.obs), pick(genotype, slot.genotypes),
                      pick(action_key, slot.action_key), pick(0, slot.t), slot.alive | start, slot.busy | start,
@@ -96,6 +97,7 @@ def make_chunk(task: Task, policy: PolicyNetwork, episode_length: int, chunk_ste
         def env_step(slot: Slots, _):
             act_key = jax.random.fold_in(slot.action_key, slot.t) if stochastic else None
             action = policy.act(params, slot.obs, act_key)
+            contact = task.feet_contact(slot.data)  # of the state the action is taken in, as the rollout
             data, out = task.step(slot.data, action, substep_unroll)
             valid = slot.busy & slot.alive & (slot.t < episode_length)
             t = jnp.minimum(slot.t, episode_length - 1)
@@ -105,7 +107,7 @@ def make_chunk(task: Task, policy: PolicyNetwork, episode_length: int, chunk_ste
             slot = slot._replace(
                 data=data, obs=out.obs, t=slot.t + valid, alive=alive,
                 rewards=slot.rewards.at[t].set(jnp.where(valid, out.reward, slot.rewards[t])),
-                contacts=slot.contacts.at[t].set(jnp.where(valid, out.feet_contact, slot.contacts[t])))
+                contacts=slot.contacts.at[t].set(jnp.where(valid, contact, slot.contacts[t])))
             return slot, row
 
         slot, rows = jax.lax.scan(env_step, slot, None, length=chunk_steps)
@@ -119,7 +121,7 @@ def make_chunk(task: Task, policy: PolicyNetwork, episode_length: int, chunk_ste
                              next_obs=jnp.where(valid[:, None], rows.next_obs, 0.0))
         return slot._replace(busy=slot.busy & ~finished), result, rows
 
-    chunk = jax.jit(jax.vmap(slot_chunk), donate_argnums=0)
+    chunk = jax.jit(jax.vmap(slot_chunk, in_axes=(0, 0, 0, 0, None)), donate_argnums=0)
     return init, chunk
 
 
@@ -151,10 +153,11 @@ class StreamingEvaluator:
     """
 
     def __init__(self, task: Task, policy: PolicyNetwork, episode_length: int, num_slots: int, chunk_steps: int,
-                 stochastic: bool = False, substep_unroll: int = 1):
+                 stochastic: bool = False, substep_unroll: int = 1, start_key: tuple[int, int] | None = None):
         if num_slots < 1:
             raise ValueError(f"num_slots must be >= 1, got {num_slots}")
         self.task, self.policy = task, policy
+        self._start_key = None if start_key is None else jnp.asarray(check_start_key(start_key))
         self.episode_length, self.num_slots, self.chunk_steps = int(episode_length), int(num_slots), int(chunk_steps)
         init, self._chunk = make_chunk(task, policy, self.episode_length, self.chunk_steps, stochastic,
                                        substep_unroll)
@@ -180,7 +183,8 @@ class StreamingEvaluator:
             raise RuntimeError("compile runs a chunk on idle slots: call it before submitting episodes")
         start = time.perf_counter()
         self._slots = jax.block_until_ready(
-            self._chunk(self._slots, np.zeros(self.num_slots, bool), self._no_genotypes, self._no_keys)[0])
+            self._chunk(self._slots, np.zeros(self.num_slots, bool), self._no_genotypes, self._no_keys,
+                        self._start_key)[0])
         return time.perf_counter() - start
 
     def submit(self, ids, genotypes, keys) -> None:
@@ -204,7 +208,7 @@ class StreamingEvaluator:
         for slot in np.flatnonzero(self._episode_of < 0)[:len(self._queue)]:
             self._episode_of[slot], new_genotypes[slot], new_keys[slot] = self._queue.popleft()
             start[slot] = True
-        self._slots, result, rows = self._chunk(self._slots, start, new_genotypes, new_keys)
+        self._slots, result, rows = self._chunk(self._slots, start, new_genotypes, new_keys, self._start_key)
         result = jax.device_get(result)
         tags = np.where(np.asarray(rows.valid), self._episode_of[:, None], -1)
         slots = np.flatnonzero(result.finished)

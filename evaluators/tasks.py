@@ -7,7 +7,7 @@ environments of the same names (the ones QDax builds its `*_uni` tasks on):
 
     reward = w_fwd * forward velocity + healthy bonus - w_ctrl * |action|^2
 
-and the descriptor is the fraction of (alive) steps each foot touches the floor. Episodes start where
+and the descriptor is the fraction of (alive) steps each foot touches the floor in the state the step starts from. Episodes start where
 brax's do: the model's `init_qpos` (a custom numeric of the MJCF; the ant's torso at z = 0.55 with its
 ankles at +-1 rad) where it has one, else `qpos0`, plus the reset noise.
 """
@@ -75,7 +75,6 @@ class StepOutput(NamedTuple):
     obs: jax.Array  # [O] observation after the step
     reward: jax.Array  # []
     terminated: jax.Array  # [] bool: the robot fell (only for tasks that terminate)
-    feet_contact: jax.Array  # [F] bool: foot f touches the floor
 
 
 class Task:
@@ -171,7 +170,7 @@ class Task:
         reward = (self.spec.forward_reward_weight * forward_velocity + self.spec.healthy_reward
                   - self.spec.ctrl_cost_weight * jnp.sum(jnp.square(action)))
         terminated = ~self.is_healthy(data) if self.spec.terminates else jnp.zeros((), bool)
-        return data, StepOutput(self.observe(data), reward, terminated, self.feet_contact(data))
+        return data, StepOutput(self.observe(data), reward, terminated)
 
     def _forward_position(self, data: mjx.Data) -> jax.Array:
         return data.subtree_com[1, 0] if self.spec.com_velocity else data.qpos[0]
@@ -205,7 +204,8 @@ class Task:
         """[F] bool: foot f penetrates the floor (some foot-floor contact has negative distance).
 
         MJX fills contacts during a step's collision phase, so after `step` these are the contacts of the
-        last physics sub-step's starting positions, as in brax and QDax.
+        last physics sub-step's starting positions, and after `reset` those of the start state, as in brax
+        and QDax (whose descriptor averages them over the states the actions are taken in).
         """
         contact = data._impl.contact
         touching = contact.dist < 0

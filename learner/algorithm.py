@@ -16,7 +16,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Callable, Literal
 
-from learner.networks import PolicyNetwork, PolicySpec
+from learner.networks import ACTIVATIONS, PolicyNetwork, PolicySpec
 
 ALGORITHMS = ("td3", "sac", "droq")
 
@@ -37,10 +37,13 @@ class ActorCriticConfig:
     alpha_lr: float = 3e-4
     dropout: float = 0.01  # DroQ critics
     policy_hidden: tuple[int, ...] = (64, 64)
+    policy_activation: str = "relu"  # hidden layers of the policies (tanh: the option for other studies)
 
     def __post_init__(self) -> None:
         if self.algorithm not in ALGORITHMS:
             raise ValueError(f"algorithm must be one of {list(ALGORITHMS)}, got {self.algorithm!r}")
+        if self.policy_activation not in ACTIVATIONS:
+            raise ValueError(f"policy_activation must be one of {sorted(ACTIVATIONS)}, got {self.policy_activation!r}")
         for name in ("discount", "tau"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
@@ -48,7 +51,8 @@ class ActorCriticConfig:
     @property
     def policy_spec(self) -> PolicySpec:
         """TD3 actors are deterministic (tanh head); SAC and DroQ actors are squashed Gaussians."""
-        return PolicySpec(self.policy_hidden, "tanh", "deterministic" if self.algorithm == "td3" else "gaussian")
+        return PolicySpec(self.policy_hidden, self.policy_activation,
+                          "deterministic" if self.algorithm == "td3" else "gaussian")
 
 
 @dataclasses.dataclass(frozen=True)

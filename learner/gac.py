@@ -1,7 +1,8 @@
 """The Generalized Actor-Critic learner: replay + an actor-critic + the framework's knobs, as pure jitted calls.
 
     train():  G loops of (G_critic critic steps, then G_actor actor steps)   -- one jitted call
-    vary():   G_PG policy-gradient steps on every parent at once (vmapped), a fresh Adam per offspring
+    vary():   G_PG policy-gradient steps on every parent at once (vmapped), a fresh Adam per offspring, one
+              transition batch per step shared by all offspring
     actor():  the greedy actor as a genotype (actor injection)
 """
 
@@ -108,24 +109,23 @@ class Learner:
         return state._replace(ac=ac, key=key), metrics
 
     def _vary(self, state: LearnerState, parents: jax.Array, key: jax.Array, pg_steps: int | None = None) -> jax.Array:
-        """Offspring genotypes [P, G]: `pg_steps` Adam steps (lr pg_lr) on the actor loss from each parent."""
+        """Offspring genotypes [P, G]: `pg_steps` Adam steps (lr pg_lr) on the actor loss from each parent.
+
+        Each step draws one batch of transitions that every offspring's step uses (as QDax's PGA-ME)."""
         steps = self.config.pg_steps if pg_steps is None else pg_steps
         tx = optax.adam(self.config.pg_lr)
+        grad = jax.vmap(jax.grad(self.algorithm.pg_loss), in_axes=(0, None, None, None))
 
-        def offspring(genotype, key):
-            params = self.policy.unravel(genotype)
+        def step(carry, k):
+            params, opt_state = carry  # [P, ...] each
+            k_batch, k_loss = jax.random.split(k)
+            grads = grad(params, state.ac, self._sample(state.replay, k_batch), k_loss)
+            updates, opt_state = jax.vmap(tx.update)(grads, opt_state)
+            return (optax.apply_updates(params, updates), opt_state), None
 
-            def step(carry, k):
-                params, opt_state = carry
-                k_batch, k_loss = jax.random.split(k)
-                grads = jax.grad(self.algorithm.pg_loss)(params, state.ac, self._sample(state.replay, k_batch), k_loss)
-                updates, opt_state = tx.update(grads, opt_state)
-                return (optax.apply_updates(params, updates), opt_state), None
-
-            (params, _), _ = jax.lax.scan(step, (params, tx.init(params)), jax.random.split(key, steps))
-            return ravel_pytree(params)[0]
-
-        return jax.vmap(offspring)(parents, jax.random.split(key, parents.shape[0]))
+        params = jax.vmap(self.policy.unravel)(parents)
+        (params, _), _ = jax.lax.scan(step, (params, jax.vmap(tx.init)(params)), jax.random.split(key, steps))
+        return jax.vmap(lambda p: ravel_pytree(p)[0])(params)
 
     def actor_genotype(self, state: LearnerState) -> jax.Array:
         """The greedy actor as a flat genotype (actor injection)."""

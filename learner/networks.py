@@ -28,7 +28,7 @@ class PolicySpec:
     """What a client needs to rebuild a policy from a genotype (travels with the archive's metadata)."""
 
     hidden_sizes: tuple[int, ...] = (64, 64)
-    activation: str = "tanh"
+    activation: str = "relu"  # of the hidden layers (QDax's MLP default, the paper's implementation)
     head: Literal["deterministic", "gaussian"] = "deterministic"
 
     def __post_init__(self) -> None:
@@ -53,7 +53,7 @@ class PolicyMLP(nn.Module):
 
     hidden_sizes: tuple[int, ...]
     action_size: int
-    activation: str = "tanh"
+    activation: str = "relu"
     gaussian: bool = False
 
     @nn.compact

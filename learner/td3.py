@@ -5,7 +5,8 @@ Critic (clipped double Q with target policy smoothing):
     y  = r + gamma * (1 - done) * min_i Q_targ_i(s', a')
     L_critic = sum_i mean_batch (Q_i(s, a) - y)^2
 Actor (and PG variation):  L_actor = -mean_batch Q_1(s, pi(s))
-Targets: theta_targ <- tau * theta + (1 - tau) * theta_targ after each actor update.
+Targets (as QDax's PGA-ME): the critics' theta_targ <- tau * theta + (1 - tau) * theta_targ after every critic
+update, the actor's after every actor update.
 """
 
 from __future__ import annotations
@@ -57,7 +58,9 @@ def make_td3(config: ActorCriticConfig, obs_size: int, action_size: int) -> Acto
     def update_critic(state: TD3State, batch: Batch, key: jax.Array) -> tuple[TD3State, dict]:
         loss, grads = jax.value_and_grad(critic_loss)(state.critic, state, batch, key)
         updates, critic_opt = critic_tx.update(grads, state.critic_opt)
-        return state.replace(critic=optax.apply_updates(state.critic, updates), critic_opt=critic_opt), {
+        critic_params = optax.apply_updates(state.critic, updates)
+        return state.replace(critic=critic_params, critic_opt=critic_opt,
+                             target_critic=optax.incremental_update(critic_params, state.target_critic, config.tau)), {
             "critic_loss": loss}
 
     def pg_loss(actor_params, state: TD3State, batch: Batch, key: jax.Array | None = None) -> jax.Array:
@@ -67,11 +70,9 @@ def make_td3(config: ActorCriticConfig, obs_size: int, action_size: int) -> Acto
         loss, grads = jax.value_and_grad(pg_loss)(state.actor, state, batch)
         updates, actor_opt = actor_tx.update(grads, state.actor_opt)
         actor = optax.apply_updates(state.actor, updates)
-        return state.replace(
-            actor=actor, actor_opt=actor_opt,
-            target_actor=optax.incremental_update(actor, state.target_actor, config.tau),
-            target_critic=optax.incremental_update(state.critic, state.target_critic, config.tau),
-        ), {"actor_loss": loss}
+        return state.replace(actor=actor, actor_opt=actor_opt,
+                             target_actor=optax.incremental_update(actor, state.target_actor, config.tau)), {
+            "actor_loss": loss}
 
     def q_values(state: TD3State, obs: jax.Array, actions: jax.Array) -> jax.Array:
         return critic.apply(state.critic, obs, actions)

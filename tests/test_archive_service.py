@@ -61,9 +61,10 @@ def test_info_describes_task_sizes_tessellation_and_policy(client):
     info = client.info()
     assert info["task"] == "ant_uni" and info["genotype_size"] == 6472 and info["descriptor_size"] == 4
     assert info["num_cells"] == CELLS and info["descriptor_bounds"] == [[0.0] * 4, [1.0] * 4]
-    assert info["policy"] == {"hidden_sizes": [64, 64], "activation": "tanh", "head": "deterministic"}
+    assert info["policy"] == {"hidden_sizes": [64, 64], "activation": "relu", "head": "deterministic"}
     assert info["qd_offset"] == pytest.approx(3.24 * 1000)
     assert (info["stochastic"], info["solver"]["solver"]) == (False, "newton")  # how its elites were evaluated
+    assert info["start_key"] is None  # each evaluation from its own start (a run's store records its start key)
     rebuilt = Tessellation.from_dict(info["tessellation"])
     np.testing.assert_array_equal(rebuilt.centroids, CVT(CELLS, 4, seed=0).centroids)
     assert info["tessellation"]["quality"]["samples"] == 50_000 and info["tessellation"]["quality"]["mean_distance"] > 0

@@ -8,8 +8,9 @@ What is checked, on tiny networks (SMALL) and batches of N transitions:
 * gradients: after one update from a fresh optimizer, Adam's first moment is (1 - b1) * the central finite
   difference gradient of the numpy loss, over every parameter, and the parameters moved by Adam's first step
   (-lr * g / (|g| + eps));
-* targets: TD3 soft-updates every leaf of both targets after an actor step only; SAC / DroQ soft-update every
-  leaf of the target critic after a critic step only; each update leaves the other networks untouched;
+* targets: every algorithm soft-updates every leaf of the target critic after each critic step (QDax's PGA-ME
+  schedule), TD3 every leaf of its target actor after each actor step; each update leaves the other networks
+  untouched, and one `train()` soft-updates the target critic G * G_critic times;
 * temperature: SAC / DroQ's log-alpha step is exactly Adam's first step on -mean(log pi + target_entropy);
 * the GAC loop: one `train()` takes G * G_critic critic and G * G_actor actor Adam steps;
 * and, coarser: the temperature's direction, DroQ's layer order, replay, PG variation and learning.
@@ -167,7 +168,8 @@ def np_critics(params, obs, act, layer_norm=False) -> np.ndarray:
 
 
 def np_policy(params, obs):
-    return np_mlp(params["params"], obs, np.tanh)
+    """The deterministic head's pre-tanh output (relu hidden layers, the default)."""
+    return np_mlp(params["params"], obs, lambda h: np.maximum(h, 0))
 
 
 def np_sample(params, obs, eps):
@@ -178,7 +180,7 @@ def np_sample(params, obs, eps):
     b = lambda name: np.asarray(layers[name]["bias"], np.float64)  # noqa: E731
     h = np.asarray(obs, np.float64)
     for name in names[:-2]:
-        h = np.tanh(h @ w(name) + b(name))
+        h = np.maximum(h @ w(name) + b(name), 0)
     mean = h @ w(names[-2]) + b(names[-2])
     log_std = np.clip(h @ w(names[-1]) + b(names[-1]), -5, 2)
     eps = np.asarray(eps, np.float64)
@@ -291,22 +293,23 @@ def test_td3_target_and_losses_match_numpy():
                                0.005 * leaf(new_state.actor) + 0.995 * leaf(state.target_actor), rtol=1e-5, atol=1e-7)
 
 
-def test_td3_soft_updates_every_target_leaf_after_the_actor_step_only():
+def test_td3_soft_updates_the_target_critic_after_each_critic_step_and_the_target_actor_after_each_actor_step():
     config = ActorCriticConfig("td3", **SMALL)
     td3 = make_actor_critic(config, OBS, ACT)
     state, batch, key = _jittered_state(td3), _batch(2), jax.random.PRNGKey(5)
 
     after_critic, _ = jax.jit(td3.update_critic)(state, batch, key)
     assert_every_leaf_changed(after_critic.critic, state.critic, "critic")
-    for name in ("actor", "target_actor", "target_critic", "actor_opt"):
+    for name in ("actor", "target_actor", "actor_opt"):
         assert_trees_equal(getattr(after_critic, name), getattr(state, name), name)
+    assert_soft_update(after_critic.target_critic, after_critic.critic, state.target_critic, config.tau,
+                       "target_critic")
 
     after_actor, _ = jax.jit(td3.update_actor)(state, batch, key)
     assert_every_leaf_changed(after_actor.actor, state.actor, "actor")
-    for name in ("critic", "critic_opt"):
+    for name in ("critic", "critic_opt", "target_critic"):
         assert_trees_equal(getattr(after_actor, name), getattr(state, name), name)
     assert_soft_update(after_actor.target_actor, after_actor.actor, state.target_actor, config.tau, "target_actor")
-    assert_soft_update(after_actor.target_critic, state.critic, state.target_critic, config.tau, "target_critic")
 
 
 # ---- SAC / DroQ --------------------------------------------------------------------------------
@@ -519,14 +522,53 @@ def test_train_takes_num_loops_times_critic_and_actor_steps(algorithm, loops, cr
     if algorithm == "sac":
         expected["alpha_opt"] = loops * actor_steps  # the temperature steps with the actor
     assert counts(state.ac) == expected
-    # No step, no change: the actor (and TD3's target actor) moves with actor steps, the critic (and SAC's
-    # target) with critic steps; TD3's target critic, a copy of the critic at first, with both.
+    # No step, no change: the actor (and TD3's target actor) moves with actor steps, the critic and its
+    # target with critic steps.
     moved_by = {"actor": actor_steps, "critic": critic_steps, "target_critic": critic_steps}
     if algorithm == "td3":
-        moved_by.update(target_actor=actor_steps, target_critic=critic_steps and actor_steps)
+        moved_by.update(target_actor=actor_steps)
     for name, steps in moved_by.items():
         (assert_every_leaf_changed if steps else assert_trees_equal)(getattr(state.ac, name), getattr(before, name),
                                                                       name)
+
+
+@pytest.mark.parametrize("algorithm", ["td3", "sac", "droq"])
+def test_train_soft_updates_the_target_critic_once_per_critic_step(algorithm):
+    """With the critic frozen (critic_lr 0), k soft updates take the target to critic + (1 - tau)^k (target -
+    critic): after G = 3 loops of G_critic = 2, k is 6 (QDax's schedule), not 3 (once per actor step)."""
+    tau, loops, critic_steps = 0.1, 3, 2
+    ac = ActorCriticConfig(algorithm, tau=tau, critic_lr=0.0, **SMALL)
+    config = LearnerConfig(ac, num_loops=loops, critic_steps=critic_steps, actor_steps=1, batch_size=8,
+                           replay_capacity=64, unroll=1)
+    learner = Learner(config, OBS, ACT)
+    state = learner.init(jax.random.PRNGKey(0))
+    state = state._replace(ac=state.ac.replace(target_critic=jitter(state.ac.critic, 1)))
+    state = learner.add(state, _batch(7, n=64), np.ones(64, bool))
+    critic, target = to_np(state.ac.critic), to_np(state.ac.target_critic)
+    state, _ = learner.train(state)
+    assert_trees_equal(state.ac.critic, critic, "critic")  # frozen
+    k = loops * critic_steps
+    expected = jax.tree.map(lambda c, t: c + (1 - tau) ** k * (t - c), critic, target)
+    assert_trees_close(state.ac.target_critic, expected, rtol=1e-5, atol=1e-6)
+
+
+def test_pg_variation_draws_one_batch_per_step_for_every_offspring():
+    """QDax's PG emitter: each of the G_PG steps samples one transition batch that all offspring use, so the
+    same parent twice in a batch gives the same offspring twice, and an offspring does not depend on the
+    other parents it is varied with."""
+    config = LearnerConfig(ActorCriticConfig("td3", **SMALL), num_loops=2, replay_capacity=256, batch_size=16,
+                           pg_steps=5)
+    learner = Learner(config, OBS, ACT)
+    state = learner.init(jax.random.PRNGKey(0))
+    state = learner.add(state, _batch(9, n=256), np.ones(256, bool))
+    state, _ = learner.train(state)
+    parents = learner.policy.init_genotypes(jax.random.PRNGKey(7), 3)
+    key = jax.random.PRNGKey(8)
+    twice = np.asarray(learner.vary(state, parents[np.array([0, 0, 1])], key))
+    np.testing.assert_array_equal(twice[0], twice[1])
+    assert not np.allclose(twice[0], parents[0])
+    alone = np.asarray(learner.vary(state, parents[:1], key))
+    np.testing.assert_allclose(alone[0], twice[0], rtol=1e-5, atol=1e-6)
 
 
 @pytest.mark.parametrize("algorithm", ["td3", "sac"])

@@ -34,6 +34,24 @@ def test_actions_in_bounds_and_gaussian_head_samples():
     np.testing.assert_array_equal(mean_action, gauss.act(params, obs))
 
 
+@pytest.mark.parametrize("head", ["deterministic", "gaussian"])
+def test_hidden_layers_are_relu_by_default_for_the_policies_of_every_preset(head):
+    """QDax's MLP (the paper's implementation) has relu hidden layers; tanh stays an option."""
+    from services.run import config as cfg
+
+    assert {cfg.load_preset(p).policy_spec.activation for p in cfg.preset_names()} == {"relu"}
+    net = PolicyNetwork(PolicySpec(head=head), 11, 3)
+    params = net.init(jax.random.PRNGKey(4))
+    obs = np.random.default_rng(0).normal(size=(5, 11))
+    layers = params["params"]
+    dense = lambda name, x: x @ np.asarray(layers[name]["kernel"], np.float64) + np.asarray(layers[name]["bias"])  # noqa: E731
+    h = np.maximum(dense("Dense_1", np.maximum(dense("Dense_0", obs), 0)), 0)
+    expected = np.tanh(dense("Dense_2", h))  # the deterministic head, and the Gaussian head's mean action
+    np.testing.assert_allclose(net.act(params, jnp.asarray(obs, jnp.float32)), expected, rtol=1e-5, atol=1e-5)
+    tanh_net = PolicyNetwork(PolicySpec(head=head, activation="tanh"), 11, 3)
+    assert not np.allclose(tanh_net.act(params, jnp.asarray(obs, jnp.float32)), expected, atol=1e-3)
+
+
 @pytest.mark.parametrize("kwargs, message", [
     ({"activation": "sigmoid"}, "activation must be one of"),
     ({"head": "beta"}, "head must be"),

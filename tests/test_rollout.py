@@ -21,7 +21,8 @@ B = 4
 # exploring on this CPU. By hand their episodes end after 7 steps (the physics going on, healthy again at
 # steps 36-43), 6 (healthy again at 22-26 and 46-50), 11 and 36 steps, and two last all 50. At each fall the
 # last healthy and the first unhealthy state are >= ~0.03 from the bound, and the calm (scale 0.5) survivors
-# stay within ~1e-3 of the step-by-step loop, so float rounding decides none of it.
+# stay within ~1e-3 of the step-by-step loop, so float rounding decides none of it. The picks were made with
+# tanh hidden layers, which these policies keep (relu, the default, gives other episodes).
 T_MIXED = 50
 MIXED_PICKS = ((5, 2.0), (11, 4.0), (17, 2.0), (28, 0.5), (0, 0.5), (12, 0.5))
 
@@ -35,7 +36,8 @@ def ant():
 
 def mixed_walker_batch() -> tuple[BatchEvaluator, np.ndarray, np.ndarray]:
     """The walker2d_uni evaluator, and the MIXED_PICKS policies and keys (episodes of 6 to 50 steps)."""
-    evaluator = build_evaluator(EvaluatorConfig("walker2d_uni", episode_length=T_MIXED))
+    evaluator = build_evaluator(EvaluatorConfig("walker2d_uni", episode_length=T_MIXED,
+                                                policy=PolicySpec(activation="tanh")))
     picks, scales = (np.array(x) for x in zip(*MIXED_PICKS))
     genotypes = np.asarray(evaluator.policy.init_genotypes(jax.random.PRNGKey(1), 48))[picks]
     genotypes = (genotypes * scales[:, None]).astype(np.float32)
@@ -54,15 +56,18 @@ def _jitted(evaluator: BatchEvaluator):
     return jax.jit(evaluator.task.reset), jax.jit(evaluator.task.step), jax.jit(evaluator.policy.act)
 
 
-def _episode_by_hand(evaluator: BatchEvaluator, genotype: np.ndarray, key) -> dict:
-    """The rollout's episode, one jitted step at a time, with fitness and descriptor summed in numpy.
+def _episode_by_hand(evaluator: BatchEvaluator, genotype: np.ndarray, key, start_key=None) -> dict:
+    """The rollout's episode, one jitted step at a time, with fitness and descriptor summed in numpy: the
+    descriptor is the mean feet contact of the states the actions were taken in (s_0 ... s_L-1, QDax's
+    `state_desc`), the fitness the sum of the steps' rewards. The start state is drawn from `start_key` if
+    given, else from the first half of the episode's key.
 
     The physics goes on after a termination (as the rollout's scan does): `terminated` has the flag of every
     one of the T steps, so a robot that is healthy again after its fall shows.
     """
     task, policy = evaluator.task, evaluator.policy
     params = policy.unravel(jnp.asarray(genotype))
-    reset_key, _ = jax.random.split(key)
+    reset_key = jax.random.split(key)[0] if start_key is None else jnp.asarray(start_key, jnp.uint32)
     reset, step, act = _jitted(evaluator)
     data = reset(reset_key)
     obs = task.observe(data)
@@ -71,13 +76,14 @@ def _episode_by_hand(evaluator: BatchEvaluator, genotype: np.ndarray, key) -> di
     # kept short (T) for the two to agree to a tolerance.
     for _ in range(evaluator.episode_length):
         action = act(params, obs)
+        contact = np.asarray(task.feet_contact(data), np.float64)  # the state the action is taken in
         data, out = step(data, action)
         obs = out.obs
         terminated.append(bool(out.terminated))
         if not any(terminated[:-1]):  # a step of the episode: no termination before it
             actions.append(np.asarray(action))
             rewards.append(float(out.reward))
-            contacts.append(np.asarray(out.feet_contact, np.float64))
+            contacts.append(contact)
             observations.append(np.asarray(obs))
     return {"fitness": sum(rewards), "descriptor": np.mean(contacts, axis=0), "steps": len(rewards),
             "obs": np.stack(observations), "actions": np.stack(actions), "rewards": np.array(rewards),
@@ -135,6 +141,28 @@ def test_transitions_layout_and_replay_rows(mixed_walker):
     np.testing.assert_array_equal(terminal.astype(bool), tr.terminations[b, t])
     last = t == evaluation.episode_lengths[b] - 1
     np.testing.assert_array_equal(terminal.astype(bool), last & (evaluation.episode_lengths[b] < horizon))
+
+
+def test_with_a_start_key_every_episode_starts_from_its_state(ant):
+    """The paper's setting: one start state for every evaluation. The same policy under other episode keys
+    (and in other slots) gives the same episode, to float rounding, and it is the one stepped by hand from the
+    start key's state; without a start key each episode key draws its own start."""
+    evaluator, genotypes, _ = ant
+    start_key = (123, 456)
+    fixed = BatchEvaluator(evaluator.task, evaluator.policy, T, start_key=start_key)
+    same = np.repeat(genotypes[:1], B, axis=0)
+    keys = policy_keys(jax.random.PRNGKey(3), B)
+    evaluation, transitions = jax.device_get(fixed(same, keys))
+    np.testing.assert_allclose(evaluation.fitness, evaluation.fitness[0], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(evaluation.descriptors, evaluation.descriptors[:1].repeat(B, 0), atol=1e-6)
+    np.testing.assert_allclose(transitions.obs[:, 0], transitions.obs[:1, 0].repeat(B, 0), atol=1e-6)
+    ref = _episode_by_hand(evaluator, genotypes[0], keys[2], start_key=start_key)
+    np.testing.assert_allclose(evaluation.fitness[2], ref["fitness"], rtol=1e-3, atol=1e-3)
+    np.testing.assert_allclose(evaluation.descriptors[2], ref["descriptor"], atol=1e-6)
+    random_starts, _ = jax.device_get(evaluator(same, keys))
+    assert len(set(np.round(random_starts.fitness, 3))) == B  # each key its own start
+    with pytest.raises(ValueError, match="start_key must be 2 unsigned 32-bit integers"):
+        EvaluatorConfig("ant_uni", start_key=(1, -2))
 
 
 def test_same_key_same_result_and_keys_matter(ant):

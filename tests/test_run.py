@@ -174,6 +174,30 @@ def test_replay_the_best_elite_of_a_run_gives_its_stored_fitness_and_descriptor(
     assert replayed["descriptor"] == archive.descriptors[best].tolist()
 
 
+def test_a_genotype_evaluated_in_two_generations_of_a_td3_run_scores_the_same(runs):
+    """The paper's start state: every evaluation of a run starts from one state drawn from its seed (the
+    archive records its key), so an elite of generation 0 evaluated again under the key and in the slot of an
+    elite of generation 1 gives its stored fitness and descriptor, to float rounding."""
+    import dataclasses
+
+    from services.run import playback
+    from services.run.coordinator import start_key
+
+    config, summary, _ = runs["pga-me-td3", "ant_uni"]
+    archive, info, _ = playback.read_archive(summary["run_dir"])
+    assert info["start_key"] == list(start_key(config))
+    filled = archive.filled_cells
+    first, later = (filled[archive.generation[filled] == g][0] for g in (0, 1))
+    elite = playback.find_elite(summary["run_dir"], cell=int(first))
+    other = playback.find_elite(summary["run_dir"], cell=int(later))
+    assert not np.array_equal(elite.eval_key, other.eval_key) and elite.eval_slot != other.eval_slot
+    again = playback.replay(dataclasses.replace(elite, eval_key=other.eval_key, eval_slot=other.eval_slot))
+    assert again["return"] == pytest.approx(elite.fitness, rel=1e-4, abs=1e-4)
+    np.testing.assert_allclose(again["descriptor"], elite.descriptor, atol=1e-6)
+    assert start_key(dataclasses.replace(config, seed=1)) != start_key(config)
+    assert start_key(cfg.resolve("pga-me-td3", ["task.start=random"])) is None  # a fresh start per evaluation
+
+
 def test_sync_runs_are_reproducible_for_a_seed(runs, tmp_path):
     config = cfg.resolve("pga-me-td3", TINY)
     again = RunDirectory(execute(config, str(tmp_path / "again"), quiet=True)["run_dir"]).rows()
@@ -212,13 +236,15 @@ def test_run_dir_is_not_overwritten(runs):
 def test_run_against_a_remote_archive_service(runs, tmp_path):
     from archive_store.tessellation import CVT
     from services.archive.server import ArchiveServer, create_store
+    from services.run.coordinator import start_key
 
     cert, key = tmp_path / "cert.pem", tmp_path / "key.pem"  # over TLS, as `gacqd run --archive --tls-ca` does
     subprocess.run(["openssl", "req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1",
                     "-nodes", "-keyout", str(key), "-out", str(cert), "-days", "1", "-subj", "/CN=localhost",
                     "-addext", "subjectAltName=DNS:localhost,IP:127.0.0.1"], check=True, capture_output=True)
     config = cfg.resolve("map-elites", TINY)
-    store = create_store(str(tmp_path / "served"), "ant_uni", CVT(32, 4, seed=0), T, config.policy_spec.to_dict())
+    store = create_store(str(tmp_path / "served"), "ant_uni", CVT(32, 4, seed=0), T, config.policy_spec.to_dict(),
+                         start_key=start_key(config))
     server = ArchiveServer(store, token="secret", tls=(cert.read_bytes(), key.read_bytes()))
     try:
         with pytest.raises(Exception, match="UNAVAILABLE"):  # a plaintext client is refused at once
@@ -230,6 +256,9 @@ def test_run_against_a_remote_archive_service(runs, tmp_path):
         sac = cfg.resolve("pga-me-sac", TINY)  # Gaussian-head policies: not this archive's
         with pytest.raises(ValueError, match="holds policy="):
             execute(sac, str(tmp_path / "mismatch"), archive=server.address, token="secret", tls=str(cert), quiet=True)
+        with pytest.raises(ValueError, match="holds start_key="):  # another seed: another start state
+            execute(cfg.resolve("map-elites", TINY + ["seed=1"]), str(tmp_path / "seed1"), archive=server.address,
+                    token="secret", tls=str(cert), quiet=True)
     finally:
         server.stop()
 

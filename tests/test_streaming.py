@@ -121,7 +121,7 @@ def test_a_worker_killed_mid_chunk_loses_no_submitted_episode(ray_session, walke
     with a poll: every episode still finishes exactly once, with the fixed rollout's result."""
     evaluator, _, genotypes, keys = walker
     fixed, _ = jax.device_get(evaluator(genotypes, keys))
-    config = EvaluatorConfig("walker2d_uni", episode_length=T_MIXED)
+    config = EvaluatorConfig("walker2d_uni", episode_length=T_MIXED, policy=evaluator.policy.spec)
     with StreamingPool(config, num_workers=1, num_slots=SLOTS, chunk_steps=CHUNK, cpus_per_worker=0) as pool:
         pool.compile()
         ids = np.arange(100, 106)  # any unique ids

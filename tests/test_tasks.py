@@ -360,15 +360,16 @@ def _foot_floor_distances(task, data) -> jax.Array:
     return jnp.min(jnp.where(pair, contact.dist[None, :], jnp.inf), axis=1)
 
 
-def test_step_feet_contact_are_those_of_the_last_substeps_start(trajectory):
-    """`StepOutput.feet_contact` (what the descriptor averages) are the contacts at the positions the last
-    physics sub-step started from: frame_skip - 1 sub-steps by hand from the step's state and control, then
-    collision there, give them; the step's final positions (one sub-step later) need not (on these
-    trajectories the flags at the final positions differ at 1-7 of the 40 steps, depending on the task)."""
+def test_feet_contact_after_a_step_are_those_of_the_last_substeps_start(trajectory):
+    """`feet_contact` of a stepped state (what the descriptor averages over the states actions are taken in)
+    are the contacts at the positions the last physics sub-step started from: frame_skip - 1 sub-steps by hand
+    from the step's state and control, then collision there, give them; the step's final positions (one
+    sub-step later) need not (on these trajectories the flags at the final positions differ at 1-7 of the 40
+    steps, depending on the task)."""
     task, records = trajectory
     stored = jax.jit(lambda d: (task.feet_contact(d), _foot_floor_distances(task, d)))
     here = jax.jit(lambda d: stored(mjx.forward(task.model, d)))  # collision at d's own positions
-    moved = 0
+    moved, flags = 0, []
     for i, r in enumerate(records):
         # The by-hand sub-steps are task.step's: one more lands where the step did.
         np.testing.assert_allclose(np.asarray(_substep(task.name)(r.last_start).qpos), r.after["qpos"],
@@ -376,13 +377,12 @@ def test_step_feet_contact_are_those_of_the_last_substeps_start(trajectory):
         start_flags, start_dist = jax.device_get(here(r.last_start))
         out_flags, out_dist = jax.device_get(stored(r.data_after))
         _, end_dist = jax.device_get(here(r.data_after))
-        np.testing.assert_array_equal(r.out.feet_contact, out_flags)  # the step reports its data's contacts
         clear = np.abs(start_dist) > 1e-6  # a foot exactly at the surface: float noise decides
-        np.testing.assert_array_equal(r.out.feet_contact[clear], start_flags[clear], err_msg=f"step {i}")
+        np.testing.assert_array_equal(out_flags[clear], start_flags[clear], err_msg=f"step {i}")
         np.testing.assert_allclose(out_dist, start_dist, rtol=1e-5, atol=1e-6, err_msg=f"step {i}")
         moved += int(np.abs(end_dist - out_dist).max() > 1e-4)
-    flags = np.stack([r.out.feet_contact for r in records])
-    assert flags.any() and not flags.all(), "contacts never change: the check would be vacuous"
+        flags.append(out_flags)
+    assert np.any(flags) and not np.all(flags), "contacts never change: the check would be vacuous"
     assert moved > len(records) // 2, "the contacts are those of the step's final positions"
 
 

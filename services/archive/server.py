@@ -54,11 +54,13 @@ def _offer(events: queue.Queue, item) -> None:
 
 
 def create_store(directory: str, task: str, tessellation: Tessellation, episode_length: int = 1000,
-                 policy: dict | None = None, stochastic: bool = False) -> ArchiveStore:
+                 policy: dict | None = None, stochastic: bool = False,
+                 start_key: tuple[int, int] | None = None) -> ArchiveStore:
     """A new store for `task`: genotype size from the task's policy network, QD offset from its rewards.
 
     Its info records what a client needs to run an elite again as it was evaluated: the task, episode
-    length, policy definition, whether actions were sampled (`stochastic`) and the physics settings.
+    length, policy definition, whether actions were sampled (`stochastic`), the key of the one start state
+    of every evaluation (`start_key`; None where each started from its own key's) and the physics settings.
     """
     import dataclasses
 
@@ -75,6 +77,7 @@ def create_store(directory: str, task: str, tessellation: Tessellation, episode_
                          f"{tessellation.descriptor_size}")
     info = {"task": task, "episode_length": episode_length, "policy": spec.to_dict(), "obs_size": t.obs_size,
             "action_size": t.action_size, "reward_offset": t.spec.reward_offset, "stochastic": bool(stochastic),
+            "start_key": None if start_key is None else [int(k) for k in start_key],
             "solver": dataclasses.asdict(t.solver)}
     return ArchiveStore.create(directory, tessellation, network.genotype_size,
                                qd_offset=t.spec.reward_offset * episode_length, info=info)

@@ -48,6 +48,9 @@ def parse_duration(text: str) -> float:
 class TaskConfig:
     name: str = "ant_uni"
     episode_length: int = 1000  # T
+    # "fixed": every evaluation of the run starts from one state drawn from its seed (the paper's setting, as
+    # QDax's deterministic brax tasks); "random": each evaluation from a fresh random start (robustness studies)
+    start: Literal["fixed", "random"] = "fixed"
 
     def __post_init__(self) -> None:
         if self.episode_length < 1:

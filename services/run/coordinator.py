@@ -56,6 +56,18 @@ REPLAY_PREFIX = "replay-"  # replay-GENERATION.msgpack
 REPLAY_TREE = jax.tree.structure(ReplayState(Batch(*[0] * 5), 0, 0))
 
 
+START_STREAM = 2**32 - 1  # fold_in stream of a run's start key; generations use streams 0, 1, 2, ...
+
+
+def start_key(config: RunConfig) -> tuple[int, int] | None:
+    """The raw key of the run's one start state (`task.start = "fixed"`), drawn from its seed; None for a
+    fresh random start per evaluation."""
+    if config.task.start == "random":
+        return None
+    key = np.asarray(jax.random.fold_in(jax.random.PRNGKey(config.seed), START_STREAM), np.uint32)
+    return int(key[0]), int(key[1])
+
+
 def batch_split(config: RunConfig, with_actor: bool = True) -> dict[str, int]:
     """Offspring per origin for one generation (after the first): the actor takes one of the PG slots
     (`with_actor=False`: a batch made from a learner state whose actor is in an earlier batch already)."""

@@ -3,14 +3,15 @@
 The elite comes from a run directory (its archive store, read without writing anything, so it is safe
 while a server still appends to it) or from a running archive service (`ArchiveClient`).
 
-**Exact replays.** An evaluation is a pure function of the genotype, its per-policy key, and where it ran:
-the size of the evaluator's batch and its slot in it (XLA computes a slot of a vmapped batch the same way
-every time, but not every slot, nor every batch size, the same way), on the same kind of device. The
-coordinator records the key and the slot of every elite (`eval_key`, `eval_slot`), and `replay(elite)`
-rolls it out again under that key, in that slot of a batch of that size: the return and descriptor are the
-stored fitness and descriptor, bit for bit, on the kind of device the run evaluated on. A `seed` (key
-`jax.random.PRNGKey(seed)`) or an explicit `key` instead replays another episode (another initial state),
-in a batch of one.
+**Exact replays.** An evaluation is a pure function of the genotype, its per-policy key, the run's start key
+(the archive's `start_key`: the one start state of every evaluation of the run; none where each evaluation
+started from its own key's state) and where it ran: the size of the evaluator's batch and its slot in it (XLA
+computes a slot of a vmapped batch the same way every time, but not every slot, nor every batch size, the
+same way), on the same kind of device. The coordinator records the key and the slot of every elite
+(`eval_key`, `eval_slot`), and `replay(elite)` rolls it out again from that start under that key, in that
+slot of a batch of that size: the return and descriptor are the stored fitness and descriptor, bit for bit,
+on the kind of device the run evaluated on. A `seed` (key `jax.random.PRNGKey(seed)`) or an explicit `key`
+instead replays another episode, from the random start state that key draws, in a batch of one.
 """
 
 from __future__ import annotations
@@ -50,6 +51,7 @@ class Elite:
     stochastic: bool = False  # evaluated by sampling its actions (the archive's info)
     eval_key: np.ndarray | None = None  # [2] uint32: the per-policy key it was evaluated with, if recorded
     eval_slot: tuple[int, int] | None = None  # (slot, batch size) of that evaluation, if recorded
+    start_key: tuple[int, int] | None = None  # the run's one start state's key (None: each episode's own)
 
 
 # ---- reading a run directory (read-only) -----------------------------------------------------------
@@ -197,7 +199,8 @@ def find_elite(source, cell: int | None = None, best: bool = False, near=None) -
         task=str(task), episode_length=int(info["episode_length"]), policy=dict(info["policy"]),
         solver=info.get("solver"), source=where, stochastic=bool(info.get("stochastic", False)),
         eval_key=key.astype(np.uint32) if np.all(key >= 0) else None,
-        eval_slot=(int(slot[0]), int(slot[1])) if np.all(slot >= 0) else None)
+        eval_slot=(int(slot[0]), int(slot[1])) if np.all(slot >= 0) else None,
+        start_key=None if info.get("start_key") is None else tuple(int(k) for k in info["start_key"]))
 
 
 # ---- rolling it out -------------------------------------------------------------------------------
@@ -210,7 +213,9 @@ def episode_key(seed: int) -> np.ndarray:
     return np.asarray(jax.random.PRNGKey(int(seed)), np.uint32)
 
 
-def _config(elite: Elite, episode_length: int | None, stochastic: bool | None):
+def _config(elite: Elite, run: Episode, episode_length: int | None, stochastic: bool | None):
+    """The evaluator config that replays `run` of `elite`: the archive's start for its own evaluation, the
+    key's own random start for another episode."""
     from evaluators.rollout import EvaluatorConfig
     from evaluators.tasks import SolverSettings
     from learner.networks import PolicySpec
@@ -224,7 +229,8 @@ def _config(elite: Elite, episode_length: int | None, stochastic: bool | None):
         fields = {f.name for f in dataclasses.fields(SolverSettings)}
         solver = SolverSettings(**{k: v for k, v in elite.solver.items() if k in fields})
     return EvaluatorConfig(task=elite.task, episode_length=int(episode_length or elite.episode_length), policy=spec,
-                           stochastic=stochastic, solver=solver)
+                           stochastic=stochastic, solver=solver,
+                           start_key=elite.start_key if run.source == "archive" else None)
 
 
 @functools.lru_cache(maxsize=8)
@@ -278,8 +284,8 @@ def replay(elite: Elite, seed: int | None = None, episode_length: int | None = N
     """
     import jax
 
-    config = _config(elite, episode_length, stochastic)
     run = episode(elite, seed, key)
+    config = _config(elite, run, episode_length, stochastic)
     evaluation, transitions = jax.device_get(_evaluator(config)(*_in_slot(elite, run)))
     fitness = float(evaluation.fitness[run.slot])
     exact = (run.source == "archive" and elite.eval_slot is not None and config.episode_length == elite.episode_length
@@ -297,17 +303,21 @@ def replay(elite: Elite, seed: int | None = None, episode_length: int | None = N
 @functools.lru_cache(maxsize=8)
 def _trajectory_fn(config):
     """Jitted, vmapped `(genotypes [N, G], keys [N, 2]) -> (qpos0 [N, nq], qpos [N, T, nq], valid [N, T],
-    rewards [N, T])`: the rollout's episodes (same key split, same action keys), recording positions instead
-    of transitions."""
+    rewards [N, T])`: the rollout's episodes (same start, same action keys), recording positions instead of
+    transitions."""
     import jax
     import jax.numpy as jnp
+
+    from evaluators.rollout import episode_keys
 
     evaluator = _evaluator(config)
     task, policy, unroll = evaluator.task, evaluator.policy, evaluator.substep_unroll
 
+    start_key = None if config.start_key is None else jnp.asarray(config.start_key, jnp.uint32)
+
     def one(genotype, key):
         params = policy.unravel(genotype)
-        reset_key, action_key = jax.random.split(key)
+        reset_key, action_key = episode_keys(key, start_key)
         data = task.reset(reset_key)
 
         def env_step(carry, t):
@@ -329,8 +339,8 @@ def trajectory(elite: Elite, seed: int | None = None, episode_length: int | None
     [steps + 1, nq] (the start, then after each step alive), and its return."""
     import jax
 
-    config = _config(elite, episode_length, stochastic)
     run = episode(elite, seed, key)
+    config = _config(elite, run, episode_length, stochastic)
     qpos0, qpos, valid, rewards = (x[run.slot] for x in jax.device_get(_trajectory_fn(config)(*_in_slot(elite, run))))
     steps = int(np.sum(valid))
     return np.concatenate([qpos0[None], qpos[:steps]]), float(np.sum(rewards))
@@ -389,8 +399,7 @@ def render(elite: Elite, path: str, seed: int | None = None, episode_length: int
     import mujoco
     from PIL import Image
 
-    config = _config(elite, episode_length, stochastic)
-    task = _evaluator(config).task
+    task = _evaluator(_config(elite, episode(elite, seed, key), episode_length, stochastic)).task
     model = task.mj_model
     offscreen = (int(model.vis.global_.offwidth), int(model.vis.global_.offheight))
     if width > offscreen[0] or height > offscreen[1]:

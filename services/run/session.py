@@ -19,7 +19,7 @@ import time
 from typing import TextIO
 
 from services.run.config import RunConfig
-from services.run.coordinator import Coordinator, RunDirectory, eta_seconds, placement
+from services.run.coordinator import Coordinator, RunDirectory, eta_seconds, placement, start_key
 
 log = logging.getLogger("gacqd.run")
 ARCHIVE_RECONNECT_S = 120.0  # how long a run waits for a remote archive service that stopped answering
@@ -108,7 +108,7 @@ class Services:
             if e.gpus_per_worker >= 0:
                 worker_gpus = e.gpus_per_worker
             evaluator = EvaluatorConfig(config.task.name, config.task.episode_length, config.policy_spec,
-                                        stochastic=config.stochastic_evaluation)
+                                        stochastic=config.stochastic_evaluation, start_key=start_key(config))
             local = build_evaluator(evaluator)  # one model load in the driver, shared with the pool
             policy = local.policy
             # The learner first: placed by Ray's default (the driver's node where it fits, a GPU node when it
@@ -198,17 +198,20 @@ def open_archive_store(config: RunConfig, directory: str):
     dims = make_task(config.task.name).descriptor_size
     tessellation = parse_tessellation(a.grid or None, None if a.grid else a.cvt_cells, dims, seed=a.cvt_seed)
     return create_store(directory, config.task.name, tessellation, config.task.episode_length,
-                        config.policy_spec.to_dict(), config.stochastic_evaluation)
+                        config.policy_spec.to_dict(), config.stochastic_evaluation, start_key(config))
 
 
 def archive_mismatch(info: dict, config: RunConfig) -> str | None:
     """What makes an archive (its info) unfit for a run of `config`, or None. Archives made before their
-    info recorded `stochastic` are taken as they are on that point."""
+    info recorded `stochastic` are taken as they are on that point; those made before it recorded
+    `start_key` hold evaluations from random starts."""
+    key = start_key(config)
     expected = {"task": config.task.name, "episode_length": config.task.episode_length,
-                "policy": config.policy_spec.to_dict(), "stochastic": config.stochastic_evaluation}
-    for key, value in expected.items():
-        if info.get(key, value if key == "stochastic" else None) != value:
-            return f"holds {key}={info.get(key)!r}, this run needs {value!r}"
+                "policy": config.policy_spec.to_dict(), "stochastic": config.stochastic_evaluation,
+                "start_key": None if key is None else list(key)}
+    for name, value in expected.items():
+        if info.get(name, value if name == "stochastic" else None) != value:
+            return f"holds {name}={info.get(name)!r}, this run needs {value!r}"
     return None
 
 
