@@ -200,6 +200,16 @@ def report(record: dict) -> str:
     return "\n".join(lines)
 
 
+def _installed(name: str) -> bool:
+    from importlib import metadata
+
+    try:
+        metadata.version(name)
+        return True
+    except metadata.PackageNotFoundError:
+        return False
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--task", default="ant_uni")
@@ -212,6 +222,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--impl", choices=IMPLEMENTATIONS, nargs="+", default=list(IMPLEMENTATIONS))
     p.add_argument("--out", required=True, help="the records file (JSON), rewritten after every run")
+    p.add_argument("--deadline", type=float, default=float("inf"),
+                   help="seconds: a run still going then is stopped (and not recorded), none starts after it")
     p.add_argument("--one", nargs=2, metavar=("IMPL", "SEED"), help=argparse.SUPPRESS)  # a child process's run
     args = p.parse_args(argv)
     if args.evaluations % args.batch_size:
@@ -226,7 +238,10 @@ def main(argv: list[str] | None = None) -> int:
 
     from benchmarks.common import card_name, versions
 
-    record = {"settings": s, "card": card_name(), "versions": versions(), "runs": []}
+    from importlib import metadata
+
+    found = {name: metadata.version(name) for name in ("qdax", "brax") if _installed(name)}
+    record = {"settings": s, "card": card_name(), "versions": {**versions(), **found}, "runs": []}
     if os.path.exists(args.out):
         with open(args.out) as f:
             previous = json.load(f)
@@ -235,19 +250,36 @@ def main(argv: list[str] | None = None) -> int:
         record["runs"] = previous["runs"]
     done = {(r["impl"], r["seed"]) for r in record["runs"]}
     child_args = sys.argv[1:] if argv is None else list(argv)
+    began = time.monotonic()
+    took = {impl: 30.0 for impl in IMPLEMENTATIONS}  # seconds of the last run of each, for the deadline
     for seed in args.seeds:  # the implementations alternate, so a stopped benchmark has some of each
         for impl in args.impl:
+            left = args.deadline - (time.monotonic() - began)
             if (impl, seed) in done:
+                continue
+            if left < 1.1 * took[impl]:
+                print(f"parity: {impl} seed {seed} not started: {left:.0f} s left before the deadline", file=sys.stderr)
                 continue
             start = time.perf_counter()
             with tempfile.NamedTemporaryFile(suffix=".json") as rows_file:
-                result = subprocess.run([sys.executable, "-m", "benchmarks.parity", *child_args, "--one", impl,
-                                         str(seed), "--out", rows_file.name], cwd=REPO)
-                if result.returncode != 0:
-                    print(f"parity: {impl} seed {seed} failed (exit {result.returncode}); going on", file=sys.stderr)
+                child = subprocess.Popen([sys.executable, "-m", "benchmarks.parity", *child_args, "--one", impl,
+                                          str(seed), "--out", rows_file.name], cwd=REPO)
+                try:
+                    code = child.wait(timeout=None if left == float("inf") else left)
+                except subprocess.TimeoutExpired:
+                    child.terminate()  # SIGTERM: a gacqd run stops its services
+                    try:
+                        child.wait(timeout=60)
+                    except subprocess.TimeoutExpired:
+                        child.kill()
+                    print(f"parity: {impl} seed {seed} stopped at the deadline; not recorded", file=sys.stderr)
+                    continue
+                if code != 0:
+                    print(f"parity: {impl} seed {seed} failed (exit {code}); going on", file=sys.stderr)
                     continue
                 rows = json.load(open(rows_file.name))
-            record["runs"].append({"impl": impl, "seed": seed, "seconds": time.perf_counter() - start, "rows": rows})
+            took[impl] = time.perf_counter() - start
+            record["runs"].append({"impl": impl, "seed": seed, "seconds": took[impl], "rows": rows})
             record["summary"] = summarize(record["runs"])
             with open(args.out, "w") as f:
                 json.dump(record, f, indent=1)
