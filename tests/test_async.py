@@ -20,7 +20,7 @@ from evaluators.rollout import EvaluatorConfig, build_evaluator
 from evaluators.stream_pool import StreamingPool
 from services.archive.client import ArchiveClient
 from services.run import config as cfg
-from services.run.coordinator import RunDirectory
+from services.run.coordinator import RunDirectory, start_key
 from services.run.profile import profile
 from services.run.session import execute
 
@@ -72,15 +72,16 @@ def test_every_offspring_is_inserted_once_with_its_own_episode(recorded_run):
     assert [i["request_id"] for i in inserts] == [f"{run_id}:{g}" for g in range(BLOCKS)]  # one insert a block
     assert all(len(i["fitness"]) == B for i in inserts)
     inserted = np.concatenate([i["genotypes"] for i in inserts])
-    # every genotype handed to the pool is inserted, and none twice (as sets of rows: a bijection)
+    # every genotype handed to the pool is inserted, and none twice (as multisets of rows: PG offspring of a
+    # parent selected twice are the same genotype, as in QDax, but each is an episode of its own key)
     np.testing.assert_array_equal(inserted[np.lexsort(inserted.T)], submitted[np.lexsort(submitted.T)])
-    assert len(np.unique(inserted, axis=0)) == BLOCKS * B
+    assert len(np.unique(np.concatenate([i["keys"] for i in inserts]), axis=0)) == BLOCKS * B
 
     # each with the result of its own episode: the fixed rollout of that genotype under its key. Another
     # compiled program (a chunk of 8 slots) rounds differently, and contacts amplify it: most episodes agree
     # to ~1e-3, a few diverge further (a foot at the contact threshold, a fall one step later). A result
     # given to another episode misses by O(1), for nearly every row.
-    evaluator = build_evaluator(EvaluatorConfig(TASK, T, config.policy_spec))
+    evaluator = build_evaluator(EvaluatorConfig(TASK, T, config.policy_spec, start_key=start_key(config)))
     lengths, fitness_ok, descriptors_ok = [], [], []
     for i, row in zip(inserts, rows):
         fixed, _ = jax.device_get(evaluator(i["genotypes"], i["keys"].astype(np.uint32)))

@@ -118,7 +118,8 @@ def _other_value(key: str, value) -> tuple[str, object]:
     """A valid value of `key` other than `value`: the literal `--set` takes, and the value it means."""
     special = {"mode": "single-policy", "task.name": "hopper_uni", "archive.grid": "10x10",
                "budget.time_limit": "90m", "learner.actor_critic.algorithm": "sac", "pipeline": "async",
-               "evaluation.placement": "pack", "task.start": "random"}
+               "evaluation.placement": "pack", "task.start": "random",
+               "learner.actor_critic.policy_activation": "tanh"}
     if key in special:
         return f'"{special[key]}"', special[key]
     if isinstance(value, bool):
