@@ -23,10 +23,12 @@ run: $(STAMP)
 	$(BIN)/gacqd run --preset pga-me-td3 --task ant_uni --generations 30 \
 		--set task.episode_length=100 --set batch_size=32 --set learner.num_loops=150 --run-dir $(RUN_DIR)
 
-# Two pytest processes, a test file each at a time (a file's module fixtures stay in one process, each
-# process has its own loopback Ray): compiling is mostly single-threaded, so the two cores both work.
+# The linter (ruff, configured in pyproject.toml), then two pytest processes, a test file each at a time (a
+# file's module fixtures stay in one process, each process has its own loopback Ray): compiling is mostly
+# single-threaded, so the two cores both work.
 # Files are handed out slowest first (tests/conftest.py), not by their number of tests.
 test: $(STAMP)
+	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -n 2 --dist loadfile --no-loadscope-reorder --durations=15
 
 clean:

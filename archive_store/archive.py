@@ -5,7 +5,7 @@ from __future__ import annotations
 import enum
 import hashlib
 import time
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -202,7 +202,8 @@ class Archive:
         return {
             "cells": cells[added],
             "ids": self.next_id + np.arange(n, dtype=np.int64),
-            "genotypes": np.asarray(genotypes, np.float32)[added] if n else np.zeros((0, self.genotype_size), np.float32),
+            "genotypes": np.asarray(genotypes, np.float32)[added] if n else np.zeros((0, self.genotype_size),
+                                                                                     np.float32),
             "fitness": np.asarray(fitness, np.float32)[added],
             "descriptors": self.tessellation.clip(np.asarray(descriptors, np.float32)[added]),
             "generation": np.full(n, generation, np.int64),
@@ -262,6 +263,34 @@ class Archive:
             "num_elites": len(filled),
             "num_cells": self.tessellation.num_cells,
         }
+
+    # ---- queries: the cells of the elites asked for (filled cells only), for `rows` -------------
+
+    def in_cells(self, cells) -> np.ndarray:
+        """The filled ones of `cells` (ids in [0, num_cells), else a ValueError), in the order given."""
+        cells = np.asarray(cells, np.int64).reshape(-1)
+        n = self.tessellation.num_cells
+        if len(cells) and (cells.min() < 0 or cells.max() >= n):
+            raise ValueError(f"cells must be in [0, {n - 1}]")
+        return cells[self.ids[cells] >= 0]
+
+    def nearest(self, descriptor, k: int = 1) -> np.ndarray:
+        """The `k` elites whose stored descriptors are nearest to `descriptor` (Euclidean), nearest first,
+        the lower cell first on ties."""
+        filled = self.filled_cells
+        dist = np.linalg.norm(self.descriptors[filled] - np.asarray(descriptor, np.float32), axis=1)
+        return filled[np.argsort(dist, kind="stable")[:k]]
+
+    def top(self, k: int = 1) -> np.ndarray:
+        """The `k` fittest elites, fittest first, the lower cell first on ties."""
+        filled = self.filled_cells
+        return filled[np.argsort(-self.fitness[filled], kind="stable")[:k]]
+
+    def in_box(self, low, high) -> np.ndarray:
+        """The elites whose stored descriptors lie in [low, high] (every dimension, bounds included)."""
+        filled = self.filled_cells
+        d = self.descriptors[filled]
+        return filled[np.all((d >= np.asarray(low, np.float32)) & (d <= np.asarray(high, np.float32)), axis=1)]
 
     def rows(self, cells: np.ndarray, genotypes: bool = False) -> dict[str, np.ndarray]:
         """The elites of `cells` (filled ones) as columns."""

@@ -5,7 +5,9 @@ is refused and leaves nothing behind (`JournalWriteError`; see `archive_store.jo
 last snapshot plus a replay of the journal, stopping at the first torn, corrupt or undecodable record
 (it is set aside, not lost). Inserts carry a request id and a digest of their batch: a retried insert is
 applied once, and an id reused for another batch is refused (`RequestIdReused`); the ids of recent
-requests survive snapshots and restarts. An empty batch is answered without a journal record.
+requests survive snapshots and restarts; an empty batch's too (it is journaled like any other, so a later
+batch under its id is refused and its retry gets its answer). A refused insert leaves no trace: its id stays
+free.
 """
 
 from __future__ import annotations
@@ -18,12 +20,12 @@ import time
 import numpy as np
 
 from archive_store.archive import Archive, InsertResult, batch_digest, result_of
-from archive_store.journal import Journal, JournalWriteError, atomic_write
+from archive_store.journal import Journal, JournalWriteError, atomic_write, read_records
 from archive_store.serialization import pack, unpack_trusted
 from archive_store.tessellation import Tessellation
 
 RECENT_REQUESTS = 10_000
-__all__ = ["ArchiveStore", "JournalWriteError", "RequestIdReused"]
+__all__ = ["ArchiveStore", "JournalWriteError", "RequestIdReused", "read_store"]
 
 
 class RequestIdReused(ValueError):
@@ -43,27 +45,17 @@ class ArchiveStore:
     def __init__(self, directory: str):
         """Open the store in `directory` (created with `ArchiveStore.create`), recovering its state."""
         self.directory = directory
-        meta_path = os.path.join(directory, self.META)
-        if not os.path.exists(meta_path):
-            raise FileNotFoundError(f"no archive in {directory} (missing {self.META}); create one first")
-        with open(meta_path, "rb") as f:
-            meta = unpack_trusted(f.read())
+        meta = _read_meta(directory)
         self.info: dict = meta["info"]
-        self.archive = Archive(Tessellation.from_dict(meta["tessellation"]), meta["genotype_size"], meta["qd_offset"])
+        self.archive = _empty_archive(meta)
         self.lock = threading.RLock()
-        self.seq = 0  # inserts applied so far
         # request id -> (its answer, the digest of its batch; None for requests recorded before digests)
         self.recent: collections.OrderedDict[str, tuple[InsertResult, str | None]] = collections.OrderedDict()
-        self.snapshot_seq = 0
-        snapshot_path = os.path.join(directory, self.SNAPSHOT)
-        if os.path.exists(snapshot_path):
-            with open(snapshot_path, "rb") as f:
-                snap = unpack_trusted(f.read())
-            self.archive.restore(snap["state"])
-            self.seq = self.snapshot_seq = snap["seq"]
-            for rid, status, cells, ids, *later in snap["recent"]:  # later: digest, index (newer snapshots)
-                digest, index = (later + [None, None])[:2]
-                self.recent[rid] = (InsertResult(status, cells, ids, index), digest)
+        snap = _restore_snapshot(directory, self.archive)
+        self.seq = self.snapshot_seq = snap["seq"] if snap else 0  # inserts applied so far; in the snapshot
+        for rid, status, cells, ids, *later in (snap or {}).get("recent", []):  # later: digest, index (newer)
+            digest, index = (later + [None, None])[:2]
+            self.recent[rid] = (InsertResult(status, cells, ids, index), digest)
         self.journal = Journal(os.path.join(directory, self.JOURNAL))
         self.replayed = 0
         for i, (offset, payload) in enumerate(self.journal.recovered):
@@ -144,8 +136,6 @@ class ArchiveStore:
             status, cells = self.archive.plan(fitness, descriptors)
             effect = self.archive.effect(status, cells, genotypes, fitness, descriptors, origin, generation, parents,
                                          eval_key, eval_slot)
-            if len(fitness) == 0:  # nothing to record: the answer is empty, the journal and seq stay as they are
-                return result_of(status, cells, effect), False
             record = {"seq": self.seq + 1, "request_id": request_id, "status": status, "cells": cells,
                       "effect": effect, "digest": digest}
             if batch_index is not None:
@@ -165,3 +155,59 @@ class ArchiveStore:
 
     def close(self) -> None:
         self.journal.close()
+
+
+def _read_meta(directory: str) -> dict:
+    path = os.path.join(directory, ArchiveStore.META)
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"no archive in {directory} (missing {ArchiveStore.META}); create one first")
+    with open(path, "rb") as f:
+        return unpack_trusted(f.read())
+
+
+def _empty_archive(meta: dict) -> Archive:
+    return Archive(Tessellation.from_dict(meta["tessellation"]), meta["genotype_size"], meta["qd_offset"])
+
+
+def _restore_snapshot(directory: str, archive: Archive) -> dict | None:
+    """Load the store's snapshot (if any) into the empty `archive`; returns the snapshot."""
+    path = os.path.join(directory, ArchiveStore.SNAPSHOT)
+    if not os.path.exists(path):
+        return None
+    with open(path, "rb") as f:
+        snap = unpack_trusted(f.read())
+    archive.restore(snap["state"])
+    return snap
+
+
+def read_store(directory: str, attempts: int = 5) -> tuple[Archive, dict, int]:
+    """(archive, info, seq) of the store in `directory`, without writing: the snapshot and the journal's
+    intact records.
+
+    Opening an `ArchiveStore` would open the journal for appending and cut a torn tail off it, which must not
+    happen while a server is appending. If a server snapshots (and empties its journal) between the two
+    reads, the journal's records no longer follow the snapshot read; then it reads again, `attempts` times.
+    """
+    meta = _read_meta(directory)
+    for _ in range(attempts):
+        archive = _empty_archive(meta)
+        snap = _restore_snapshot(directory, archive)
+        seq = int(snap["seq"]) if snap else 0
+        records, _ = read_records(os.path.join(directory, ArchiveStore.JOURNAL))
+        consistent = True
+        for payload in records:
+            try:
+                record = unpack_trusted(payload)
+                record_seq = int(record["seq"])
+            except Exception:  # noqa: BLE001 - an undecodable record ends the intact journal, as for the store
+                break
+            if record_seq <= seq:
+                continue  # already in the snapshot
+            if record_seq != seq + 1:
+                consistent = False  # the journal was compacted after the snapshot was read
+                break
+            archive.apply(record["effect"])
+            seq = record_seq
+        if consistent:
+            return archive, meta["info"], seq
+    raise RuntimeError(f"the archive in {directory} kept changing while it was read ({attempts} attempts); try again")

@@ -59,7 +59,7 @@ def measure(rows: list[dict], skip: int) -> dict:
 
 
 def one(args, mode: str, slots: int, loops: int, root: str) -> dict:
-    from services.run.coordinator import RunDirectory
+    from services.run.run_dir import RunDirectory
     from services.run.session import execute
 
     config = run_config(args.task, mode, slots, loops, args.batch_size, args.episode_length, 0,
@@ -80,7 +80,7 @@ def one(args, mode: str, slots: int, loops: int, root: str) -> dict:
 def quality(args, root: str) -> list[dict]:
     """SEEDS seeds of each mode to the same evaluations; the run directories and their comparison."""
     from services.run.compare import compare
-    from services.run.coordinator import RunDirectory
+    from services.run.run_dir import RunDirectory
     from services.run.session import execute
 
     records = []
@@ -90,8 +90,9 @@ def quality(args, root: str) -> list[dict]:
                                 [f"budget.evaluations={args.evaluations}"], args.set)
             run_dir = os.path.join(root, f"{mode}_s{seed}")
             summary = execute(config, run_dir, quiet=True)
-            records.append({"mode": mode, "seed": seed, "run_dir": run_dir, **{k: summary[k] for k in (
-                "evaluations", "qd_score", "coverage", "max_fitness")}, "seconds": RunDirectory(run_dir).rows()[-1]["time"]})
+            finals = {k: summary[k] for k in ("evaluations", "qd_score", "coverage", "max_fitness")}
+            records.append({"mode": mode, "seed": seed, "run_dir": run_dir, **finals,
+                            "seconds": RunDirectory(run_dir).rows()[-1]["time"]})
             print(records[-1], file=sys.stderr, flush=True)
     result = compare([r["run_dir"] for r in records], os.path.join(root, "compare"))
     runs = {r["run_dir"]: RunDirectory(r["run_dir"]).rows() for r in records}
@@ -99,7 +100,8 @@ def quality(args, root: str) -> list[dict]:
     for r in records:
         rows = runs[r["run_dir"]]
         reached = [row for row in rows if row["time"] <= t_equal] or rows[:1]
-        r["at_equal_time"] = {"time": t_equal, **{k: reached[-1][k] for k in ("evaluations", "qd_score", "max_fitness")}}
+        r["at_equal_time"] = {"time": t_equal, **{k: reached[-1][k] for k in ("evaluations", "qd_score",
+                                                                              "max_fitness")}}
     return [{"quality": records, "tests": result["tests"], "summary": result["summary"], "card": card_name()}]
 
 
@@ -135,7 +137,8 @@ def main(argv: list[str] | None = None) -> int:
                 try:
                     records.append({**one(args, mode, slots, loops, root), "versions": versions()})
                 except Exception as err:  # noqa: BLE001 -- one failed configuration must not lose the others
-                    print(f"{mode} N={slots} G={loops} failed: {type(err).__name__}: {err}", file=sys.stderr, flush=True)
+                    print(f"{mode} N={slots} G={loops} failed: {type(err).__name__}: {err}", file=sys.stderr,
+                          flush=True)
                     continue
                 r = records[-1]
                 print(f"{args.task} {mode:5} N={slots:>5} G={loops:>5}: {r['evaluations_per_s']:8.1f} evaluations/s, "

@@ -44,7 +44,8 @@ def bench_bare(config, batch_size: int, repeats: int) -> dict:
     compile_s = time.perf_counter() - start
     keys = [policy_keys(jax.random.PRNGKey(100 + i), batch_size) for i in range(repeats)]
     seconds = median_seconds(lambda i: jax.block_until_ready(evaluator(genotypes, keys[i])), repeats)
-    return {"bare_seconds": seconds, "bare_compile_seconds": compile_s, "substep_unroll": evaluator.substep_unroll,
+    return {"bare_seconds": seconds, "bare_compile_seconds": compile_s,
+            "substep_unroll": evaluator.episode.substep_unroll,
             "solver": evaluator.task.solver_settings()}
 
 
@@ -88,9 +89,9 @@ def main() -> int:
     parser.add_argument("--out", default=None, help="JSON file: a list of records, one per (task, batch size)")
     args = parser.parse_args()
 
-    from services.run.runtime import use_compilation_cache
     from evaluators.rollout import EvaluatorConfig
     from evaluators.tasks import SolverSettings
+    from services.run.runtime import use_compilation_cache
 
     use_compilation_cache()
     if not args.no_pool:

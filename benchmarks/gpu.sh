@@ -1,17 +1,26 @@
 #!/usr/bin/env bash
-# The GPU measurements, one entry point: on the GPU machine, from the repo root, with .gpu/ carried
-# (built here by `bash benchmarks/gpu_bundle.sh`):
-#
+# The GPU measurements, one entry point. Set-up, once per checkout, here (a machine with pip and the index):
+#   bash benchmarks/gpu_bundle.sh          # builds .gpu/ (~50 MiB): what the GPU machine's image lacks
+# then on the GPU machine, from the repo root, with .gpu/ carried:
 #   bash benchmarks/gpu.sh JOB [JOB ...]
 #
 # Every JOB writes what it measured under $OUT (the device tool's output folder; ./gpu-out elsewhere), with
 # its log, and a failed JOB does not stop the next. DEADLINE (seconds since the start, default 540) bounds the
-# jobs that can stop early (they start nothing that would end after it).
+# jobs that can stop early: they start nothing that would end after it. Commit what comes back to
+# benchmarks/results/.
 #
-#   parity   QDax 0.5.0's PGA-ME beside this project's on ant_uni at the paper's sizes (B = 128, T = 1000,
-#            1024 CVT cells), 60 generations (7,680 evaluations), SEEDS (default "0 1") each:
-#            $OUT/parity_gpu.json. Runs already in benchmarks/results/parity_gpu.json are kept and not run
-#            again, so the job continues over several calls (commit the file between them).
+#   parity              QDax 0.5.0's PGA-ME beside this project's, ant_uni at the paper's sizes (B = 128,
+#                       T = 1000, 1024 cells), 60 generations, SEEDS (default "0 1") each: parity_gpu.json;
+#                       runs already in benchmarks/results/parity_gpu.json are kept (it goes on over calls)
+#   evaluators          the rollout, bare and through the pool: evaluators.json (TASKS, BATCH_SIZES)
+#   evaluator_variants  XLA flags, sub-step unrolling and the CG solver on the bare ant rollout
+#   streaming           the streaming evaluator beside the fixed rollout: streaming.json (TASKS, SLOTS)
+#   learner             TD3/SAC/DroQ critic steps/s, train() and vary(): learner.json
+#   learner_variants    XLA variants of TD3's critic steps: learner_variant_LABEL.json
+#   end_to_end          whole `gacqd run`s, sync and async (TASK, G, SLOTS; QUALITY seeds each to EVALUATIONS):
+#                       end_to_end_TASK_gG.json
+#   runs                the PGA-ME presets on ant_uni, GENERATIONS each: runs.tar.gz
+#   reproduce           one call of a reproduction study (STUDY: baselines, main or g_sweep): reproduce/
 set -u
 cd "$(dirname "$0")/.."
 OUT=${OUT:-$PWD/gpu-out}
@@ -30,6 +39,73 @@ job_parity() {
   # shellcheck disable=SC2086
   python3 -m benchmarks.parity --episode-length 1000 --evaluations 7680 --seeds ${SEEDS:-0 1} \
     --deadline "$(left)" --out "$OUT/parity_gpu.json"
+}
+
+job_evaluators() {
+  # shellcheck disable=SC2086
+  python3 -m benchmarks.evaluators --tasks ${TASKS:-ant_uni humanoid_uni} --batch-sizes ${BATCH_SIZES:-128 1024 4096} \
+    --episode-length 1000 --repeats 3 --out "$OUT/evaluators.json"
+}
+
+job_evaluator_variants() {
+  variant() {  # label, XLA_FLAGS, then extra benchmark arguments
+    local label=$1 flags=$2; shift 2
+    XLA_FLAGS="$flags" python3 -m benchmarks.evaluators --tasks ant_uni --batch-sizes 128 --no-pool --repeats 3 \
+      --label "$label" --out "$OUT/variant_$label.json" "$@" || echo "variant $label failed"
+  }
+  variant default "" --substep-unroll 1
+  variant cmdbuf_while "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL,WHILE --xla_gpu_graph_min_graph_size=1"
+  variant no_cmdbuf "--xla_gpu_enable_command_buffer="
+  variant unroll5 "" --substep-unroll 5
+  variant cg "" --solver cg
+}
+
+job_streaming() {
+  # shellcheck disable=SC2086
+  python3 -m benchmarks.streaming --tasks ${TASKS:-ant_uni humanoid_uni} --slots ${SLOTS:-128 1024 4096} \
+    --chunk "${CHUNK:-25}" --with-rows --deadline $(( $(left) - 60 )) --out "$OUT/streaming.json"
+}
+
+job_learner() {
+  timeout "$(left)" python3 -m benchmarks.learner --repeats 2 --critic-loops 300 --out "$OUT/learner.json"
+}
+
+job_learner_variants() {
+  variant() {  # label, then benchmark arguments
+    local label=$1; shift
+    timeout 120 python3 -m benchmarks.learner --algorithms td3 --tasks ant_uni --repeats 3 --critic-loops 500 \
+      --critic-only --out "$OUT/learner_variant_$label.json" "$@" || echo "variant $label failed"
+  }
+  variant defaults
+  XLA_FLAGS=--xla_gpu_triton_gemm_any=true variant triton_gemm_any
+  XLA_FLAGS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,WHILE,CONDITIONAL" variant command_buffer_while
+}
+
+job_end_to_end() {
+  local task=${TASK:-ant_uni} g=${G:-150}
+  # shellcheck disable=SC2086
+  python3 -m benchmarks.end_to_end --task "$task" --G "$g" --slots ${SLOTS:-128 1024 4096} \
+    --seconds "${SECONDS_PER:-45}" --deadline "$(left)" --runs /tmp/e2e-runs --out "$OUT/end_to_end_${task}_g$g.json" \
+    ${QUALITY:+--quality "$QUALITY" --evaluations "${EVALUATIONS:-50000}"}
+}
+
+job_runs() {
+  mkdir -p /tmp/runs
+  for preset in ${PRESETS:-pga-me-td3 pga-me-sac pga-me-droq-reg pga-me-droq-reg-cutd}; do
+    [ "$(left)" -gt 30 ] || break
+    timeout "$(left)" python3 -m services.cli run --preset "$preset" --task ant_uni --generations "${GENERATIONS:-50}" \
+      --quiet --run-dir "/tmp/runs/${preset}_ant_uni" > "/tmp/runs/${preset}_ant_uni.log" 2>&1 \
+      || echo "run $preset stopped early (rc $?)"
+    tail -4 "/tmp/runs/${preset}_ant_uni.log"
+  done
+  tar -czf "$OUT/runs.tar.gz" -C /tmp/runs --exclude=checkpoints --exclude=archive .
+}
+
+job_reproduce() {
+  mkdir -p "$OUT/reproduce"
+  cp -r benchmarks/results/reproduce/. "$OUT/reproduce/" 2>/dev/null || true
+  python3 benchmarks/reproduce/studies.py "${STUDY:?set STUDY to baselines, main or g_sweep}" --root /tmp/reproduce \
+    --export "$OUT/reproduce" --deadline "$(left)" --seconds-per-run "${SECONDS_PER_RUN:-420}" ${ONLY:+--only "$ONLY"}
 }
 
 status=0

@@ -52,7 +52,7 @@ def settings(args: argparse.Namespace) -> dict:
 
 def run_gacqd(s: dict, seed: int) -> list[dict]:
     from services.run import config as cfg
-    from services.run.coordinator import RunDirectory
+    from services.run.run_dir import RunDirectory
     from services.run.session import execute
 
     overrides = [f"task.episode_length={s['episode_length']}", f"batch_size={s['batch_size']}",
@@ -236,9 +236,9 @@ def main(argv: list[str] | None = None) -> int:
             json.dump(rows, f)
         return 0
 
-    from benchmarks.common import card_name, versions
-
     from importlib import metadata
+
+    from benchmarks.common import card_name, versions
 
     found = {name: metadata.version(name) for name in ("qdax", "brax") if _installed(name)}
     record = {"settings": s, "card": card_name(), "versions": {**versions(), **found}, "runs": []}

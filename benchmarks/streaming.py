@@ -50,8 +50,7 @@ def bench(task_name: str, slots: int, chunk: int, episode_length: int, with_rows
     from evaluators.streaming import StreamingEvaluator
 
     evaluator = build_evaluator(EvaluatorConfig(task_name, episode_length=episode_length))
-    streaming = StreamingEvaluator(evaluator.task, evaluator.policy, episode_length, slots, chunk,
-                                   substep_unroll=evaluator.substep_unroll)
+    streaming = StreamingEvaluator(evaluator.episode, slots, chunk)
     compile_s = streaming.compile()
     n = max(2 * slots, 512)
     genotypes = np.asarray(evaluator.policy.init_genotypes(jax.random.PRNGKey(0), n + slots))
@@ -64,7 +63,7 @@ def bench(task_name: str, slots: int, chunk: int, episode_length: int, with_rows
     record = {"task": task_name, "slots": slots, "chunk": chunk, "episode_length": episode_length,
               "policies": n, "seconds": seconds, "evaluations_per_s": n / seconds, "compile_seconds": compile_s,
               "chunks": out.chunks, "mean_episode_length": float(np.mean(out.evaluation.episode_lengths)),
-              "slot_occupancy": out.env_steps / out.slot_steps, "substep_unroll": evaluator.substep_unroll,
+              "slot_occupancy": out.env_steps / out.slot_steps, "substep_unroll": evaluator.episode.substep_unroll,
               "steady_evaluations_per_s": steady_rate(streaming, genotypes[:n], keys[:n])}
     print(record, file=sys.stderr, flush=True)
     if with_rows:  # the chunks' transitions brought to the host as well
@@ -85,7 +84,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--chunk", type=int, default=25)
     parser.add_argument("--episode-length", type=int, default=1000)
     parser.add_argument("--with-rows", action="store_true", help="also time the stream with its transitions")
-    parser.add_argument("--deadline", type=float, default=float("inf"), help="seconds; later configurations are skipped")
+    parser.add_argument("--deadline", type=float, default=float("inf"),
+                        help="seconds; later configurations are skipped")
     parser.add_argument("--out")
     args = parser.parse_args(argv)
     start, records = time.perf_counter(), []
@@ -97,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             try:
                 record = {**bench(task, slots, args.chunk, args.episode_length, args.with_rows), **meta}
-            except Exception as err:  # a part that fails (memory, say) leaves the others' results
+            except Exception as err:  # noqa: BLE001 - a part that fails (memory, say) leaves the others' results
                 record = {"task": task, "slots": slots, "error": f"{type(err).__name__}: {err}", **meta}
             records.append(record)
             print({k: v for k, v in record.items() if k not in ("versions",)}, flush=True)

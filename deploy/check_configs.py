@@ -59,7 +59,7 @@ def check_ray_cluster() -> None:
     try:
         validate_config(copy.deepcopy(config))
         validate_config(prepare_config(copy.deepcopy(config)))
-    except Exception as err:  # jsonschema.ValidationError or ValueError, with the path in the message
+    except Exception as err:  # noqa: BLE001 - jsonschema.ValidationError or ValueError, with the path in the message
         check(False, f"{name}: Ray's schema: {type(err).__name__}: {str(err).splitlines()[0]}")
     types = config.get("available_node_types", {})
     check(config.get("head_node_type") in types, f"{name}: head_node_type is not one of available_node_types")
@@ -94,11 +94,13 @@ def check_pod_template(where: str, template: dict, component: str | None, images
     if not check(bool(containers), f"{where}: no containers"):
         return []
     first = containers[0]
-    check(bool(first.get("name")) and bool(first.get("image")), f"{where}: the first container needs a name and an image")
+    check(bool(first.get("name")) and bool(first.get("image")),
+          f"{where}: the first container needs a name and an image")
     images.add(first.get("image", ""))
     if component:
         labels = template.get("metadata", {}).get("labels", {})
-        check(labels.get("app.kubernetes.io/part-of") == "gacqd" and labels.get("app.kubernetes.io/component") == component,
+        check(labels.get("app.kubernetes.io/part-of") == "gacqd"
+              and labels.get("app.kubernetes.io/component") == component,
               f"{where}: Pod labels do not match the NetworkPolicy (part-of=gacqd, component={component})")
     for env in first.get("env", []):
         check("value" in env and isinstance(env["value"], str) or "valueFrom" in env,
@@ -115,7 +117,8 @@ def check_pod_template(where: str, template: dict, component: str | None, images
 
 def check_ray_cluster_spec(where: str, spec: dict, images: set[str], ray_version: str) -> int:
     """The RayClusterSpec's checks; returns the GPUs the cluster declares."""
-    check(spec.get("rayVersion") == ray_version, f"{where}: rayVersion {spec.get('rayVersion')!r} != installed Ray {ray_version}")
+    check(spec.get("rayVersion") == ray_version,
+          f"{where}: rayVersion {spec.get('rayVersion')!r} != installed Ray {ray_version}")
     auth = spec.get("authOptions", {})
     check(auth.get("mode") == "token" and auth.get("secretName") == "gacqd-ray-token",
           f"{where}: authOptions should be token mode with secretName gacqd-ray-token")
@@ -137,7 +140,8 @@ def check_ray_cluster_spec(where: str, spec: dict, images: set[str], ray_version
         w = f"{where}.workerGroupSpecs[{i}]"
         check(bool(group.get("groupName")), f"{w}: no groupName")
         replicas, low, high = group.get("replicas"), group.get("minReplicas"), group.get("maxReplicas")
-        check(all(isinstance(x, int) for x in (replicas, low, high)), f"{w}: replicas/minReplicas/maxReplicas must be integers")
+        check(all(isinstance(x, int) for x in (replicas, low, high)),
+              f"{w}: replicas/minReplicas/maxReplicas must be integers")
         check(replicas == low == high, f"{w}: replicas == minReplicas == maxReplicas (placement is decided at start)")
         wparams = group.get("rayStartParams", {})
         check(isinstance(wparams, dict) and all(isinstance(v, str) for v in wparams.values()),
@@ -157,8 +161,10 @@ def check_kuberay() -> None:
     common = {(d["kind"], d["metadata"]["name"]): d for d in load("kuberay-common.yaml")}
     pvc = common.get(("PersistentVolumeClaim", "gacqd-data"))
     if check(pvc is not None, "kuberay-common.yaml: no PersistentVolumeClaim gacqd-data"):
-        check("ReadWriteMany" in pvc["spec"].get("accessModes", []), "kuberay-common.yaml: the PVC should be ReadWriteMany")
-        check("storage" in pvc["spec"].get("resources", {}).get("requests", {}), "kuberay-common.yaml: the PVC has no size")
+        check("ReadWriteMany" in pvc["spec"].get("accessModes", []),
+              "kuberay-common.yaml: the PVC should be ReadWriteMany")
+        check("storage" in pvc["spec"].get("resources", {}).get("requests", {}),
+              "kuberay-common.yaml: the PVC has no size")
     policy = common.get(("NetworkPolicy", "gacqd-ray"))
     if check(policy is not None, "kuberay-common.yaml: no NetworkPolicy gacqd-ray"):
         check(policy["spec"]["podSelector"]["matchLabels"] == {"app.kubernetes.io/part-of": "gacqd",
@@ -171,31 +177,40 @@ def check_kuberay() -> None:
     check(cluster.get("apiVersion") == "ray.io/v1" and cluster.get("kind") == "RayCluster",
           "kuberay-raycluster.yaml: not apiVersion ray.io/v1, kind RayCluster")
     check(bool(cluster.get("metadata", {}).get("name")), "kuberay-raycluster.yaml: no metadata.name")
-    cluster_gpus = check_ray_cluster_spec("kuberay-raycluster.yaml spec", cluster.get("spec", {}), images, ray.__version__)
+    cluster_gpus = check_ray_cluster_spec("kuberay-raycluster.yaml spec", cluster.get("spec", {}), images,
+                                          ray.__version__)
     head = cluster["spec"]["headGroupSpec"]["template"]["spec"]["containers"][0]
-    comment_gpus = re.search(r"wait_for_cluster\.py --gpus (\d+)", open(os.path.join(DEPLOY, "kuberay-raycluster.yaml")).read())
+    with open(os.path.join(DEPLOY, "kuberay-raycluster.yaml")) as f:
+        comment_gpus = re.search(r"wait_for_cluster\.py --gpus (\d+)", f.read())
     check(comment_gpus is not None and int(comment_gpus.group(1)) == cluster_gpus,
           f"kuberay-raycluster.yaml: the example command's --gpus differs from the cluster's {cluster_gpus} GPUs")
-    check(head.get("name") == "ray-head", "kuberay-raycluster.yaml: the example `kubectl exec -c ray-head` needs the container ray-head")
+    check(head.get("name") == "ray-head",
+          "kuberay-raycluster.yaml: the example `kubectl exec -c ray-head` needs the container ray-head")
 
     (job,) = load("kuberay-rayjob.yaml")
     check(job.get("apiVersion") == "ray.io/v1" and job.get("kind") == "RayJob",
           "kuberay-rayjob.yaml: not apiVersion ray.io/v1, kind RayJob")
     spec = job.get("spec", {})
     entrypoint = spec.get("entrypoint")
-    if check(isinstance(entrypoint, str) and "gacqd run" in entrypoint, "kuberay-rayjob.yaml: no `gacqd run` entrypoint"):
-        check("--address auto" in entrypoint, "kuberay-rayjob.yaml: the entrypoint should join the cluster with --address auto")
+    if check(isinstance(entrypoint, str) and "gacqd run" in entrypoint,
+             "kuberay-rayjob.yaml: no `gacqd run` entrypoint"):
+        check("--address auto" in entrypoint,
+              "kuberay-rayjob.yaml: the entrypoint should join the cluster with --address auto")
         check(not re.search(r"&&|\|\||;|\$\(|`", entrypoint),
               "kuberay-rayjob.yaml: the entrypoint has shell syntax; KubeRay's submitter shell would take it")
-    check(spec.get("submissionMode", "K8sJobMode") == "K8sJobMode", "kuberay-rayjob.yaml: submissionMode should be K8sJobMode")
-    check(isinstance(spec.get("shutdownAfterJobFinishes"), bool), "kuberay-rayjob.yaml: shutdownAfterJobFinishes must be a boolean")
+    check(spec.get("submissionMode", "K8sJobMode") == "K8sJobMode",
+          "kuberay-rayjob.yaml: submissionMode should be K8sJobMode")
+    check(isinstance(spec.get("shutdownAfterJobFinishes"), bool),
+          "kuberay-rayjob.yaml: shutdownAfterJobFinishes must be a boolean")
     job_gpus = check_ray_cluster_spec("kuberay-rayjob.yaml spec.rayClusterSpec", spec.get("rayClusterSpec", {}), images,
                                       ray.__version__)
     submitter = spec.get("submitterPodTemplate")
     if check(isinstance(submitter, dict), "kuberay-rayjob.yaml: no submitterPodTemplate"):
-        check(submitter.get("spec", {}).get("restartPolicy") == "Never", "kuberay-rayjob.yaml: the submitter's restartPolicy must be Never")
+        check(submitter.get("spec", {}).get("restartPolicy") == "Never",
+              "kuberay-rayjob.yaml: the submitter's restartPolicy must be Never")
         containers = check_pod_template("kuberay-rayjob.yaml submitterPodTemplate", submitter, "ray-submitter", images)
-        check(bool(containers) and "command" not in containers[0], "kuberay-rayjob.yaml: leave the submitter's command to KubeRay")
+        check(bool(containers) and "command" not in containers[0],
+              "kuberay-rayjob.yaml: leave the submitter's command to KubeRay")
     text = open(os.path.join(DEPLOY, "kuberay-rayjob.yaml")).read()
     commented = re.findall(r"#\s+python /opt/gacqd/deploy/wait_for_cluster\.py[^\n]*", text)
     for line in [entrypoint or ""] + commented:
@@ -206,16 +221,20 @@ def check_kuberay() -> None:
         _, workers = gpus_in(block)
         check(workers == job_gpus - 1, f"kuberay-rayjob.yaml: evaluation.num_workers={workers}, want {job_gpus - 1}")
     check("--expand-env" in text and "'$GACQD_ARCHIVE_TOKEN'" in text,
-          "kuberay-rayjob.yaml: the remote-archive variant should pass the token as '$GACQD_ARCHIVE_TOKEN' with --expand-env")
+          "kuberay-rayjob.yaml: the remote-archive variant should pass the token as '$GACQD_ARCHIVE_TOKEN' with "
+          "--expand-env")
 
     archive = {(d["kind"], d["metadata"]["name"]): d for d in load("kuberay-archive.yaml")}
     deployment = archive.get(("Deployment", "gacqd-archive"))
     service = archive.get(("Service", "gacqd-archive"))
-    if check(deployment is not None and service is not None, "kuberay-archive.yaml: no Deployment and Service gacqd-archive"):
+    if check(deployment is not None and service is not None,
+             "kuberay-archive.yaml: no Deployment and Service gacqd-archive"):
         dspec = deployment["spec"]
         pod_labels = dspec["template"]["metadata"]["labels"]
-        check(dspec["selector"]["matchLabels"].items() <= pod_labels.items(), "kuberay-archive.yaml: selector does not match the Pods")
-        check(service["spec"]["selector"].items() <= pod_labels.items(), "kuberay-archive.yaml: Service selector does not match the Pods")
+        check(dspec["selector"]["matchLabels"].items() <= pod_labels.items(),
+              "kuberay-archive.yaml: selector does not match the Pods")
+        check(service["spec"]["selector"].items() <= pod_labels.items(),
+              "kuberay-archive.yaml: Service selector does not match the Pods")
         check(dspec.get("replicas") == 1 and dspec.get("strategy", {}).get("type") == "Recreate",
               "kuberay-archive.yaml: one replica with the Recreate strategy (one journal writer)")
         containers = check_pod_template("kuberay-archive.yaml Deployment", dspec["template"], "archive", set())
@@ -225,7 +244,8 @@ def check_kuberay() -> None:
             check(args[:2] == ["archive", "serve"], "kuberay-archive.yaml: args should start with `archive serve`")
             check("--token" in args and "--host" in args, "kuberay-archive.yaml: serve with --host and --token")
             port = args[args.index("--port") + 1] if "--port" in args else None
-            check(port == "50051" and service["spec"]["ports"][0]["port"] == 50051, "kuberay-archive.yaml: ports disagree")
+            check(port == "50051" and service["spec"]["ports"][0]["port"] == 50051,
+                  "kuberay-archive.yaml: ports disagree")
     check(len(images) == 1, f"the Ray Pods use different images: {sorted(images)}")
     check(cluster_gpus == job_gpus, f"the RayCluster declares {cluster_gpus} GPUs, the RayJob's cluster {job_gpus}")
 
@@ -233,7 +253,8 @@ def check_kuberay() -> None:
 def check_ray_cluster_commands() -> None:
     text = open(os.path.join(DEPLOY, "ray-cluster.yaml")).read()
     (config,) = load("ray-cluster.yaml")
-    workers = sum(n.get("max_workers", 0) for t, n in config["available_node_types"].items() if t != config["head_node_type"])
+    workers = sum(n.get("max_workers", 0) for t,
+                  n in config["available_node_types"].items() if t != config["head_node_type"])
     gpus, num_workers = gpus_in(re.sub(r"\n#\s*", " ", text.split("cluster_name:")[0]))
     total = workers + 1  # the example instance type has one GPU per node
     check(gpus == total and num_workers == total - 1,

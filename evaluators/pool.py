@@ -162,9 +162,9 @@ class EvaluatorPool:
     def _note_restarts(self, where: list[tuple[int, str]]) -> None:
         for w, (seen, now) in enumerate(zip(self._where, where)):
             if seen is not None and seen != now:
-                log.warning("evaluator worker %d was lost (pid %d on node %s) and restarted by Ray (pid %d on node %s); "
-                            "its share of the batch was evaluated again there: the batch is complete, nothing is "
-                            "counted twice", w, seen[0], seen[1][:12], now[0], now[1][:12])
+                log.warning("evaluator worker %d was lost (pid %d on node %s) and restarted by Ray (pid %d on node "
+                            "%s); its share of the batch was evaluated again there: the batch is complete, nothing "
+                            "is counted twice", w, seen[0], seen[1][:12], now[0], now[1][:12])
             self._where[w] = now
 
     def placement(self) -> list[tuple[int, str]]:
@@ -200,4 +200,4 @@ class EvaluatorPool:
 def gather_transitions(result: PoolResult) -> Transitions:
     """Fetch a batch's transitions from the object store into one `Transitions` (batch order)."""
     parts: list[Transitions] = ray.get(result.transitions)
-    return Transitions(*(np.concatenate(field) for field in zip(*parts)))
+    return Transitions(*(None if field[0] is None else np.concatenate(field) for field in zip(*parts)))

@@ -24,7 +24,7 @@ import numpy as np
 import ray
 
 from evaluators.pool import scheduling_strategy
-from evaluators.rollout import BatchEvaluator, EvaluatorConfig, build_evaluator
+from evaluators.rollout import BatchEvaluator, EvaluatorConfig, build_episode, build_evaluator
 from evaluators.streaming import Finished, StreamingEvaluator
 
 log = logging.getLogger("gacqd.evaluators")
@@ -45,9 +45,7 @@ class StreamingWorker:
     """One evaluator process with a `StreamingEvaluator` of N slots (Ray actor)."""
 
     def __init__(self, config: EvaluatorConfig, num_slots: int, chunk_steps: int):
-        evaluator = build_evaluator(config)
-        self.stream = StreamingEvaluator(evaluator.task, evaluator.policy, config.episode_length, num_slots,
-                                         chunk_steps, config.stochastic, evaluator.substep_unroll, config.start_key)
+        self.stream = StreamingEvaluator(build_episode(config), num_slots, chunk_steps, config.start_key)
 
     def compile(self) -> float:
         return self.stream.compile()
@@ -127,7 +125,8 @@ class StreamingPool:
                              f"{list(ids.shape)} and {list(keys.shape)}")
         clash = [i for i in ids.tolist() if any(i in held for held in self._held)]
         if clash or len(set(ids.tolist())) < len(ids):
-            raise ValueError(f"ids must be unique among the outstanding episodes; repeated: {clash[:5] or 'within the call'}")
+            repeated = clash[:5] or "within the call"
+            raise ValueError(f"ids must be unique among the outstanding episodes; repeated: {repeated}")
         loads = np.array([len(held) for held in self._held])
         target = np.zeros(len(ids), int)
         for n in range(len(ids)):  # each to the least loaded worker

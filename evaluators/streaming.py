@@ -22,9 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evaluators.rollout import Evaluation, check_start_key, episode_keys
-from evaluators.tasks import Task
-from learner.networks import PolicyNetwork
+from evaluators.episode import Episode, check_start_key
+from evaluators.rollout import Evaluation
 
 
 class Slots(NamedTuple):
@@ -63,31 +62,26 @@ class ChunkResult(NamedTuple):
     episode_lengths: jax.Array  # [N] int32
 
 
-def make_chunk(task: Task, policy: PolicyNetwork, episode_length: int, chunk_steps: int, stochastic: bool = False,
-               substep_unroll: int = 1):
+def make_chunk(episode: Episode, chunk_steps: int):
     """(jitted `init(num_slots) -> Slots`, jitted `chunk(slots, start [N] bool, genotypes [N, G], keys [N, 2],
     start_key [2] | None) -> (Slots, ChunkResult, ChunkRows)`), the slots donated. `start` marks the free slots
-    given a new episode; `start_key` is the rollout's (`evaluators.rollout.episode_keys`)."""
-    if episode_length < 1 or chunk_steps < 1:
-        raise ValueError(f"episode_length and chunk_steps must be >= 1, got {episode_length} and {chunk_steps}")
-    num_feet = len(task.foot_geoms)
-
-    def fresh(genotype: jax.Array, key: jax.Array, start_key: jax.Array | None):
-        reset_key, action_key = episode_keys(key, start_key)  # as the fixed rollout
-        data = task.reset(reset_key)
-        return data, task.observe(data), action_key
+    given a new episode, which starts as `Episode.start` starts it; every slot then steps `Episode.step`."""
+    if chunk_steps < 1:
+        raise ValueError(f"chunk_steps must be >= 1, got {chunk_steps}")
+    policy, episode_length = episode.policy, episode.length
+    num_feet = len(episode.task.foot_geoms)
 
     @functools.partial(jax.jit, static_argnums=0)  # one program: op by op, MJX's reset is ~1,000 compiles
     def init(num_slots: int) -> Slots:
         genotypes = jnp.zeros((num_slots, policy.genotype_size), jnp.float32)
         keys = jnp.zeros((num_slots, 2), jnp.uint32)
-        data, obs, action_key = jax.vmap(fresh, in_axes=(0, 0, None))(genotypes, keys, None)
+        data, obs, action_key = jax.vmap(episode.start, in_axes=(0, None))(keys, None)
         return Slots(data, obs, genotypes, action_key, jnp.zeros(num_slots, jnp.int32), jnp.zeros(num_slots, bool),
                      jnp.zeros(num_slots, bool), jnp.zeros((num_slots, episode_length), jnp.float32),
                      jnp.zeros((num_slots, episode_length, num_feet), bool))
 
     def slot_chunk(slot: Slots, start: jax.Array, genotype: jax.Array, key: jax.Array, start_key: jax.Array | None):
-        data, obs, action_key = fresh(genotype, key, start_key)
+        data, obs, action_key = episode.start(key, start_key)
         pick = lambda new, old: jnp.where(start, new, old)  # noqa: E731
         slot = Slots(jax.tree.map(pick, data, slot.data), pick(obs, slot.obs), pick(genotype, slot.genotypes),
                      pick(action_key, slot.action_key), pick(0, slot.t), slot.alive | start, slot.busy | start,
@@ -95,19 +89,17 @@ def make_chunk(task: Task, policy: PolicyNetwork, episode_length: int, chunk_ste
         params = policy.unravel(slot.genotypes)
 
         def env_step(slot: Slots, _):
-            act_key = jax.random.fold_in(slot.action_key, slot.t) if stochastic else None
-            action = policy.act(params, slot.obs, act_key)
-            contact = task.feet_contact(slot.data)  # of the state the action is taken in, as the rollout
-            data, out = task.step(slot.data, action, substep_unroll)
+            step = episode.step(params, slot.data, slot.obs, slot.action_key, slot.t)
+            action, out = step.action, step.out
             valid = slot.busy & slot.alive & (slot.t < episode_length)
             t = jnp.minimum(slot.t, episode_length - 1)
             alive = slot.alive & ~(out.terminated & valid)
             row = ChunkRows(slot.obs, action, out.reward, out.obs, out.terminated & valid,
                             valid & alive & (slot.t == episode_length - 1), valid, slot.t)
             slot = slot._replace(
-                data=data, obs=out.obs, t=slot.t + valid, alive=alive,
+                data=step.data, obs=out.obs, t=slot.t + valid, alive=alive,
                 rewards=slot.rewards.at[t].set(jnp.where(valid, out.reward, slot.rewards[t])),
-                contacts=slot.contacts.at[t].set(jnp.where(valid, contact, slot.contacts[t])))
+                contacts=slot.contacts.at[t].set(jnp.where(valid, step.contact, slot.contacts[t])))
             return slot, row
 
         slot, rows = jax.lax.scan(env_step, slot, None, length=chunk_steps)
@@ -116,7 +108,8 @@ def make_chunk(task: Task, policy: PolicyNetwork, episode_length: int, chunk_ste
         result = ChunkResult(finished, jnp.sum(slot.rewards),
                              jnp.sum(slot.contacts, axis=0, dtype=jnp.float32) / steps, slot.t)
         valid = rows.valid
-        rows = rows._replace(obs=jnp.where(valid[:, None], rows.obs, 0.0), actions=jnp.where(valid[:, None], rows.actions, 0.0),
+        rows = rows._replace(obs=jnp.where(valid[:, None], rows.obs, 0.0), actions=jnp.where(valid[:, None],
+                                                                                             rows.actions, 0.0),
                              rewards=jnp.where(valid, rows.rewards, 0.0),
                              next_obs=jnp.where(valid[:, None], rows.next_obs, 0.0))
         return slot._replace(busy=slot.busy & ~finished), result, rows
@@ -145,24 +138,22 @@ class StreamedEpisodes(NamedTuple):
 
 
 class StreamingEvaluator:
-    """N slots of one task and policy network, with the chunk compiled once for N.
+    """N slots of one episode definition, with the chunk compiled once for N.
 
     `submit(ids, genotypes, keys)` queues episodes; each `advance()` starts queued episodes in the free slots,
     runs one chunk and returns the episodes that ended in it, with the chunk's rows tagged by episode id.
     `evaluate(genotypes, keys)` streams a whole batch through the slots that way.
     """
 
-    def __init__(self, task: Task, policy: PolicyNetwork, episode_length: int, num_slots: int, chunk_steps: int,
-                 stochastic: bool = False, substep_unroll: int = 1, start_key: tuple[int, int] | None = None):
+    def __init__(self, episode: Episode, num_slots: int, chunk_steps: int, start_key: tuple[int, int] | None = None):
         if num_slots < 1:
             raise ValueError(f"num_slots must be >= 1, got {num_slots}")
-        self.task, self.policy = task, policy
+        self.episode, self.task, self.policy = episode, episode.task, episode.policy
         self._start_key = None if start_key is None else jnp.asarray(check_start_key(start_key))
-        self.episode_length, self.num_slots, self.chunk_steps = int(episode_length), int(num_slots), int(chunk_steps)
-        init, self._chunk = make_chunk(task, policy, self.episode_length, self.chunk_steps, stochastic,
-                                       substep_unroll)
+        self.episode_length, self.num_slots, self.chunk_steps = episode.length, int(num_slots), int(chunk_steps)
+        init, self._chunk = make_chunk(episode, self.chunk_steps)
         self._slots = init(self.num_slots)
-        self._no_genotypes = np.zeros((self.num_slots, policy.genotype_size), np.float32)
+        self._no_genotypes = np.zeros((self.num_slots, self.policy.genotype_size), np.float32)
         self._no_keys = np.zeros((self.num_slots, 2), np.uint32)
         self._queue: collections.deque[tuple[int, np.ndarray, np.ndarray]] = collections.deque()
         self._episode_of = np.full(self.num_slots, -1, np.int64)  # the id of the episode each slot holds
@@ -192,11 +183,8 @@ class StreamingEvaluator:
         ids = np.asarray(ids, np.int64)
         genotypes = np.asarray(genotypes)
         keys = np.asarray(keys)
-        if genotypes.dtype != np.float32 or genotypes.ndim != 2 or genotypes.shape[1] != self.policy.genotype_size:
-            raise ValueError(f"genotypes must be float32 of shape [B, {self.policy.genotype_size}], got "
-                             f"{genotypes.dtype} {list(genotypes.shape)}")
-        if keys.dtype != np.uint32 or keys.shape != (len(genotypes), 2):
-            raise ValueError(f"keys must be uint32 of shape [{len(genotypes)}, 2], got {keys.dtype} {list(keys.shape)}")
+        self.episode.check_genotypes(genotypes)
+        self.episode.check_keys(keys, len(genotypes))
         if ids.shape != (len(genotypes),):
             raise ValueError(f"ids must have shape [{len(genotypes)}], got {list(ids.shape)}")
         self._queue.extend(zip(ids.tolist(), genotypes, keys))

@@ -7,7 +7,8 @@ environments of the same names (the ones QDax builds its `*_uni` tasks on):
 
     reward = w_fwd * forward velocity + healthy bonus - w_ctrl * |action|^2
 
-and the descriptor is the fraction of (alive) steps each foot touches the floor in the state the step starts from. Episodes start where
+and the descriptor is the fraction of (alive) steps each foot touches the floor in the state the step starts
+from. Episodes start where
 brax's do: the model's `init_qpos` (a custom numeric of the MJCF; the ant's torso at z = 0.55 with its
 ankles at +-1 rad) where it has one, else `qpos0`, plus the reset noise.
 """
@@ -69,6 +70,18 @@ def model_path(model_file: str) -> str:
     return path
 
 
+@contextlib.contextmanager
+def _compiler_warnings_logged():
+    """MuJoCo's warnings (brax's half_cheetah.xml uses the deprecated `settotalmass`) to the log, at debug,
+    instead of stderr and a MUJOCO_LOG.TXT in the working folder."""
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(lambda message: logging.getLogger(__name__).debug("MuJoCo: %s", message))
+    try:
+        yield
+    finally:
+        mujoco.set_mju_user_warning(previous)
+
+
 class StepOutput(NamedTuple):
     """What one environment step reports besides the new state."""
 
@@ -83,7 +96,8 @@ class Task:
     def __init__(self, spec: TaskSpec, solver: SolverSettings = SolverSettings()):
         self.spec = spec
         self.solver = solver
-        self.mj_model = mujoco.MjModel.from_xml_path(model_path(spec.model_file))
+        with _compiler_warnings_logged():
+            self.mj_model = mujoco.MjModel.from_xml_path(model_path(spec.model_file))
         solver.apply(self.mj_model)
         self.model = mjx.put_model(self.mj_model)
         self.dt = float(self.mj_model.opt.timestep) * spec.frame_skip
@@ -219,7 +233,7 @@ def task_names() -> list[str]:
     return list(TASKS)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def make_task(name: str, solver: SolverSettings = SolverSettings()) -> Task:
     """The task called `name` (see `task_names()`), loaded once per process."""
     if name not in TASKS:

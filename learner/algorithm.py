@@ -14,7 +14,8 @@ An `ActorCritic` is a bundle of pure functions over its own state PyTree (Optax-
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, Literal
+from collections.abc import Callable
+from typing import Any, Literal
 
 from learner.networks import ACTIVATIONS, PolicyNetwork, PolicySpec
 

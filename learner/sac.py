@@ -54,7 +54,8 @@ def make_sac(config: ActorCriticConfig, obs_size: int, action_size: int) -> Acto
     policy = PolicyNetwork(config.policy_spec, obs_size, action_size)
     critic = TwinCritic(config.critic_hidden, dropout_rate=config.dropout if droq else 0.0, layer_norm=droq)
     critic_deterministic = not droq  # DroQ keeps its critics' dropout on in every update
-    actor_tx, critic_tx, alpha_tx = optax.adam(config.actor_lr), optax.adam(config.critic_lr), optax.adam(config.alpha_lr)
+    actor_tx, critic_tx = optax.adam(config.actor_lr), optax.adam(config.critic_lr)
+    alpha_tx = optax.adam(config.alpha_lr)
     target_entropy = -float(action_size)
 
     def q_values(params, obs, actions, key):

@@ -1,7 +1,7 @@
 """The learner service: a Ray actor holding the GAC learner's state and replay buffer on its device.
 
-Each method is one jitted call. `add` takes the evaluator pool's transitions as Ray object references,
-so they go from the object store to the learner's device without passing through the coordinator.
+Each method is one jitted call. `add_episodes` and `add_rows` take the evaluators' transitions as Ray object
+references, so they go from the object store to the learner's device without passing through the driver.
 """
 
 from __future__ import annotations
@@ -17,24 +17,30 @@ from learner.replay import batch_from_rows, batch_from_transitions
 
 
 class LearnerService:
-    """`add(transitions)`, `train()`, `vary(parents, key)`, `actor()`, `state()` / `restore(state)`, and
-    `compile(num_parents)` ahead of the first generation."""
+    """`add_episodes(transitions)` / `add_rows(rows)`, `train()`, `vary(parents, key)`, `actor()`, `state()` /
+    `restore(state)`, and `compile(num_parents)` ahead of the first generation."""
 
     def __init__(self, config: LearnerConfig, obs_size: int, action_size: int, seed: int = 0):
         self.learner = Learner(config, obs_size, action_size)
         self._state: LearnerState = self.learner.init(jax.random.PRNGKey(seed))
         self.transitions_added = 0
 
-    def add(self, transitions: list[Any]) -> int:
-        """Add evaluator `Transitions` ([B, T] steps of a fixed rollout) or streaming `StreamRows` (flat rows),
+    def add_episodes(self, transitions: list[Any]) -> int:
+        """Add the fixed rollout's `Transitions` ([B, T] steps of whole episodes), objects or Ray object
+        references; returns the valid rows added."""
+        return self._add(transitions, batch_from_transitions)
+
+    def add_rows(self, rows: list[Any]) -> int:
+        """Add the streaming evaluators' `StreamRows` (flat rows of episodes' steps, padding where not valid),
         objects or Ray object references; returns the valid rows added."""
+        return self._add(rows, batch_from_rows)
+
+    def _add(self, parts: list[Any], to_batch) -> int:
         import ray
 
-        parts = [ray.get(t) if isinstance(t, ray.ObjectRef) else t for t in transitions]
         added = 0
-        for part in parts:
-            rows = jax.device_put(part)
-            batch, valid = batch_from_rows(rows) if hasattr(part, "next_obs") else batch_from_transitions(rows)
+        for part in (ray.get(p) if isinstance(p, ray.ObjectRef) else p for p in parts):
+            batch, valid = to_batch(jax.device_put(part))
             self._state = self.learner.add(self._state, batch, valid)
             added += int(np.sum(part.valid))
         self.transitions_added += added
@@ -111,8 +117,8 @@ def start_learner(config: LearnerConfig, obs_size: int, action_size: int, seed: 
     env_vars = {"XLA_PYTHON_CLIENT_PREALLOCATE": "false"}
     if num_gpus == 0:
         env_vars["JAX_PLATFORMS"] = "cpu"
-    # Restarted by Ray if its process or node is lost (fresh, until the coordinator restores a checkpoint);
-    # the calls in flight then fail, so the coordinator knows.
+    # Restarted by Ray if its process or node is lost (fresh, until the run restores a checkpoint); the calls
+    # in flight then fail, so the run knows.
     actor = ray.remote(LearnerService).options(num_cpus=1, num_gpus=num_gpus, max_restarts=3, max_task_retries=0,
                                                runtime_env={"env_vars": env_vars})
     return actor.remote(config, obs_size, action_size, seed)

@@ -8,7 +8,7 @@ import sys
 import tempfile
 
 from services.run import config as cfg
-from services.run.coordinator import RunDirectory
+from services.run.run_dir import RunDirectory
 from services.run.runtime import start_local_ray
 from services.run.session import Services
 

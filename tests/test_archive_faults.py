@@ -236,12 +236,12 @@ def test_watch_streams_are_bounded_and_never_starve_the_other_calls(served):
         while served.service.open_streams:  # a cancelled stream lets its thread go at once
             assert time.perf_counter() - start < 2.0, f"{served.service.open_streams} streams still held"
             time.sleep(0.01)
-        channel, call = _open_stream(served.address)
+        last = _open_stream(served.address)
         batch = _batch(np.random.default_rng(0), client.info())
         client.insert(*batch)
-        assert msgpack.unpackb(next(call))["event"] == "insert"
-        call.cancel()
-    for channel, _ in streams + [(channel, call)]:
+        assert msgpack.unpackb(next(last[1]))["event"] == "insert"
+        last[1].cancel()
+    for channel, _ in streams + [last]:
         channel.close()
 
 
@@ -374,12 +374,35 @@ def test_an_empty_token_is_refused_at_startup(tmp_path):
     store.close()
 
 
-def test_an_empty_batch_is_answered_without_a_journal_record(served):
-    journal = served.service.store.journal.path
-    size, seq = os.path.getsize(journal), served.service.store.seq
-    reply = msgpack.unpackb(_raw(served.address, "Insert", _insert_body(0, "nothing")))
-    assert reply["status"]["shape"] == [0] and reply["seq"] == seq
-    assert os.path.getsize(journal) == size and served.service.store.seq == seq
+def test_an_empty_batch_keeps_its_request_id_and_a_refused_one_leaves_none(tmp_path):
+    """An acknowledged request's id answers its retries the same way, an empty batch's too, across a restart
+    (it is journaled); a refused request applied nothing and leaves no trace: its id stays free."""
+    directory = str(tmp_path / "archive")
+    server = ArchiveServer(create_store(directory, "ant_uni", CVT(64, 4, seed=0)), token=TOKEN)
+    try:
+        empty = msgpack.unpackb(_raw(server.address, "Insert", _insert_body(0, "nothing")))
+        assert empty["status"]["shape"] == [0] and empty["seq"] == 1 and not empty["duplicate"]
+        with pytest.raises(grpc.RpcError) as err:  # another batch under the empty batch's id
+            _raw(server.address, "Insert", _insert_body(3, "nothing"))
+        assert err.value.code() == grpc.StatusCode.FAILED_PRECONDITION
+        malformed = pack({"request_id": "refused", "genotypes": np.zeros((3, 6472), np.float32),
+                          "fitness": np.ones(3, np.float32), "descriptors": np.full((3, 5), 0.5, np.float32)})
+        with pytest.raises(grpc.RpcError) as err:
+            _raw(server.address, "Insert", malformed)
+        assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+        accepted = msgpack.unpackb(_raw(server.address, "Insert", _insert_body(3, "refused")))
+        assert not accepted["duplicate"] and accepted["seq"] == 2
+    finally:
+        server.stop(grace=1.0)
+    server = ArchiveServer(ArchiveStore(directory), token=TOKEN)  # restarted on its directory
+    try:
+        again = msgpack.unpackb(_raw(server.address, "Insert", _insert_body(0, "nothing")))
+        assert again["duplicate"] and again["status"]["shape"] == [0] and again["seq"] == 2
+        with pytest.raises(grpc.RpcError) as err:
+            _raw(server.address, "Insert", _insert_body(3, "nothing"))
+        assert err.value.code() == grpc.StatusCode.FAILED_PRECONDITION
+    finally:
+        server.stop(grace=1.0)
 
 
 def test_an_unforeseen_server_error_is_internal_not_unknown(served):

@@ -166,7 +166,8 @@ BAD_INSERTS = [
     ("wrong dtype", pack(_insert_body(fitness=np.arange(4, dtype=np.float64))), "fitness", "must be float32"),
     ("dtype not allowed", pack(_insert_body(fitness={"dtype": "object", "shape": [4], "data": b"x" * 32})),
      "fitness", "dtype must be one of"),
-    ("wrong shape", pack(_insert_body(descriptors=np.zeros((4, 3), np.float32))), "descriptors", "shape must be \\[4, 4\\]"),
+    ("wrong shape", pack(_insert_body(descriptors=np.zeros((4, 3), np.float32))), "descriptors",
+     "shape must be \\[4, 4\\]"),
     ("wrong genotype length", pack(_insert_body(genotypes=np.zeros((4, 6471), np.float32))), "genotypes",
      "shape must be \\[4, 6472\\]"),
     ("short data", pack(_insert_body(fitness={"dtype": "float32", "shape": [4], "data": b"\x00" * 15})), "fitness",
@@ -225,7 +226,8 @@ def test_oversized_auth_and_unknown_method(server, client):
 def test_bad_select_query_and_watch_requests(server, client):
     for method, body, field in [
         ("Select", {"n": 0}, "n"), ("Select", {"n": 5, "seed": "x"}, "seed"),
-        ("Query", {"by": "everything"}, "by"), ("Query", {"by": "cells", "cells": np.array([CELLS], np.int64)}, "cells"),
+        ("Query", {"by": "everything"}, "by"), ("Query", {"by": "cells", "cells": np.array([CELLS], np.int64)},
+                                                "cells"),
         ("Query", {"by": "nearest", "descriptor": np.zeros(3, np.float32), "k": 1}, "descriptor"),
         ("Query", {"by": "top"}, "k"), ("Info", {"verbose": True}, "verbose"),
     ]:

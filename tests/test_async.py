@@ -20,14 +20,16 @@ from evaluators.rollout import EvaluatorConfig, build_evaluator
 from evaluators.stream_pool import StreamingPool
 from services.archive.client import ArchiveClient
 from services.run import config as cfg
-from services.run.coordinator import RunDirectory, start_key
 from services.run.profile import profile
+from services.run.run_dir import RunDirectory
 from services.run.session import execute
+from services.run.state import start_key
 
 # walker2d: random policies fall at different steps (slots are recycled), and its episodes are not chaotic
 # enough over T steps for the streamed results to drift from the fixed rollout's beyond float rounding
 B, T, BLOCKS, TASK = 16, 20, 16, "walker2d_uni"  # 256 evaluations
-ASYNC = [f"task.name={TASK}", f"task.episode_length={T}", f"batch_size={B}", "archive.cvt_cells=32", "learner.num_loops=3",
+ASYNC = [f"task.name={TASK}", f"task.episode_length={T}", f"batch_size={B}", "archive.cvt_cells=32",
+         "learner.num_loops=3",
          "learner.pg_steps=3", "learner.replay_capacity=20000", "learner.actor_critic.critic_hidden=[32, 32]",
          "pipeline=async", "evaluation.slots=8", "evaluation.chunk_steps=5", "evaluation.chunks_per_poll=2",
          "checkpoint.archive_snapshot_every=1000", f"budget.generations={BLOCKS}", "budget.evaluations=0"]
@@ -65,7 +67,7 @@ def test_every_offspring_is_inserted_once_with_its_own_episode(recorded_run):
     config, summary, inserts, submitted = recorded_run
     run = RunDirectory(summary["run_dir"])
     rows = run.rows()
-    assert summary["stopped_by"] == f"{BLOCKS} generations" and summary["evaluations"] == BLOCKS * B
+    assert summary["stopped_by"] == f"the generation budget ({BLOCKS})" and summary["evaluations"] == BLOCKS * B
     assert [r["generation"] for r in rows] == list(range(BLOCKS))
     assert [r["evaluations"] for r in rows] == [B * (g + 1) for g in range(BLOCKS)]
     run_id = run.open()[1]["run_id"]
@@ -93,7 +95,8 @@ def test_every_offspring_is_inserted_once_with_its_own_episode(recorded_run):
         assert {o: row.get(f"offspring_{o}", 0) for o in ORIGINS} == counts
         assert sum(row["staleness_archive"]) == B - counts["init"]
         assert sum(row["staleness_learner"]) == counts["pg"] + counts["actor"]
-    assert np.mean(fitness_ok) >= 0.95 and np.mean(descriptors_ok) >= 0.95, (np.mean(fitness_ok), np.mean(descriptors_ok))
+    assert np.mean(fitness_ok) >= 0.95 and np.mean(descriptors_ok) >= 0.95, (np.mean(fitness_ok),
+                                                                             np.mean(descriptors_ok))
     assert rows[0]["offspring_init"] == B and all("offspring_init" not in r for r in rows[1:])
     assert 1 < len(np.unique(np.concatenate(lengths))) and np.min(lengths) < T  # falls at several steps
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -62,26 +63,28 @@ def test_bad_arguments_exit_with_a_usage_error(capsys):
 def test_help_imports_nothing_heavy():
     """`gacqd --help` and every subcommand's help build the whole parser without JAX, MuJoCo, Ray, NumPy or
     SciPy (it took 3.3 s when building it imported them); each subcommand imports them when it runs."""
-    probe = ("import sys; from services.cli import build_parser; build_parser(); "
-             "print(sorted(m for m in ('jax', 'mujoco', 'ray', 'numpy', 'scipy', 'grpc', 'matplotlib') if m in sys.modules))")
+    probe = ("import sys; from services.cli import build_parser; build_parser(); print(sorted(m for m in "
+             "('jax', 'mujoco', 'ray', 'numpy', 'scipy', 'grpc', 'matplotlib') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", probe], check=True, capture_output=True, text=True, timeout=60).stdout
     assert out.strip() == "[]"
     gacqd = os.path.join(os.path.dirname(sys.executable), "gacqd")
-    for command in ([], ["run"], ["archive", "serve"], ["compare"], ["replay"]):
+    for command in ([], ["run"], ["archive", "serve"], ["compare"], ["playback"]):
         shown = subprocess.run([gacqd, *command, "--help"], capture_output=True, text=True, timeout=60)
         assert shown.returncode == 0 and shown.stdout.startswith("usage: gacqd")
 
 
 @pytest.mark.parametrize("host", ["0.0.0.0", "10.87.0.1", "archive.example"])
 def test_archive_serve_beyond_loopback_needs_a_token_or_tls(host, tmp_path, capsys):
-    """Refused before anything is created or bound: the message names the host and the ways out."""
-    with pytest.raises(SystemExit, match=f"--host {host} is reachable beyond this machine.*--token.*--insecure"):
-        main(["archive", "serve", "--dir", str(tmp_path / "a"), "--host", host, "--port", "0"])
+    """Refused before anything is created or bound: one line naming the host and the ways out."""
+    assert main(["archive", "serve", "--dir", str(tmp_path / "a"), "--host", host, "--port", "0"]) == 2
+    err = capsys.readouterr().err
+    assert re.fullmatch(f"gacqd archive serve: --host {host} is reachable beyond this machine.*--token.*--insecure\n",
+                        err)
     assert not os.path.exists(tmp_path / "a")
 
 
 def test_which_hosts_need_a_token_or_tls():
-    from services.cli import exposure_problem
+    from services.archive.server import exposure_problem
 
     assert exposure_problem("127.0.0.1", False, False, False) is None
     assert exposure_problem("::1", False, False, False) is None

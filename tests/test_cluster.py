@@ -19,7 +19,7 @@ import pytest
 from cluster import NamespaceCluster, kill_tree, netns_available
 
 from archive_store.store import ArchiveStore
-from services.run.coordinator import RunDirectory
+from services.run.run_dir import RunDirectory
 
 REASON = netns_available()
 pytestmark = pytest.mark.skipif(REASON is not None, reason=f"no network namespaces here: {REASON}")

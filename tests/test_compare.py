@@ -9,9 +9,18 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from services.cli import build_parser
-from services.run.compare import (compare, curve, format_table, group_runs, load_run, pairwise_tests, plot_curves,
-                                  summary, variation_utility)
+from services.cli import build_parser, main
+from services.run.compare import (
+    compare,
+    curve,
+    format_table,
+    group_runs,
+    load_run,
+    pairwise_tests,
+    plot_curves,
+    summary,
+    variation_utility,
+)
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
@@ -153,8 +162,10 @@ def test_runs_of_a_preset_with_other_settings_are_told_apart(run_dirs, tmp_path)
              for G in (150, 5000) for s in range(3)]
     groups = group_runs(map(load_run, sweep))
     hopper = ("hopper_uni", 1000)
-    assert list(groups) == [("pga-me-sac (learner.num_loops=150)", hopper), ("pga-me-sac (learner.num_loops=5000)", hopper)]
-    assert [r.settings["learner.num_loops"] for r in groups["pga-me-sac (learner.num_loops=5000)", hopper]] == [5000] * 3
+    assert list(groups) == [("pga-me-sac (learner.num_loops=150)", hopper), ("pga-me-sac (learner.num_loops=5000)",
+                                                                             hopper)]
+    assert [r.settings["learner.num_loops"] for r in groups["pga-me-sac (learner.num_loops=5000)",
+                                                            hopper]] == [5000] * 3
     (test,) = pairwise_tests(groups, ("qd_score",))
     assert (test["a"], test["b"], test["median_a"], test["median_b"]) == (
         "pga-me-sac (learner.num_loops=150)", "pga-me-sac (learner.num_loops=5000)", 15001.0, 500001.0)
@@ -248,15 +259,11 @@ def test_load_run_names_the_file_and_the_problem(tmp_path, breakage, message):
     assert path in str(err.value)
 
 
-def _parser():
-    return build_parser()
-
-
 def test_compare_command_end_to_end(run_dirs, tmp_path, capsys):
     out = str(tmp_path / "report")
-    args = _parser().parse_args(["compare", *run_dirs, "--out", out, "--metrics", "qd_score", "coverage"])
+    args = build_parser().parse_args(["compare", *run_dirs, "--out", out, "--metrics", "qd_score", "coverage"])
     assert args.metrics == ["qd_score", "coverage"] and args.run_dirs == run_dirs
-    assert args.func(args) == 0
+    assert main(["compare", *run_dirs, "--out", out, "--metrics", "qd_score", "coverage"]) == 0
     printed = capsys.readouterr().out
     assert "Wilcoxon rank-sum" in printed and "pga-me-droq" in printed
     with open(os.path.join(out, "compare.json")) as f:
@@ -270,9 +277,7 @@ def test_compare_command_end_to_end(run_dirs, tmp_path, capsys):
         with open(path, "rb") as f:
             assert f.read(8) == PNG_SIGNATURE
 
-    args = _parser().parse_args(["compare", *run_dirs, "--out", out, "--json"])
-    assert args.metrics == ["qd_score", "coverage", "max_fitness"]
-    assert args.func(args) == 0
+    assert main(["compare", *run_dirs, "--out", out, "--json"]) == 0  # the default metrics
     printed = json.loads(capsys.readouterr().out)
     with open(os.path.join(out, "compare.json")) as f:
         assert printed == json.load(f)
@@ -283,11 +288,9 @@ def test_compare_command_reports_a_bad_run_dir(run_dirs, tmp_path, capsys):
     empty = tmp_path / "not-a-run"
     empty.mkdir()
     (empty / "config.toml").write_text('preset = "x"\nseed = 0\n[task]\nname = "ant_uni"\n')
-    args = _parser().parse_args(["compare", run_dirs[0], str(empty), "--out", str(tmp_path / "report")])
-    assert args.func(args) == 1
+    assert main(["compare", run_dirs[0], str(empty), "--out", str(tmp_path / "report")]) == 1
     assert f"{empty / 'metrics.jsonl'}: missing" in capsys.readouterr().err
-    args = _parser().parse_args(["compare", *run_dirs, "--out", str(tmp_path / "r2"), "--metrics", "bogus"])
-    assert args.func(args) == 1
+    assert main(["compare", *run_dirs, "--out", str(tmp_path / "r2"), "--metrics", "bogus"]) == 1
     assert "no numeric metric 'bogus'" in capsys.readouterr().err
     assert not os.path.exists(tmp_path / "r2")  # refused before writing anything
 

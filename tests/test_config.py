@@ -10,7 +10,8 @@ import pytest
 
 from services.run import config as cfg
 from services.run.compare import compare
-from services.run.coordinator import batch_split, placement
+from services.run.offspring import batch_split
+from services.run.session import placement
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 COMMITTED_RUNS = sorted(glob.glob(os.path.join(REPO, "benchmarks", "results", "runs", "**", "config.toml"),
@@ -21,7 +22,8 @@ def test_presets_are_the_papers_algorithms_with_its_defaults():
     assert cfg.preset_names() == ["droq", "map-elites", "pga-me-droq-reg", "pga-me-droq-reg-cutd", "pga-me-original",
                                   "pga-me-sac", "pga-me-td3", "sac", "td3"]
     td3 = cfg.load_preset("pga-me-td3")
-    assert (td3.batch_size, td3.variation.iso_sigma, td3.variation.line_sigma, td3.variation.p_pg) == (128, 0.01, 0.1, 0.5)
+    assert (td3.batch_size, td3.variation.iso_sigma, td3.variation.line_sigma, td3.variation.p_pg) == (128, 0.01, 0.1,
+                                                                                                       0.5)
     ac = td3.learner.actor_critic
     assert (ac.critic_hidden, ac.policy_hidden, ac.critic_lr, ac.actor_lr, ac.discount, ac.tau) == (
         (256, 256), (64, 64), 3e-4, 3e-4, 0.99, 0.005)
@@ -78,7 +80,8 @@ def test_overrides_as_written_in_the_issue():
     config = cfg.resolve("pga-me-td3", ["task.episode_length=10", "batch_size=8"])
     assert (config.task.episode_length, config.batch_size) == (10, 8)
     config = cfg.resolve("pga-me-sac", ["learner.actor_critic.critic_hidden=[512, 512]", "variation.p_pg=1",
-                                        "budget.time_limit=21h", "task.name=humanoid_uni", "evaluation.stochastic=false"])
+                                        "budget.time_limit=21h", "task.name=humanoid_uni",
+                                        "evaluation.stochastic=false"])
     assert config.learner.actor_critic.critic_hidden == (512, 512) and config.variation.p_pg == 1.0
     assert config.budget.seconds == 21 * 3600 and config.task.name == "humanoid_uni"
     assert not config.evaluation.stochastic
@@ -164,7 +167,8 @@ def test_string_keys_take_a_bare_value():
 
 
 def test_durations():
-    assert cfg.parse_duration("1h30m") == 5400 and cfg.parse_duration("45s") == 45 and cfg.parse_duration("0.5h") == 1800
+    assert cfg.parse_duration("1h30m") == 5400 and cfg.parse_duration("45s") == 45
+    assert cfg.parse_duration("0.5h") == 1800
     assert cfg.parse_duration("") == float("inf")
     with pytest.raises(ValueError):
         cfg.parse_duration("5 minutes")
@@ -198,7 +202,7 @@ def test_progress_leaves_the_first_generation_of_a_session_out_of_the_pace():
 
 
 def test_eta_is_the_first_budget_limit_at_the_recent_pace():
-    from services.run.coordinator import eta_seconds
+    from services.run.state import eta_seconds
 
     row = {"generation": 9, "evaluations": 1280, "time": 60.0}
     by_generations = cfg.resolve("pga-me-td3", ["budget.generations=50", "budget.evaluations=0"])

@@ -26,13 +26,13 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from point_env import PointReach
 
 from learner.algorithm import ActorCriticConfig, make_actor_critic
 from learner.gac import Learner, LearnerConfig
 from learner.networks import CriticMLP, TwinCritic
 from learner.replay import Batch, FIFOReplay
 from learner.single_policy import SinglePolicyConfig, SinglePolicyTrainer
-from point_env import PointReach
 
 OBS, ACT, N = 3, 2, 16
 SMALL = dict(critic_hidden=(8, 8), policy_hidden=(5,))
@@ -163,7 +163,7 @@ def np_critics(params, obs, act, layer_norm=False) -> np.ndarray:
     tree = params["params"]["VmapCriticMLP_0"]
     x = np.concatenate([np.asarray(obs, np.float64), np.asarray(act, np.float64)], -1)
     num_critics = jax.tree.leaves(tree)[0].shape[0]
-    return np.stack([np_mlp(jax.tree.map(lambda p: np.asarray(p)[i], tree), x, lambda h: np.maximum(h, 0),
+    return np.stack([np_mlp(jax.tree.map(lambda p, i=i: np.asarray(p)[i], tree), x, lambda h: np.maximum(h, 0),
                             layer_norm)[:, 0] for i in range(num_critics)])
 
 

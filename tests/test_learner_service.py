@@ -39,7 +39,8 @@ def test_learner_service_is_the_learner_behind_ray(pool, ray_session):
         state = local.init(jax.random.PRNGKey(0))
         genotypes = np.asarray(pool.evaluator.policy.init_genotypes(jax.random.PRNGKey(0), 8))
         result = pool.evaluate(genotypes, jax.random.PRNGKey(1))
-        added = ray.get(service.add.remote(result.transitions))  # object references, never fetched by the caller
+        # object references, never fetched by the caller
+        added = ray.get(service.add_episodes.remote(result.transitions))
         batch, valid = batch_from_transitions(gather_transitions(result))
         state = local.add(state, batch, valid)
         assert added == int(np.sum(valid)) == int(state.replay.size) > 8

@@ -14,11 +14,11 @@ import time
 import numpy as np
 import pytest
 from processes import gacqd, kill_tree, wait_for_rows
-from test_run import B, T, TINY
+from test_run import TINY, B, T
 
 from archive_store.store import ArchiveStore
 from services.run import config as cfg
-from services.run.coordinator import RunDirectory
+from services.run.run_dir import RunDirectory
 from services.run.session import execute
 
 
@@ -58,7 +58,7 @@ def test_resume_after_the_insert_of_the_generation_in_flight_had_landed(ray_sess
 # `gacqd run`, held in the window between a generation's checkpoint and its metrics row (argv: the run's).
 HELD_BETWEEN_CHECKPOINT_AND_ROW = """
 import os, sys, time
-from services.run.coordinator import RunDirectory
+from services.run.run_dir import RunDirectory
 append_row = RunDirectory.append_row
 def held(self, row):
     if row["generation"] == 1:
@@ -79,7 +79,8 @@ def _resume_and_check_every_row(run_dir: str, generations: int) -> None:
     assert [r["generation"] for r in rows] == list(range(generations))
     assert [r["evaluations"] for r in rows] == [B * (g + 1) for g in range(generations)]
     with open(run.metrics_csv) as f:
-        assert [line.split(",")[0] for line in f.read().splitlines()] == ["generation"] + [str(g) for g in range(generations)]
+        first_column = [line.split(",")[0] for line in f.read().splitlines()]
+    assert first_column == ["generation"] + [str(g) for g in range(generations)]
 
 
 def test_killed_between_the_checkpoint_and_the_metrics_row_the_row_is_kept(ray_session, tmp_path):
@@ -119,11 +120,11 @@ def test_sigterm_between_the_checkpoint_and_the_metrics_row_keeps_the_row(ray_se
     _resume_and_check_every_row(run_dir, 3)
 
 
-def test_killed_between_the_replay_and_the_checkpoint_the_older_replay_is_restored(tmp_path, monkeypatch):
-    """The replay buffer is written before its checkpoint: a kill between the two leaves a replay newer than
+def test_killed_between_the_replay_buffer_and_the_checkpoint_the_older_buffer_is_restored(tmp_path, monkeypatch):
+    """The replay buffer is written before its checkpoint: a kill between the two leaves a buffer newer than
     the checkpoint, which would hold the transitions of generations that run again. Resume takes the newest
-    replay at or before the checkpoint, and the next complete checkpoint removes the others."""
-    import services.run.coordinator as coordinator
+    buffer at or before the checkpoint, and the next complete checkpoint removes the others."""
+    import services.run.run_dir as run_dir
     from learner.replay import Batch, ReplayState
 
     run = RunDirectory(str(tmp_path / "run"))
@@ -131,14 +132,14 @@ def test_killed_between_the_replay_and_the_checkpoint_the_older_replay_is_restor
     replay = {g: ReplayState(Batch(*[np.full((4, 2), g, np.float32)] * 5), g, g) for g in (2, 4)}
     run.save_checkpoint({"generation": 2}, replay[2])
     run.save_checkpoint({"generation": 3}, None)
-    write = coordinator.atomic_write
+    write = run_dir.atomic_write
 
     def killed_before_the_checkpoint(path, data):
-        if path.endswith(coordinator.CHECKPOINT):
+        if path.endswith(run_dir.CHECKPOINT):
             raise KeyboardInterrupt  # as a kill: the replay file is on disk, the checkpoint is not
         write(path, data)
 
-    monkeypatch.setattr(coordinator, "atomic_write", killed_before_the_checkpoint)
+    monkeypatch.setattr(run_dir, "atomic_write", killed_before_the_checkpoint)
     with pytest.raises(KeyboardInterrupt):
         run.save_checkpoint({"generation": 4}, replay[4])
     monkeypatch.undo()
@@ -147,12 +148,12 @@ def test_killed_between_the_replay_and_the_checkpoint_the_older_replay_is_restor
     assert [int(np.asarray(x).flat[0]) for x in restored["leaves"]] == [2] * 7
     run.save_checkpoint({"generation": 4}, replay[4])
     assert run.load_checkpoint()[1]["generation"] == 4
-    assert sorted(os.listdir(run.checkpoints)) == [coordinator.CHECKPOINT, "replay-4.msgpack"]
+    assert sorted(os.listdir(run.checkpoints)) == [run_dir.CHECKPOINT, "replay_buffer-4.msgpack"]
 
 
 @pytest.mark.parametrize("replay_every", [None, 1], ids=["default", "replay-every-1"])
 def test_checkpoint_then_restore_brings_the_learner_back_bit_for_bit(ray_session, tmp_path, replay_every):
-    """`Coordinator.checkpoint` after two generations, `restore` into a fresh learner of another seed: the
+    """`RunState.checkpoint` after two generations, `restore` into a fresh learner of another seed: the
     networks, optimizer states, RNG key and counters come back bit for bit; the replay buffer (data,
     position, size) too where the checkpoint holds it, and otherwise (the default, replay_every = 0) the
     fresh learner keeps its own empty one."""
@@ -160,25 +161,27 @@ def test_checkpoint_then_restore_brings_the_learner_back_bit_for_bit(ray_session
     import ray
 
     from learner.service import start_learner
-    from services.run.coordinator import Coordinator
     from services.run.session import Services
+    from services.run.state import RunState
+    from services.run.sync_loop import SyncLoop
 
     settings = TINY + ([f"checkpoint.replay_every={replay_every}"] if replay_every else [])
     config = cfg.resolve("pga-me-td3", settings)
     assert config.checkpoint.replay_every == (replay_every or 0)
     run = RunDirectory(str(tmp_path / "run"))
     info = run.create(config)
-    services = Services(config, run)
+    services = Services(config, run, SyncLoop)
     try:
-        coordinator = Coordinator(config, run, info, services.archive, services.pool, services.learner)
-        coordinator.step()
-        coordinator.step()  # each step ends with its checkpoint (checkpoint.every = 1)
+        loop = SyncLoop(RunState(config, run, info, services.archive, services.learner), services.pool,
+                        services.learner)
+        loop.step()
+        loop.step()  # each step ends with its checkpoint (checkpoint.every = 1)
         saved = ray.get(services.learner.state.remote())
         ray.kill(services.learner)  # as a resumed run's, the learner is a new process
         policy = services.pool.evaluator.policy
         fresh = services.learner = start_learner(config.learner, policy.obs_size, policy.action_size, seed=99)
         empty_replay = ray.get(fresh.state.remote())["state"].replay
-        again = Coordinator(config, run, info, services.archive, services.pool, fresh)
+        again = RunState(config, run, info, services.archive, fresh)
         assert again.restore() == 2 and (again.generation, again.evaluations) == (2, 2 * B)
         restored = ray.get(fresh.state.remote())
         assert restored["transitions_added"] == saved["transitions_added"] == sum(r["env_steps"] for r in run.rows())
@@ -219,7 +222,8 @@ def test_kill_9_then_resume_loses_at_most_the_generation_in_flight(tmp_path):
     kept = [r for r in before if r["generation"] < len(before) - 1]  # at most the one in flight is redone
     assert after[:len(kept)] == kept
     saved = checkpoint_at // 2 * 2  # the replay buffer came back from its checkpoint (every 2 generations)
-    assert after[checkpoint_at]["replay_size"] == sum(r["env_steps"] for r in after[:saved]) + after[checkpoint_at]["env_steps"]
+    restored = sum(r["env_steps"] for r in after[:saved])
+    assert after[checkpoint_at]["replay_size"] == restored + after[checkpoint_at]["env_steps"]
     assert open(os.path.join(run_dir, "config.toml")).read() == config_before
     assert "resuming" in resumed.stderr and f"{generations} generations" in resumed.stdout
     assert (f"compiling the ant_uni rollout ({B} policies x {T} steps) and the learner's train() and vary(); "

@@ -50,7 +50,7 @@ def mixed_walker():
     return mixed_walker_batch()
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _jitted(evaluator: BatchEvaluator):
     """The task's reset and step and the policy's act, jitted once per evaluator (not once per episode)."""
     return jax.jit(evaluator.task.reset), jax.jit(evaluator.task.step), jax.jit(evaluator.policy.act)
@@ -149,7 +149,7 @@ def test_with_a_start_key_every_episode_starts_from_its_state(ant):
     start key's state; without a start key each episode key draws its own start."""
     evaluator, genotypes, _ = ant
     start_key = (123, 456)
-    fixed = BatchEvaluator(evaluator.task, evaluator.policy, T, start_key=start_key)
+    fixed = BatchEvaluator(evaluator.episode, start_key=start_key)
     same = np.repeat(genotypes[:1], B, axis=0)
     keys = policy_keys(jax.random.PRNGKey(3), B)
     evaluation, transitions = jax.device_get(fixed(same, keys))

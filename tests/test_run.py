@@ -26,7 +26,8 @@ from archive_store.store import ArchiveStore
 from evaluators.task_specs import TASKS
 from services.run import config as cfg
 from services.run.compare import compare
-from services.run.coordinator import RunDirectory, batch_split
+from services.run.offspring import batch_split
+from services.run.run_dir import RunDirectory, RunDirectoryError
 from services.run.session import execute
 
 B, T, GENERATIONS = 8, 10, 2
@@ -57,7 +58,8 @@ def test_preset_runs_and_writes_sane_metrics(runs, preset, task):
     config, summary, rows = runs[preset, task]
     assert [r["generation"] for r in rows] == list(range(GENERATIONS))
     assert [r["evaluations"] for r in rows] == [B * (g + 1) for g in range(GENERATIONS)]
-    assert summary["evaluations"] == GENERATIONS * B and summary["stopped_by"] == f"{GENERATIONS} generations"
+    assert summary["evaluations"] == GENERATIONS * B
+    assert summary["stopped_by"] == f"the generation budget ({GENERATIONS})"
     added = [sum(r.get(f"added_{o}", 0) for o in ORIGINS) for r in rows]
     single = config.mode == "single-policy"
     assert rows[0]["num_elites"] == added[0] >= 1  # into an empty archive every addition is a new elite
@@ -98,7 +100,8 @@ def test_preset_runs_and_writes_sane_metrics(runs, preset, task):
     assert rows[-1]["qd_score"] == pytest.approx(np.sum(fitness + offset), rel=1e-9)
     assert (rows[-1]["max_fitness"], rows[-1]["mean_fitness"]) == pytest.approx((fitness.max(), fitness.mean()))
     with Image.open(os.path.join(run.plots, "archive.png")) as png:  # the picture shows every elite
-        assert int(png.text["Elites"]) == rows[-1]["num_elites"] and f"{rows[-1]['num_elites']} elites" in png.text["Title"]
+        assert int(png.text["Elites"]) == rows[-1]["num_elites"]
+        assert f"{rows[-1]['num_elites']} elites" in png.text["Title"]
 
 
 @pytest.mark.parametrize("preset", ["pga-me-td3", "map-elites"])
@@ -158,16 +161,16 @@ def test_compare_on_runs_from_the_tests(runs, tmp_path):
 
 
 @pytest.mark.parametrize("preset", ["pga-me-td3", "pga-me-sac", "sac"])
-def test_replay_the_best_elite_of_a_run_gives_its_stored_fitness_and_descriptor(runs, capsys, preset):
-    """The coordinator records each elite's key and slot: the replay is its evaluation again, bit for bit
+def test_playback_of_the_best_elite_of_a_run_gives_its_stored_fitness_and_descriptor(runs, capsys, preset):
+    """A run records each elite's key and slot: its playback is its evaluation again, bit for bit
     (stochastic SAC policies included, and the single-policy actor evaluated alone)."""
+    from archive_store.store import read_store
     from services.cli import main
-    from services.run.playback import read_archive
 
     config, summary, rows = runs[preset, "ant_uni"]
-    assert main(["replay", summary["run_dir"], "--best", "--json"]) == 0
+    assert main(["playback", summary["run_dir"], "--best", "--json"]) == 0
     replayed = json.loads(capsys.readouterr().out)
-    archive, _, _ = read_archive(summary["run_dir"])
+    archive, _, _ = read_store(os.path.join(summary["run_dir"], "archive"))
     best = archive.filled_cells[np.argmax(archive.fitness[archive.filled_cells])]
     assert replayed["exact"] and replayed["stochastic"] == config.stochastic_evaluation
     assert replayed["return"] == archive.fitness[best] == pytest.approx(rows[-1]["max_fitness"])
@@ -180,18 +183,19 @@ def test_a_genotype_evaluated_in_two_generations_of_a_td3_run_scores_the_same(ru
     elite of generation 1 gives its stored fitness and descriptor, to float rounding."""
     import dataclasses
 
+    from archive_store.store import read_store
     from services.run import playback
-    from services.run.coordinator import start_key
+    from services.run.state import start_key
 
     config, summary, _ = runs["pga-me-td3", "ant_uni"]
-    archive, info, _ = playback.read_archive(summary["run_dir"])
+    archive, info, _ = read_store(os.path.join(summary["run_dir"], "archive"))
     assert info["start_key"] == list(start_key(config))
     filled = archive.filled_cells
     first, later = (filled[archive.generation[filled] == g][0] for g in (0, 1))
     elite = playback.find_elite(summary["run_dir"], cell=int(first))
     other = playback.find_elite(summary["run_dir"], cell=int(later))
     assert not np.array_equal(elite.eval_key, other.eval_key) and elite.eval_slot != other.eval_slot
-    again = playback.replay(dataclasses.replace(elite, eval_key=other.eval_key, eval_slot=other.eval_slot))
+    again = playback.play(dataclasses.replace(elite, eval_key=other.eval_key, eval_slot=other.eval_slot))
     assert again["return"] == pytest.approx(elite.fitness, rel=1e-4, abs=1e-4)
     np.testing.assert_allclose(again["descriptor"], elite.descriptor, atol=1e-6)
     assert start_key(dataclasses.replace(config, seed=1)) != start_key(config)
@@ -227,16 +231,22 @@ def test_profile_adds_up_the_phases_of_the_metrics_rows(runs, capsys, preset, tm
     assert main(["profile", str(tmp_path)]) == 1 and "not a run directory" in capsys.readouterr().err
 
 
-def test_run_dir_is_not_overwritten(runs):
+def test_a_run_dir_holding_a_run_or_other_files_is_refused(runs, tmp_path):
     config, summary, _ = runs["map-elites", "ant_uni"]
-    with pytest.raises(FileExistsError, match="gacqd resume"):
+    with pytest.raises(RunDirectoryError, match="already holds a run: resume it with `gacqd resume"):
         execute(config, summary["run_dir"], quiet=True)
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("a user's file")
+    with pytest.raises(RunDirectoryError, match="is not empty and holds no run"):
+        execute(config, str(mine), quiet=True)
+    assert os.listdir(mine) == ["notes.txt"]
 
 
 def test_run_against_a_remote_archive_service(runs, tmp_path):
     from archive_store.tessellation import CVT
     from services.archive.server import ArchiveServer, create_store
-    from services.run.coordinator import start_key
+    from services.run.state import start_key
 
     cert, key = tmp_path / "cert.pem", tmp_path / "key.pem"  # over TLS, as `gacqd run --archive --tls-ca` does
     subprocess.run(["openssl", "req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1",
@@ -256,6 +266,7 @@ def test_run_against_a_remote_archive_service(runs, tmp_path):
         sac = cfg.resolve("pga-me-sac", TINY)  # Gaussian-head policies: not this archive's
         with pytest.raises(ValueError, match="holds policy="):
             execute(sac, str(tmp_path / "mismatch"), archive=server.address, token="secret", tls=str(cert), quiet=True)
+        assert not os.path.exists(tmp_path / "mismatch")  # a run that failed to start leaves no run directory
         with pytest.raises(ValueError, match="holds start_key="):  # another seed: another start state
             execute(cfg.resolve("map-elites", TINY + ["seed=1"]), str(tmp_path / "seed1"), archive=server.address,
                     token="secret", tls=str(cert), quiet=True)

@@ -25,7 +25,7 @@ SLOTS, CHUNK = 3, 7  # 6 episodes through 3 slots, in chunks that do not divide 
 def walker():
     """The walker2d policies of test_rollout whose episodes end after 7, 6, 11, 36, 50 and 50 steps."""
     evaluator, genotypes, keys = mixed_walker_batch()
-    streaming = StreamingEvaluator(evaluator.task, evaluator.policy, T_MIXED, SLOTS, CHUNK)
+    streaming = StreamingEvaluator(evaluator.episode, SLOTS, CHUNK)
     return evaluator, streaming, genotypes, keys
 
 
@@ -44,7 +44,7 @@ def test_slots_are_made_by_one_compiled_program(walker):
     jax.monitoring.register_event_listener(count)
     start = time.monotonic()
     try:
-        StreamingEvaluator(evaluator.task, evaluator.policy, T_MIXED, SLOTS + 1, CHUNK)  # a slot count not compiled yet
+        StreamingEvaluator(evaluator.episode, SLOTS + 1, CHUNK)  # a slot count not compiled yet
     finally:
         jax.monitoring.unregister_event_listener(count)
     assert len(requests) <= 2, f"{len(requests)} programs compiled to make the slots"
@@ -105,7 +105,7 @@ def test_slots_are_reused_across_calls_and_the_order_of_the_batch_does_not_matte
 
 def test_bad_batches_are_refused(walker):
     _, streaming, genotypes, keys = walker
-    with pytest.raises(ValueError, match=r"genotypes must be float32 of shape \[B, \d+\], got float32 \[6, 10\]"):
+    with pytest.raises(ValueError, match=r"genotypes must have shape \[B, \d+\] \(genotype length .*, got \[6, 10\]"):
         streaming.evaluate(genotypes[:, :10], keys)
     with pytest.raises(ValueError, match=r"keys must be uint32 of shape \[6, 2\], got uint32 \[5, 2\]"):
         streaming.evaluate(genotypes, keys[:5])

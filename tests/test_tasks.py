@@ -79,7 +79,7 @@ def _root_z_index(task) -> int:
     return int(m.jnt_qposadr[j])
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _mjx_probe(name: str):
     """Jitted, over a batch of STEPS states: MJX forward from (qpos, qvel), then the task's feet contacts and
     health (one compile per task serves every test below)."""
@@ -108,7 +108,7 @@ def _to_numpy(data):
     return {"qpos": np.asarray(data.qpos), "qvel": np.asarray(data.qvel), "ctrl": np.asarray(data.ctrl)}
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _substep(name: str):
     """One jitted MJX physics step of the task's model (collision and all forward quantities, then integration)."""
     task = make_task(name)

@@ -18,7 +18,7 @@ import os
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from studies import EVALUATIONS, CUTD_SECONDS_PER_EVALUATION, Run, studies  # noqa: E402
+from studies import CUTD_SECONDS_PER_EVALUATION, EVALUATIONS, Run, studies
 
 RESULTS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "results")
 B, T, OVERHEAD_S = 128, 1000, 0.1

@@ -12,14 +12,14 @@ import collections
 import logging
 import time
 import uuid
-from typing import Iterator
+from collections.abc import Iterator
 
 import grpc
 import numpy as np
 
 from archive_store.archive import Status, batch_digest, best_per_cell, origin_codes
-from archive_store.store import RequestIdReused
 from archive_store.serialization import unpack_trusted
+from archive_store.store import RequestIdReused
 from archive_store.tessellation import Tessellation
 from services.archive.server import DEFAULT_MAX_MESSAGE_BYTES, HEALTH_SERVICE, SERVICE
 from services.archive.wire import encode

@@ -15,8 +15,8 @@ import queue
 import signal
 import threading
 import time
+from collections.abc import Callable, Iterator
 from concurrent import futures
-from typing import Callable, Iterator
 
 import grpc
 import numpy as np
@@ -90,7 +90,7 @@ class ArchiveService:
     streams are open at once, so the worker threads left serve the unary calls whatever the streams do.
     """
 
-    def __init__(self, store: ArchiveStore, token: str | None = None,
+    def __init__(self, store: ArchiveStore | None, token: str | None = None,
                  max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES, max_streams: int = 8):
         if token is not None and (not isinstance(token, str) or not token):
             raise ValueError("token must be a non-empty string (or None: no token)")
@@ -250,25 +250,21 @@ class ArchiveService:
         with_genotypes = req.bool("genotypes", False)
         limit = req.int("limit", default=MAX_QUERY, low=1, high=MAX_QUERY)
         with self.store.lock:
-            filled = archive.filled_cells
             if by == "cells":
                 cells = req.array("cells", "int64", [None])
-                if len(cells) and (cells.min() < 0 or cells.max() >= archive.tessellation.num_cells):
-                    raise WireError("cells", f"must be in [0, {archive.tessellation.num_cells - 1}]")
-                cells = cells[archive.ids[cells] >= 0]
+                try:
+                    cells = archive.in_cells(cells)
+                except ValueError as err:
+                    raise WireError("cells", str(err).removeprefix("cells ")) from None
             elif by == "nearest":
                 target = req.array("descriptor", "float32", [d], finite=True)
-                k = req.int("k", low=1, high=MAX_QUERY)
-                dist = np.linalg.norm(archive.descriptors[filled] - target, axis=1)
-                cells = filled[np.argsort(dist, kind="stable")[:k]]
+                cells = archive.nearest(target, req.int("k", low=1, high=MAX_QUERY))
             elif by == "top":
-                k = req.int("k", low=1, high=MAX_QUERY)
-                cells = filled[np.argsort(-archive.fitness[filled], kind="stable")[:k]]
+                cells = archive.top(req.int("k", low=1, high=MAX_QUERY))
             else:
                 low = req.array("low", "float32", [d], finite=True)
                 high = req.array("high", "float32", [d], finite=True)
-                inside = np.all((archive.descriptors[filled] >= low) & (archive.descriptors[filled] <= high), axis=1)
-                cells = filled[inside]
+                cells = archive.in_box(low, high)
             req.done()
             self._check_size("limit", len(cells[:limit]), with_genotypes)
             return archive.rows(cells[:limit], genotypes=with_genotypes)
@@ -361,31 +357,56 @@ def _protobuf_string_field_1(body: bytes) -> str | None:
         return None
 
 
+class PortUnavailable(OSError):
+    """The address could not be bound (a port in use, a host not of this machine)."""
+
+
+def exposure_problem(host: str, token: bool, tls: bool, insecure: bool) -> str | None:
+    """Why serving on `host` would be unsafe, or None: beyond loopback a token or TLS is needed, or `insecure`."""
+    import ipaddress
+
+    try:
+        loopback = host == "localhost" or ipaddress.ip_address(host).is_loopback
+    except ValueError:  # a host name: it may resolve beyond loopback
+        loopback = False
+    if loopback or token or tls or insecure:
+        return None
+    return (f"--host {host} is reachable beyond this machine, and with neither --token nor --tls-cert/--tls-key "
+            "anyone who can reach it may read and write the archive: give a token or TLS, or --insecure")
+
+
 class ArchiveServer:
     """A running archive server: gRPC on `host:port` (port 0 picks one), optional token and TLS.
 
-    Of its `max_workers` threads at most `max_streams` (default: half) serve Watch streams.
+    `store`: the store, or a function that opens it, called once the port is bound (so a port in use leaves
+    no files behind). Of its `max_workers` threads at most `max_streams` (default: half) serve Watch streams.
     """
 
-    def __init__(self, store: ArchiveStore, host: str = "127.0.0.1", port: int = 0, token: str | None = None,
-                 tls: tuple[bytes, bytes] | None = None, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
-                 max_workers: int = 16, max_streams: int | None = None):
+    def __init__(self, store: ArchiveStore | Callable[[], ArchiveStore], host: str = "127.0.0.1", port: int = 0,
+                 token: str | None = None, tls: tuple[bytes, bytes] | None = None,
+                 max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES, max_workers: int = 16,
+                 max_streams: int | None = None):
         max_streams = max_workers // 2 if max_streams is None else max_streams
         if not 0 <= max_streams < max_workers:
             raise ValueError(f"max_streams must be in [0, max_workers - 1] = [0, {max_workers - 1}], got {max_streams}")
-        self.service = ArchiveService(store, token, max_message_bytes, max_streams)
+        self.service = ArchiveService(None, token, max_message_bytes, max_streams)  # its store: once bound
         options = [("grpc.max_receive_message_length", max_message_bytes),
                    ("grpc.max_send_message_length", max_message_bytes), ("grpc.so_reuseport", 0)]
         self.server = grpc.server(futures.ThreadPoolExecutor(max_workers=max_workers), options=options,
                                   handlers=self.service.handlers())
         address = f"{host}:{port}"
-        if tls is None:
-            self.port = self.server.add_insecure_port(address)
-        else:
-            cert, key = tls
-            self.port = self.server.add_secure_port(address, grpc.ssl_server_credentials([(key, cert)]))
+        try:
+            if tls is None:
+                self.port = self.server.add_insecure_port(address)
+            else:
+                cert, key = tls
+                self.port = self.server.add_secure_port(address, grpc.ssl_server_credentials([(key, cert)]))
+        except RuntimeError:  # grpc: "Failed to bind"
+            self.port = 0
         if self.port == 0:
-            raise OSError(f"could not bind {address}")
+            raise PortUnavailable(f"could not listen on {address}: the port is in use, or the host is not an "
+                                  "address of this machine")
+        self.service.store = store() if callable(store) else store
         self.address = f"{host}:{self.port}"
         self.server.start()
 

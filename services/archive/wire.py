@@ -6,7 +6,8 @@ Every decoding error is a `WireError` naming the field, which the server answers
 from __future__ import annotations
 
 import math
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import msgpack
 import numpy as np
@@ -33,7 +34,7 @@ def decode(data: bytes, method: str) -> Message:
     """Parse a request body into a `Message` (a map), or raise WireError."""
     try:
         obj = msgpack.unpackb(data, raw=False, strict_map_key=True)
-    except Exception as err:  # msgpack raises several types for malformed input
+    except Exception as err:  # noqa: BLE001 - msgpack raises several types for malformed input
         raise WireError("request", f"malformed msgpack ({type(err).__name__})") from None
     if not isinstance(obj, dict):
         raise WireError("request", f"must be a map, got {type(obj).__name__}")

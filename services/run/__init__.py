@@ -1,1 +1,2 @@
-"""The run application: config and presets, the coordinator (the GAC loop), run sessions, compare, playback."""
+"""The run application: config and presets, the run state and its loops (sync, async, single-policy), run
+sessions, compare, profile, playback."""

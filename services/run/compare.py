@@ -1,14 +1,14 @@
 """`gacqd compare`: statistics of final values, Wilcoxon rank-sum tests and learning curves over replications.
 
-A replication is one run directory (`config.toml` + `metrics.jsonl`, as the coordinator writes them);
+A replication is one run directory (`config.toml` + `metrics.jsonl`, as a run writes them);
 replications are grouped by (preset, task, episode length): runs of one task at different T are different
 problems and are never compared with each other. Runs of one preset whose configs differ elsewhere (a G
 sweep: `learner.num_loops`) are split, each group named by the preset and the keys that set it apart,
-`pga-me-td3 (learner.num_loops=500)`; the seed, budget and checkpoint keys never split a group. As in Lim, Flageat and Cully, *Understanding the Synergies
-between Quality-Diversity and Deep Reinforcement Learning*: medians and interquartile ranges over seeds,
-and Wilcoxon rank-sum tests on the final values with a Bonferroni correction; and its variation-utility
-table (the share of each operator's offspring that entered the archive, from the rows' `offspring_ORIGIN`
-and `added_ORIGIN`).
+`pga-me-td3 (learner.num_loops=500)`; the seed, budget and checkpoint keys never split a group. As in Lim,
+Flageat and Cully, *Understanding the Synergies between Quality-Diversity and Deep Reinforcement Learning*:
+medians and interquartile ranges over seeds, and Wilcoxon rank-sum tests on the final values with a
+Bonferroni correction; and its variation-utility table (the share of each operator's offspring that entered
+the archive, from the rows' `offspring_ORIGIN` and `added_ORIGIN`).
 """
 
 from __future__ import annotations
@@ -27,12 +27,12 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import stats
 
-DEFAULT_METRICS = ("qd_score", "coverage", "max_fitness")
+from services.run import metrics as M
+
+DEFAULT_METRICS = M.CURVES
 UTILITY_ORIGINS = ("ga", "pg", "actor")  # the variation operators whose offspring the utility table counts
-X_AXES = ("evaluations", "time")  # the curves' two x axes
+X_AXES = (M.EVALUATIONS, M.TIME)  # the curves' two x axes
 GRID_POINTS = 200
-_REQUIRED = ("generation", "evaluations", "time")  # numbers on every line
-_NULLABLE = ("qd_score", "coverage", "max_fitness", "mean_fitness")  # numbers or null on every line
 
 Setting = tuple[str, int]  # (task, episode length T): the problem a run solves
 Groups = dict[tuple[str, Setting], list["Run"]]  # (group name, setting) -> replications
@@ -127,13 +127,13 @@ def _read_metrics(file: str) -> dict[str, np.ndarray]:
             raise ValueError(f"{where}: not valid JSON ({err.msg} at column {err.colno})") from None
         if not isinstance(record, dict):
             raise ValueError(f"{where}: expected a JSON object, got {type(record).__name__}")
-        for key in _REQUIRED + _NULLABLE:
+        for key in M.REQUIRED + M.NULLABLE:
             if key not in record:
                 raise ValueError(f"{where}: missing key {key!r}")
             value = record[key]
-            if key in _REQUIRED and not (_is_number(value) and math.isfinite(value)):
+            if key in M.REQUIRED and not (_is_number(value) and math.isfinite(value)):
                 raise ValueError(f"{where}: {key!r} must be a finite number, got {value!r}")
-            if key in _NULLABLE and not (value is None or _is_number(value)):
+            if key in M.NULLABLE and not (value is None or _is_number(value)):
                 raise ValueError(f"{where}: {key!r} must be a number or null, got {value!r}")
         records.append(record)
         numbers.append(number)
@@ -142,7 +142,7 @@ def _read_metrics(file: str) -> dict[str, np.ndarray]:
     keys = [k for k in dict.fromkeys(k for r in records for k in r)  # unknown non-numeric keys are dropped
             if all(r.get(k) is None or _is_number(r[k]) for r in records)]
     rows = {k: np.array([np.nan if r.get(k) is None else r[k] for r in records], dtype=float) for k in keys}
-    for key, strictly in (("generation", True), ("evaluations", False), ("time", False)):
+    for key, strictly in ((M.GENERATION, True), (M.EVALUATIONS, False), (M.TIME, False)):
         steps = np.diff(rows[key])
         bad = np.flatnonzero(steps <= 0 if strictly else steps < 0)
         if len(bad):
@@ -207,7 +207,7 @@ def summary(groups: Groups, metrics: Sequence[str] = DEFAULT_METRICS) -> list[di
                              "n": len(runs),
                              "seeds": [run.seed for run in runs], "median": float(np.median(finals)),
                              "q1": float(q1), "q3": float(q3),
-                             "evaluations_median": float(np.median(_finals(runs, "evaluations")))})
+                             "evaluations_median": float(np.median(_finals(runs, M.EVALUATIONS)))})
     return rows
 
 
@@ -242,11 +242,11 @@ def variation_utility(groups: Groups) -> list[dict]:
     for (task, episode_length), members in _by_setting(groups).items():
         for preset, runs in members:
             for origin in UTILITY_ORIGINS:
-                offspring = np.array([np.nansum(run.rows.get(f"offspring_{origin}", np.zeros(1))[1:]) for run in runs])
+                offspring = np.array([np.nansum(run.rows.get(M.offspring(origin), np.zeros(1))[1:]) for run in runs])
                 if not offspring.any():
                     continue
-                added = np.array([np.nansum(run.rows.get(f"added_{origin}", np.zeros(1))[1:]) for run in runs])
-                generations = np.array([max(len(run.rows["generation"]) - 1, 1) for run in runs])
+                added = np.array([np.nansum(run.rows.get(M.added(origin), np.zeros(1))[1:]) for run in runs])
+                generations = np.array([max(len(run.rows[M.GENERATION]) - 1, 1) for run in runs])
                 share = np.where(offspring > 0, 100 * added / np.maximum(offspring, 1), np.nan)
                 per_generation = added / generations
                 rows.append({"task": task, "episode_length": episode_length, "preset": preset, "origin": origin,
@@ -290,9 +290,9 @@ def plot_curves(groups: Groups, out_dir: str, metrics: Sequence[str] = DEFAULT_M
                     grid, median, q1, q3 = curve(runs, metric, x)
                     ax.plot(grid, median, color=color, label=f"{preset} (n={len(runs)})")
                     ax.fill_between(grid, q1, q3, color=color, alpha=0.25, linewidth=0)
-            axes[0].set_xlabel("evaluations")
+            axes[0].set_xlabel(M.EVALUATIONS)
             axes[1].set_xlabel("wall-clock time (s)")
-            axes[0].set_ylabel(metric + (" (%)" if metric == "coverage" else ""))
+            axes[0].set_ylabel(metric + (" (%)" if metric == M.COVERAGE else ""))
             axes[0].legend(fontsize="small")
             for ax in axes:
                 ax.set_xlim(left=0)
@@ -327,12 +327,14 @@ def format_table(summary_rows: list[dict], test_rows: list[dict], utility_rows: 
     """The summary, the tests and the variation utility as plain fixed-width tables for a terminal."""
     text = "Final values over seeds (median, quartiles; evaluations: median final count)\n" + _fixed_width(
         ["task", "T", "metric", "preset", "n", "median", "q1", "q3", "evaluations"],
-        [[r["task"], str(r["episode_length"]), r["metric"], r["preset"], str(r["n"]), _number(r["median"], ".2f"), _number(r["q1"], ".2f"),
+        [[r["task"], str(r["episode_length"]), r["metric"], r["preset"], str(r["n"]), _number(r["median"], ".2f"),
+          _number(r["q1"], ".2f"),
           _number(r["q3"], ".2f"), _number(r["evaluations_median"], ".0f")] for r in summary_rows], 4)
     if test_rows:
         text += ("\n\nWilcoxon rank-sum tests on final values (z > 0: a higher; p_bonf = p x pairs of the task)\n"
                  + _fixed_width(["task", "T", "metric", "a", "b", "n_a", "n_b", "z", "p", "p_bonf"],
-                                [[r["task"], str(r["episode_length"]), r["metric"], r["a"], r["b"], str(r["n_a"]), str(r["n_b"]),
+                                [[r["task"], str(r["episode_length"]), r["metric"], r["a"], r["b"], str(r["n_a"]),
+                                  str(r["n_b"]),
                                   _number(r["statistic"], "+.3f"), _number(r["p"], ".3g"),
                                   _number(r["p_bonferroni"], ".3g")] for r in test_rows], 5))
     if utility_rows:
@@ -378,7 +380,7 @@ def compare(run_dirs: Sequence[str | os.PathLike], out_dir: str,
 def command(args: argparse.Namespace) -> int:
     """`gacqd compare` (its arguments: services.cli); returns the exit code."""
     try:
-        result = compare(args.run_dirs, args.out, args.metrics)
+        result = compare(args.run_dirs, args.out, args.metrics or DEFAULT_METRICS)
     except (ValueError, OSError) as err:
         print(f"gacqd compare: {err}", file=sys.stderr)
         return 1

@@ -21,6 +21,7 @@ import types
 import typing
 from typing import Any, Literal
 
+from evaluators.task_specs import TASKS
 from learner.gac import LearnerConfig
 from learner.single_policy import SinglePolicyConfig
 
@@ -53,6 +54,8 @@ class TaskConfig:
     start: Literal["fixed", "random"] = "fixed"
 
     def __post_init__(self) -> None:
+        if self.name not in TASKS:
+            raise ValueError(f"name must be one of {list(TASKS)}, got {self.name!r}")
         if self.episode_length < 1:
             raise ValueError(f"episode_length must be >= 1, got {self.episode_length}")
 
@@ -82,7 +85,7 @@ class VariationConfig:
 class EvaluationConfig:
     num_workers: int = 1  # evaluator actors; a generation's batch is split over them
     stochastic: bool = True  # Gaussian-head (SAC, DroQ) policies sample actions, as in the paper
-    gpus_per_worker: float = -1.0  # -1: placed automatically (see services.run.coordinator.placement)
+    gpus_per_worker: float = -1.0  # -1: placed automatically (see services.run.session.placement)
     placement: Literal["spread", "pack"] = "spread"  # evaluator workers over a cluster's nodes
     # the async pipeline's streaming evaluators (evaluators.streaming):
     slots: int = 1024  # N: episode slots per worker, advanced together
@@ -219,7 +222,8 @@ def _set(obj, path: list[str], text: str, key: str):
     current = getattr(obj, name)
     if len(path) == 1:
         if dataclasses.is_dataclass(current):
-            raise ConfigError(f"{key!r} is a section; set one of its fields, e.g. {key}.{dataclasses.fields(current)[0].name}")
+            example = dataclasses.fields(current)[0].name
+            raise ConfigError(f"{key!r} is a section; set one of its fields, e.g. {key}.{example}")
         hint = typing.get_type_hints(type(obj))[name]
         parsed = parse_value(text)
         value = coerce(text if hint is str and not isinstance(parsed, str) else parsed, hint, key)  # grid=10: "10"
@@ -229,8 +233,17 @@ def _set(obj, path: list[str], text: str, key: str):
         value = _set(current, path[1:], text, key)
     try:
         return dataclasses.replace(obj, **{name: value})
+    except ConfigError:
+        raise
     except (ValueError, TypeError) as error:
-        raise ConfigError(f"{key}: {error}") from None
+        raise ConfigError(_keyed(key, name, str(error))) from None
+
+
+def _keyed(key: str, name: str, message: str) -> str:
+    """A field's own check message under its dotted key: "p_pg must be ..." as "variation.p_pg must be ..."."""
+    if message.startswith(name + " "):
+        return key + message[len(name):]
+    return f"{key}: {message}"
 
 
 def coerce(value: Any, hint: Any, key: str) -> Any:
@@ -292,20 +305,45 @@ def from_dict(cls, data: dict, prefix: str = ""):
         raise ConfigError(f"{prefix.rstrip('.') or cls.__name__}: {error}") from None
 
 
-def to_dict(config) -> dict:
-    """Nested dicts of the config's fields (None fields left out, as TOML has no null)."""
+def to_dict(config, skip: frozenset[str] = frozenset(), prefix: str = "") -> dict:
+    """Nested dicts of the config's fields (None fields left out, as TOML has no null; so are the dotted keys
+    and sections in `skip` that hold their defaults)."""
     out = {}
     for f in dataclasses.fields(config):
-        value = getattr(config, f.name)
+        key, value = prefix + f.name, getattr(config, f.name)
+        if key in skip and value == (f.default if f.default is not dataclasses.MISSING else f.default_factory()):
+            continue
         if dataclasses.is_dataclass(value):
-            out[f.name] = to_dict(value)
+            out[f.name] = to_dict(value, skip, key + ".")
         elif value is not None:
             out[f.name] = list(value) if isinstance(value, tuple) else value
     return out
 
 
+def unused_keys(config: RunConfig) -> frozenset[str]:
+    """The keys and sections a run of `config` never reads (another algorithm's, mode's or pipeline's): its
+    TOML leaves them out where they hold their defaults."""
+    ac = "learner.actor_critic."
+    unused = {"td3": {ac + "alpha_init", ac + "alpha_lr", ac + "dropout"},
+              "sac": {ac + "policy_noise", ac + "noise_clip", ac + "dropout"},
+              "droq": {ac + "policy_noise", ac + "noise_clip"}}[config.learner.actor_critic.algorithm]
+    if config.mode == "single-policy":
+        unused |= {"variation", "learner.num_loops", "learner.critic_steps", "learner.actor_steps", "learner.pg_steps",
+                   "learner.pg_lr"}
+    else:
+        unused.add("single_policy")
+        if not config.needs_learner:
+            unused.add("learner")
+    if config.pipeline == "sync":
+        unused |= {"evaluation.slots", "evaluation.chunk_steps", "evaluation.chunks_per_poll"}
+    if config.policy_spec.head != "gaussian":
+        unused.add("evaluation.stochastic")
+    return frozenset(unused)
+
+
 def to_toml(config) -> str:
-    """The config as TOML: scalars first, then one table per section."""
+    """The config as TOML: scalars first, then one table per section; a `RunConfig` without its unused keys
+    (reading it back gives the same config: they keep their defaults)."""
     def scalar(v) -> str:
         if isinstance(v, bool):
             return "true" if v else "false"
@@ -327,7 +365,8 @@ def to_toml(config) -> str:
                 lines += ([""] if lines else []) + sub
         return lines
 
-    return "\n".join(table(to_dict(config), "")) + "\n"
+    skip = unused_keys(config) if isinstance(config, RunConfig) else frozenset()
+    return "\n".join(table(to_dict(config, skip), "")) + "\n"
 
 
 def load_toml(path: str) -> RunConfig:

@@ -2,13 +2,13 @@
 
 Each row has the generation's wall-clock seconds (`time_generation`) and its phases' (`time_select`,
 `time_vary`, `time_train`, `time_evaluate`, `time_insert`, `time_learn`, `time_checkpoint`); what the phases
-do not cover is the coordinator's own bookkeeping.
+do not cover is the driver's own bookkeeping.
 
 `sync`: the phases run one after another, so each service idles while the others work: the evaluators
 outside `evaluate`, the learner outside `vary` and `learn` (single-policy: outside `train`). Offspring are
 made from the archive and learner of their own generation, so their staleness is 0.
 
-`async`: the services work at once, and a phase is the time the coordinator waited for it (`evaluate`: for
+`async`: the services work at once, and a phase is the time the driver waited for it (`evaluate`: for
 the workers' chunks, `vary`: for PG offspring, `learn`: for a learner that fell behind). What the services
 did comes from the rows' own counts: the evaluators' slot occupancy (steps of episodes over slot-steps
 advanced), the learner's busy share (train() seconds over wall-clock), and the staleness of every inserted
@@ -23,7 +23,7 @@ import sys
 
 import numpy as np
 
-PHASES = ("select", "vary", "train", "evaluate", "insert", "learn", "checkpoint")
+from services.run import metrics as M
 
 
 def profile(rows: list[dict], pipeline: str = "sync") -> dict:
@@ -33,19 +33,20 @@ def profile(rows: list[dict], pipeline: str = "sync") -> dict:
         raise ValueError(f"pipeline must be 'sync' or 'async', got {pipeline!r}")
     if not rows:
         raise ValueError("the run has no metrics rows yet: no generation has finished")
-    total = float(sum(r["time_generation"] for r in rows))
+    total = float(sum(r[M.TIME_GENERATION] for r in rows))
     phases = {}
-    for phase in PHASES:
-        seconds = [r[f"time_{phase}"] for r in rows if f"time_{phase}" in r]
+    for phase in M.PHASES:
+        seconds = [r[M.phase(phase)] for r in rows if M.phase(phase) in r]
         if seconds:
             phases[phase] = {"seconds": float(np.sum(seconds)), "share": float(np.sum(seconds)) / total,
                              "median_per_generation": float(np.median(seconds))}
     covered = sum(p["seconds"] for p in phases.values())
     phases["other"] = {"seconds": total - covered, "share": (total - covered) / total,
-                       "median_per_generation": float(np.median([r["time_generation"] - sum(
-                           r.get(f"time_{p}", 0.0) for p in PHASES) for r in rows]))}
-    result = {"pipeline": pipeline, "generations": len(rows), "evaluations": rows[-1]["evaluations"],
-              "seconds": total, "evaluations_per_s": rows[-1]["evaluations"] / total, "phases": phases}
+                       "median_per_generation": float(np.median([r[M.TIME_GENERATION] - sum(
+                           r.get(M.phase(p), 0.0) for p in M.PHASES) for r in rows]))}
+    evaluations = rows[-1][M.EVALUATIONS]
+    result = {"pipeline": pipeline, "generations": len(rows), "evaluations": evaluations,
+              "seconds": total, "evaluations_per_s": evaluations / total, "phases": phases}
     if pipeline == "sync":
         busy = {"evaluators": ("evaluate",), "learner": ("vary", "learn", "train")}
         result["idle_share"] = {name: 1.0 - sum(phases.get(p, {"share": 0.0})["share"] for p in parts)
@@ -53,12 +54,13 @@ def profile(rows: list[dict], pipeline: str = "sync") -> dict:
         # made from the generation's own archive and learner
         result["staleness"] = {"archive": {"p50": 0.0, "max": 0.0}, "learner": {"p50": 0.0, "max": 0.0}}
         return result
-    env_steps = sum(r["env_steps"] for r in rows)
-    slot_steps = sum(r["env_steps"] / r["slot_occupancy"] for r in rows if r.get("slot_occupancy"))
-    learner_seconds = sum(r["learner_busy"] * r["time_generation"] for r in rows if r.get("learner_busy") is not None)
+    env_steps = sum(r[M.ENV_STEPS] for r in rows)
+    slot_steps = sum(r[M.ENV_STEPS] / r[M.SLOT_OCCUPANCY] for r in rows if r.get(M.SLOT_OCCUPANCY))
+    learner_seconds = sum(r[M.LEARNER_BUSY] * r[M.TIME_GENERATION] for r in rows if r.get(M.LEARNER_BUSY) is not None)
     result["idle_share"] = {"evaluator_slots": 1.0 - env_steps / slot_steps if slot_steps else 1.0,
                             "learner": 1.0 - learner_seconds / total}
-    result["staleness"] = {part: staleness(rows, f"staleness_{part}") for part in ("archive", "learner")}
+    result["staleness"] = {part: staleness(rows, key) for part, key in (("archive", M.STALENESS_ARCHIVE),
+                                                                        ("learner", M.STALENESS_LEARNER))}
     return result
 
 
@@ -89,7 +91,7 @@ def format_profile(result: dict) -> str:
 
 def command(args: argparse.Namespace) -> int:
     """`gacqd profile` (its arguments: services.cli); returns the exit code."""
-    from services.run.coordinator import RunDirectory
+    from services.run.run_dir import RunDirectory
 
     try:
         run = RunDirectory(args.run_dir)

@@ -9,6 +9,9 @@ environment, so the actors' modules need no cache code of their own.
 
 from __future__ import annotations
 
+import contextlib
+import functools
+import logging
 import os
 import sys
 
@@ -59,9 +62,32 @@ def start_local_ray(num_cpus: int | None = None, num_gpus: int | None = None, lo
     ray_constants.ENABLE_RAY_CLUSTER = False
     if ray.is_initialized():  # e.g. a test session's Ray, or a caller that started its own
         return
-    ray.init(address="local", num_cpus=num_cpus, num_gpus=num_gpus, include_dashboard=False,
-             log_to_driver=log_to_driver, configure_logging=True, logging_level="warning",
-             runtime_env=_job_runtime_env())
+    with _daemons_in_their_own_session():
+        ray.init(address="local", num_cpus=num_cpus, num_gpus=num_gpus, include_dashboard=False,
+                 log_to_driver=log_to_driver, configure_logging=True, logging_level="warning",
+                 runtime_env=_job_runtime_env())
+
+
+@contextlib.contextmanager
+def _daemons_in_their_own_session():
+    """Start Ray's processes (its GCS server and raylet, and so the workers the raylet starts) in sessions of
+    their own. A signal to the run's process group (`timeout`, Slurm, a container stop) then reaches the driver
+    alone, which checkpoints through them and stops them; they still end with the driver (Ray's kernel fate
+    sharing). Ray starts them through `ray._private.services.ConsolePopen`, a Popen: it is given
+    `start_new_session` while `ray.init` runs (with Ray 2.61; another Ray without it is started as it is)."""
+    from ray._private import services
+
+    popen = getattr(services, "ConsolePopen", None)
+    if popen is None:
+        logging.getLogger("gacqd.run").warning("this Ray has no ConsolePopen: its processes share the run's process "
+                                               "group, and a SIGTERM to the group stops them before a checkpoint")
+        yield
+        return
+    services.ConsolePopen = functools.partial(popen, start_new_session=True)
+    try:
+        yield
+    finally:
+        services.ConsolePopen = popen
 
 
 def connect_ray(address: str, log_to_driver: bool = True) -> None:

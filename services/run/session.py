@@ -1,4 +1,4 @@
-"""`gacqd run` / `gacqd resume`: start or join the services, run the coordinator, show progress, plot.
+"""`gacqd run` / `gacqd resume`: start or join the services, run the config's loop, show progress, plot.
 
 With no addresses everything is local: an embedded Ray (loopback only) and an archive server on
 127.0.0.1 serving the run directory's own durable archive. `--address` joins a Ray cluster and
@@ -10,6 +10,7 @@ from __future__ import annotations
 import collections
 import contextlib
 import logging
+import math
 import os
 import signal
 import statistics
@@ -18,8 +19,11 @@ import threading
 import time
 from typing import TextIO
 
+from services.run import metrics as M
 from services.run.config import RunConfig
-from services.run.coordinator import Coordinator, RunDirectory, eta_seconds, placement, start_key
+from services.run.pipelines import Loop, loop_class
+from services.run.run_dir import RunDirectory
+from services.run.state import RunState, budget_reached, eta_seconds, generations_planned, start_key
 
 log = logging.getLogger("gacqd.run")
 ARCHIVE_RECONNECT_S = 120.0  # how long a run waits for a remote archive service that stopped answering
@@ -42,17 +46,19 @@ class Progress:
         self.live = stream.isatty() and not quiet
         self.recent: collections.deque[float] = collections.deque(maxlen=10)
         self.seen = 0
+        planned = generations_planned(config)
+        self.of = f"/{planned:,}" if planned else ""
 
     def __call__(self, row: dict) -> None:
         self.seen += 1
         if self.seen > 1:
-            self.recent.append(row["time_generation"])
+            self.recent.append(row[M.TIME_GENERATION])
         eta = eta_seconds(self.config, row, statistics.median(self.recent)) if self.recent else None
-        best = row["max_fitness"]
-        text = (f"gen {row['generation']:>5}  evals {row['evaluations']:>9,}  QD {row['qd_score']:>12,.1f}  "
-                f"cov {row['coverage']:5.1f}%  max {'-' if best is None else f'{best:9.2f}'}  "
-                f"{row['time_generation']:6.2f} s/gen  {row['env_steps_per_s'] or 0:>9,.0f} env steps/s  "
-                f"ETA {format_seconds(eta)}")
+        best, rate = row[M.MAX_FITNESS], row.get(M.ENV_STEPS_PER_S)
+        done = f"{row[M.GENERATION] + 1:,}{self.of}"
+        text = (f"gen {done:>11}  evals {row[M.EVALUATIONS]:>9,}  QD {row[M.QD_SCORE]:>12,.1f}  "
+                f"cov {row[M.COVERAGE]:5.1f}%  max {'-' if best is None else f'{best:9.2f}'}  "
+                f"{row[M.TIME_GENERATION]:6.2f} s/gen  {rate or 0:>9,.0f} env steps/s  ETA {format_seconds(eta)}")
         if self.live:
             self.stream.write("\r\033[K" + text)
         else:
@@ -74,14 +80,31 @@ def format_seconds(seconds: float | None) -> str:
     return f"{h}h{m:02d}m" if h else f"{m}m{s:02d}s" if m else f"{s}s"
 
 
+def generation_cost(config: RunConfig) -> str:
+    """What one generation computes, in words: evaluations and env steps, and the learner's steps."""
+    c, t, B = config.learner, config.task, config.batch_size
+    words = f"{B} evaluations of up to {t.episode_length:,} steps"
+    if config.mode == "single-policy":
+        updates = B * t.episode_length * config.single_policy.critic_updates_per_transition
+        return (f"{B} environments x {t.episode_length:,} steps of training with {updates:,.0f} critic updates, then "
+                "the greedy actor's evaluation")
+    if config.needs_learner:
+        from services.run.offspring import batch_split
+
+        pg = batch_split(config)["pg"]
+        words += (f"; the learner's train() of G = {c.num_loops:,} loops: {c.num_loops * c.critic_steps:,} critic and "
+                  f"{c.num_loops * c.actor_steps:,} actor steps of {c.batch_size} transitions, and PG variation: "
+                  f"{pg} offspring x {c.pg_steps} steps")
+    return words
+
+
 class Services:
     """The processes one run uses, started (or joined) together and stopped together."""
 
-    def __init__(self, config: RunConfig, run: RunDirectory, address: str | None = None,
+    def __init__(self, config: RunConfig, run: RunDirectory, loop: type[Loop], address: str | None = None,
                  archive: str | None = None, token: str | None = None, tls: bool | str | None = None):
         import ray
 
-        from evaluators.pool import EvaluatorPool
         from evaluators.rollout import EvaluatorConfig, build_evaluator
         from services.archive.client import ArchiveClient
         from services.run.runtime import connect_ray, start_local_ray
@@ -91,15 +114,16 @@ class Services:
             connect_ray(address, log_to_driver=False)
         else:
             start_local_ray(log_to_driver=False)
-        self.server = self.archive = None
-        self.pool = self.learner = self.trainer = None
+        self.server = self.archive = self.pool = self.learner = None
         try:
             if archive:
                 self.archive = ArchiveClient(archive, token=token, tls=tls)
             else:
                 self.server = self._embedded_archive(config, run)
                 self.archive = ArchiveClient(self.server.address)
-            self._check_archive(config)
+            problem = archive_mismatch(self.archive.info(), config)
+            if problem:
+                raise ValueError(f"the archive at {self.archive.address} {problem}")
             if archive:  # once it answered: a restarted service is waited for, its requests retried under their ids
                 self.archive.reconnect_s = ARCHIVE_RECONNECT_S
             cluster_gpus = ray.cluster_resources().get("GPU", 0.0)
@@ -110,22 +134,23 @@ class Services:
             evaluator = EvaluatorConfig(config.task.name, config.task.episode_length, config.policy_spec,
                                         stochastic=config.stochastic_evaluation, start_key=start_key(config))
             local = build_evaluator(evaluator)  # one model load in the driver, shared with the pool
-            policy = local.policy
             # The learner first: placed by Ray's default (the driver's node where it fits, a GPU node when it
             # asks for a GPU), so the evaluators spread over the nodes left
-            if config.mode == "single-policy":
-                self.trainer = self._single_policy_actor(config, learner_gpus)
+            if loop.trainer:
+                self.learner = self._single_policy_trainer(config, learner_gpus)
             elif config.needs_learner:
                 from learner.service import start_learner
 
-                self.learner = start_learner(config.learner, policy.obs_size, policy.action_size, config.seed,
-                                             learner_gpus)
-            if config.pipeline == "async":
+                self.learner = start_learner(config.learner, local.policy.obs_size, local.policy.action_size,
+                                             config.seed, learner_gpus)
+            if loop.streaming:
                 from evaluators.stream_pool import StreamingPool
 
                 self.pool = StreamingPool(evaluator, e.num_workers, e.slots, e.chunk_steps, worker_gpus,
                                           placement=e.placement, local=local)
             else:
+                from evaluators.pool import EvaluatorPool
+
                 self.pool = EvaluatorPool(evaluator, e.num_workers, worker_gpus, placement=e.placement, local=local)
             log.info("placement: learner %.2f GPU, %d evaluator workers x %.2f GPU (cluster: %.1f GPUs, %d nodes)",
                      learner_gpus, e.num_workers, worker_gpus, cluster_gpus,
@@ -145,13 +170,8 @@ class Services:
 
         return ArchiveServer(open_archive_store(config, run.archive), host="127.0.0.1", port=0)
 
-    def _check_archive(self, config: RunConfig) -> None:
-        problem = archive_mismatch(self.archive.info(), config)
-        if problem:
-            raise ValueError(f"the archive at {self.archive.address} {problem}")
-
     @staticmethod
-    def _single_policy_actor(config: RunConfig, num_gpus: float):
+    def _single_policy_trainer(config: RunConfig, num_gpus: float):
         import ray
 
         from services.run.single_policy_service import SinglePolicyService
@@ -168,9 +188,8 @@ class Services:
 
         if self.pool is not None:
             self.pool.shutdown()
-        for actor in (self.learner, self.trainer):
-            if actor is not None:
-                ray.kill(actor)
+        if self.learner is not None:
+            ray.kill(self.learner)
         if self.archive is not None:
             self.archive.close()
         if self.server is not None:
@@ -179,9 +198,21 @@ class Services:
             ray.shutdown()
 
 
-def open_archive_store(config: RunConfig, directory: str):
+def placement(cluster_gpus: float, num_workers: int) -> tuple[float, float]:
+    """(learner GPUs, GPUs per evaluator worker): share one GPU half and half; with several GPUs the
+    learner takes GPU 0 and the workers share the others (whole GPUs each where there are enough)."""
+    if cluster_gpus <= 0:
+        return 0.0, 0.0
+    if cluster_gpus < 2:
+        return cluster_gpus / 2, cluster_gpus / 2 / num_workers
+    per_worker = (cluster_gpus - 1) / num_workers
+    return 1.0, float(math.floor(per_worker)) if per_worker >= 1 else per_worker
+
+
+def open_archive_store(config: RunConfig, directory: str, check: bool = True):
     """The durable archive for `config` in `directory`: recovered if it holds one (which must suit the
-    config), else created with the config's tessellation, task, episode length and policy definition."""
+    config, unless not `check`), else created with the config's tessellation, task, episode length, policy
+    definition, action sampling and start key."""
     from archive_store.store import ArchiveStore
     from archive_store.tessellation import parse_tessellation
     from evaluators.tasks import make_task
@@ -189,7 +220,7 @@ def open_archive_store(config: RunConfig, directory: str):
 
     if ArchiveStore.exists(directory):
         store = ArchiveStore(directory)
-        problem = archive_mismatch(store.info, config)
+        problem = archive_mismatch(store.info, config) if check else None
         if problem:
             store.close()
             raise ValueError(f"the archive in {directory} {problem}")
@@ -215,73 +246,92 @@ def archive_mismatch(info: dict, config: RunConfig) -> str | None:
     return None
 
 
+def resume_problem(run: RunDirectory, config: RunConfig) -> str | None:
+    """Why resuming `run` with `config` would do nothing (its budget is used up), or None; read from its
+    files alone, before any service starts."""
+    rows = run.rows()
+    if not rows:
+        return None
+    last = rows[-1]
+    reason = budget_reached(config, last[M.GENERATION] + 1, last[M.EVALUATIONS], last[M.TIME])
+    if reason is None:
+        return None
+    return (f"{run.path} has finished: {reason} is reached ({last[M.GENERATION] + 1:,} generations, "
+            f"{last[M.EVALUATIONS]:,} evaluations). Give a larger budget to go on: gacqd resume {run.path} "
+            "--generations N (or --evaluations N, --time-limit T)")
+
+
 def execute(config: RunConfig, run_dir: str, resume: bool = False, address: str | None = None,
             archive: str | None = None, token: str | None = None, quiet: bool = False,
             tls: bool | str | None = None) -> dict:
-    """Run (or resume) to the budget; returns a summary with the paths of the results."""
+    """Run (or resume) to the budget; returns a summary with the paths of the results. A new run that fails
+    to start (its services, its compilation) leaves no run directory behind."""
     import jax
 
-    # The coordinator's own JAX work (keys, random genotypes) is tiny: keep it off the GPUs the actors share.
+    # The driver's own JAX work (keys, random genotypes) is tiny: keep it off the GPUs the actors share.
     jax.config.update("jax_platforms", "cpu")
     run = RunDirectory(run_dir)
     info = run.open()[1] if resume else run.create(config)
-    services = Services(config, run, address, archive, token, tls)
-    progress = Progress(config, quiet)
+    loop_cls = loop_class(config)
+    started = False
     try:
-        coordinator = Coordinator(config, run, info, services.archive, services.pool, services.learner,
-                                  services.trainer, on_generation=progress)
-        if resume:
-            start = coordinator.restore()
-            log.info("resuming %s at generation %d (%d evaluations)", run.path, start, coordinator.evaluations)
+        services = Services(config, run, loop_cls, address, archive, token, tls)
         try:
+            progress = Progress(config, quiet)
+            state = RunState(config, run, info, services.archive, services.learner, on_generation=progress)
+            if resume:
+                start = state.restore()
+                log.info("resuming %s at generation %d (%d evaluations)", run.path, start, state.evaluations)
+            loop = loop_cls(state, services.pool, services.learner)
             with _sigterm_as_interrupt():
-                compile_ahead(coordinator, config)
-                reason = coordinator.loop()
-        except KeyboardInterrupt:
-            coordinator.checkpoint()
+                compile_ahead(loop, config, services.learner is not None)
+                started = True
+                try:
+                    reason = loop.run()
+                except KeyboardInterrupt:
+                    state.checkpoint()
+                    progress.close()
+                    print(f"interrupted: checkpoint of generation {state.generation:,} written "
+                          f"({state.evaluations:,} evaluations); continue with `gacqd resume {run.path}`")
+                    raise
             progress.close()
-            print(f"interrupted: checkpoint written; continue with `gacqd resume {run.path}`")
-            raise
-        progress.close()
-        try:
-            plots = write_plots(run, config, services.archive)
-        except ImportError as err:  # a partial install; `gacqd compare RUN_DIR` can draw them later
-            log.warning("plots skipped: %s", err)
-            plots = []
-    finally:
-        services.close()
+            try:
+                plots = write_plots(run, config, services.archive)
+            except ImportError as err:  # a partial install; `gacqd compare RUN_DIR` can draw them later
+                log.warning("plots skipped: %s", err)
+                plots = []
+        finally:
+            services.close()
+    except BaseException:
+        if not started and not resume:
+            run.remove_created()
+        raise
     last = run.rows()[-1]
-    return {"run_dir": run.path, "stopped_by": reason, "generations": coordinator.generation,
-            "evaluations": coordinator.evaluations, "qd_score": last["qd_score"], "coverage": last["coverage"],
-            "max_fitness": last["max_fitness"], "metrics": run.metrics_csv, "plots": plots}
+    return {"run_dir": run.path, "stopped_by": reason, "generations": state.generation,
+            "evaluations": state.evaluations, **{k: last[k] for k in M.CURVES}, "metrics": run.metrics_csv,
+            "plots": plots}
 
 
-def compile_ahead(coordinator: Coordinator, config: RunConfig) -> None:
-    """Compile a generation's programs before the first one, saying what compiles and where it is cached."""
-    t, b = config.task, config.batch_size
-    if config.mode == "single-policy":
-        what = (f"the trainer ({b} {t.name} environments x {t.episode_length} steps with their updates) and "
-                f"the greedy actor's rollout")
-    elif config.pipeline == "async":
-        e = config.evaluation
-        what = (f"the {t.name} streaming chunk ({e.slots} slots x {e.chunk_steps} steps, episodes of "
-                f"{t.episode_length})")
-        what += " and the learner's train() and vary()" if coordinator.learner is not None else ""
-    else:
-        what = f"the {t.name} rollout ({b} policies x {t.episode_length} steps)"
-        what += " and the learner's train() and vary()" if coordinator.learner is not None else ""
+def compile_ahead(loop: Loop, config: RunConfig, with_learner: bool) -> None:
+    """Compile a generation's programs before the first one, saying what compiles and where it is cached,
+    and what a generation will cost."""
+    what = loop.describe(config) + (" and the learner's train() and vary()" if with_learner and not loop.trainer
+                                    else "")
     cache = os.environ.get("JAX_COMPILATION_CACHE_DIR")
     log.info("compiling %s%s", what, f"; cached in {cache}, so later runs of these shapes load them in seconds"
              if cache else " (no persistent compilation cache)")
     start = time.perf_counter()
-    parts = coordinator.compile()
+    parts = loop.compile()
     log.info("compiled in %.1f s (%s)", time.perf_counter() - start,
              ", ".join(f"{name} {seconds:.1f} s" for name, seconds in parts.items()))
+    log.info("each generation: %s", generation_cost(config))
 
 
 @contextlib.contextmanager
 def _sigterm_as_interrupt():
-    """SIGTERM (`ray job stop`, a pod deleted) stops the run like Ctrl-C: checkpoint first."""
+    """SIGTERM (`ray job stop`, `timeout`, Slurm, a container stop) stops the run like Ctrl-C: checkpoint
+    first. The embedded Ray's processes run in a session of their own (`services.run.runtime`), so a SIGTERM
+    to the run's process group leaves them up for that checkpoint."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -303,8 +353,7 @@ def write_plots(run: RunDirectory, config: RunConfig, archive) -> list[str]:
     from services.run.compare import group_runs, load_run, plot_curves
 
     os.makedirs(run.plots, exist_ok=True)
-    paths = plot_curves(group_runs([load_run(run.path)]), run.plots, ("qd_score", "coverage", "max_fitness"))
+    paths = plot_curves(group_runs([load_run(run.path)]), run.plots, M.CURVES)
     path, _ = plot_served_archive(archive, os.path.join(run.plots, "archive.png"),
                                   f"{config.preset} on {config.task.name}")
     return paths + [path]
-

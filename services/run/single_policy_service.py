@@ -19,7 +19,8 @@ from services.run.config import RunConfig
 
 
 class SinglePolicyService:
-    """`train()`, `actor()`, `state()` / `restore(state)`, with the trainer's state on this actor's device."""
+    """`train()`, `actor()`, `state()` / `restore(state)`, `where()`, with the trainer's state on this actor's
+    device."""
 
     def __init__(self, config: RunConfig):
         task = make_task(config.task.name)
@@ -38,7 +39,8 @@ class SinglePolicyService:
         self._state, metrics = self.trainer.run(self._state, num_steps=steps)
         metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
         seconds = time.perf_counter() - start
-        learning_steps = steps if learning_before else max(0, int(self._state.step) - self.config.single_policy.warmup_steps)
+        warmup = self.config.single_policy.warmup_steps
+        learning_steps = steps if learning_before else max(0, int(self._state.step) - warmup)
         self.transitions_added += steps * self.config.batch_size
         return {**{k: v if np.isfinite(v) else None for k, v in metrics.items()},
                 "env_steps": steps * self.config.batch_size, "train_seconds": seconds,
@@ -50,6 +52,14 @@ class SinglePolicyService:
         start = time.perf_counter()
         self.trainer.run.lower(self._state, num_steps=self.config.task.episode_length).compile()
         return time.perf_counter() - start
+
+    def where(self) -> tuple[int, str]:
+        """(process id, Ray node id) of this trainer."""
+        import os
+
+        import ray
+
+        return os.getpid(), ray.get_runtime_context().get_node_id()
 
     def actor(self) -> np.ndarray:
         """The greedy actor's genotype."""

@@ -1,6 +1,6 @@
 """The `async` pipeline: streaming evaluators, a learner that trains beside them, offspring made ahead.
 
-The coordinator's loop, with the services working at the same time instead of in turn:
+The GAC loop with the services working at the same time instead of in turn:
 
     make      while fewer than (slots + B) episodes are queued, running or waiting to be inserted, a batch of
               B offspring: parents selected from the archive as it is, GA here, PG variation and the greedy
@@ -8,7 +8,7 @@ The coordinator's loop, with the services working at the same time instead of in
               actor per learner state, so a batch made before the next train() has one more PG offspring
     evaluate  every worker advances its N slots `chunks_per_poll` chunks per call (evaluators.stream_pool);
               a finished or fallen episode's slot takes the next queued genotype; the next call is sent
-              before the coordinator does its own bookkeeping, so the workers do not wait for it
+              before this loop does its own bookkeeping, so the workers do not wait for it
     insert    every B finished evaluations (in the order they finished) are one insert, request id
               RUN:GENERATION as in `sync`: a block of B evaluations is this pipeline's generation
     learn     transitions go to the learner as the workers return them (object refs, ahead of the train
@@ -38,12 +38,14 @@ import ray
 
 from archive_store.archive import ORIGINS
 from evaluators.rollout import Evaluation, policy_keys
-from services.run.coordinator import Coordinator, Offspring
+from services.run import metrics as M
+from services.run.offspring import Offspring, batch_split, insert_offspring, make_offspring
+from services.run.state import RunState
 
 log = logging.getLogger("gacqd.run")
 
 
-class Episode(NamedTuple):
+class InFlight(NamedTuple):
     """An offspring in the streaming pool, with what is needed to insert it and to know how stale it was."""
 
     genotype: np.ndarray  # [G] float32
@@ -61,21 +63,25 @@ class Making(NamedTuple):
     learner_version: int
 
 
-class AsyncPipeline:
-    """Runs a coordinator's generations as blocks of B streamed evaluations (see the module docstring)."""
+class AsyncLoop:
+    """Runs a run's generations as blocks of B streamed evaluations (see the module docstring), over a
+    streaming pool, the archive service and a learner (None for MAP-Elites)."""
 
-    def __init__(self, coordinator: Coordinator):
-        self.co = coordinator
-        self.config, self.pool, self.learner = coordinator.config, coordinator.pool, coordinator.learner
+    streaming, trainer = True, False  # the services it needs (services.run.pipelines)
+
+    def __init__(self, state: RunState, pool, learner=None):
+        self.state, self.pool, self.learner = state, pool, learner
+        self.config, self.policy = state.config, pool.evaluator.policy
         self.batch_size = self.config.batch_size
         self.chunks = self.config.evaluation.chunks_per_poll
-        self.episodes: dict[int, Episode] = {}  # in the pool, by episode id
-        self.finished: list[tuple[Episode, float, np.ndarray, int]] = []  # to insert, in the order they ended
+        self.episodes: dict[int, InFlight] = {}  # in the pool, by episode id
+        self.finished: list[tuple[InFlight, float, np.ndarray, int]] = []  # to insert, in the order they ended
         self.making: list[Making] = []
         self.next_id = 0
-        self.batches_made = coordinator.generation  # batch 0 (random policies) only for a fresh run
-        self.trains_sent = coordinator.generation  # one per block; the learner's state saw this many
-        self.actor_version = coordinator.generation - 1  # the learner state whose actor was injected last
+        g = state.generation  # a resumed run's (the loop is made once the state is restored)
+        self.batches_made = g  # batch 0 (random policies) only for a fresh run
+        self.trains_sent = g  # one per block; the learner's state saw this many
+        self.actor_version = g - 1  # the learner state whose actor was injected last
         self.trains: list[ray.ObjectRef] = []  # train() calls not yet seen to finish
         self.adds: list[ray.ObjectRef] = []
         self.pending_checkpoint: tuple[dict, ray.ObjectRef | None] | None = None
@@ -84,9 +90,24 @@ class AsyncPipeline:
         self.learner_steps_lost = 0  # critic steps lost with a lost learner since the last block
         self.slot_steps = 0  # slot x steps advanced since the last block (busy or not)
         self.times: collections.Counter[str] = collections.Counter()
-        self.session_start = time.perf_counter()
-        self.block_start = self.session_start
-        self.elapsed_at_start = coordinator.elapsed
+        self.session_start = self.block_start = time.perf_counter()
+        self.elapsed_at_start = state.elapsed
+
+    @staticmethod
+    def describe(config) -> str:
+        """What `compile` compiles."""
+        t, e = config.task, config.evaluation
+        return f"the {t.name} streaming chunk ({e.slots} slots x {e.chunk_steps} steps, episodes of {t.episode_length})"
+
+    def compile(self) -> dict[str, float]:
+        """The streaming chunk on every worker and, concurrently, the learner's train() and vary() of both
+        batch shapes (with and without the greedy actor's slot)."""
+        splits = (batch_split(self.config)["pg"], batch_split(self.config, with_actor=False)["pg"])
+        learner = self.learner.compile.remote(*splits) if self.learner else None
+        seconds = {"rollout": self.pool.compile()}
+        if learner is not None:
+            seconds["learner"] = ray.get(learner)
+        return seconds
 
     # ---- budget -----------------------------------------------------------------------------------
 
@@ -100,7 +121,7 @@ class AsyncPipeline:
         if not caps:
             return B  # time limit only
         in_flight = len(self.episodes) + len(self.finished) + B * len(self.making)
-        return min(caps) - self.co.evaluations - in_flight
+        return min(caps) - self.state.evaluations - in_flight
 
     # ---- making offspring -------------------------------------------------------------------------
 
@@ -110,18 +131,18 @@ class AsyncPipeline:
         while True:
             waiting = len(self.episodes) + len(self.finished) + B * len(self.making)
             fresh = self.batches_made == 0
-            if not fresh and self.co.generation == 0:  # nothing to select from before the first block is in
+            if not fresh and self.state.generation == 0:  # nothing to select from before the first block is in
                 return
             if waiting >= self.pool.capacity + B or self._may_make() < B or self._learner_behind():
                 return
             start = time.perf_counter()
             # One greedy actor per learner state: batches made before the next train() give its slot to PG.
             with_actor = self.actor_version < self.trains_sent
-            offspring = self.co.make_offspring(self.batches_made, with_actor=with_actor)
+            offspring = make_offspring(self.state, self.policy, self.learner, self.batches_made, with_actor=with_actor)
             if with_actor:
                 self.actor_version = self.trains_sent
-            keys = policy_keys(self.co.keys(self.batches_made)[2], B)
-            self.making.append(Making(offspring, keys, self.co.generation, self.trains_sent))
+            keys = policy_keys(self.state.keys(self.batches_made)[2], B)
+            self.making.append(Making(offspring, keys, self.state.generation, self.trains_sent))
             self.batches_made += 1
             self.times["select"] += time.perf_counter() - start
 
@@ -145,7 +166,7 @@ class AsyncPipeline:
     def _learner_lost(self, err: Exception) -> None:
         """The learner's process or node was lost: it is restored from the last checkpoint, and its calls in
         flight are given up (the batches it was making are dropped: they were never evaluations)."""
-        self.learner_steps_lost += self.co.learner_lost(err)
+        self.learner_steps_lost += self.state.learner_lost(err)
         self.making, self.trains, self.adds, self.pending_checkpoint = [], [], [], None
         self.actor_version = -1
 
@@ -172,14 +193,15 @@ class AsyncPipeline:
             origins = [o for o, v in groups.items() for _ in range(len(v))]
             parents = np.concatenate(list(parent_ids.values()))
             for i, genotype, origin, parent, key in zip(ids.tolist(), genotypes, origins, parents, making.keys):
-                self.episodes[i] = Episode(genotype, origin, parent, key, making.archive_generation,
-                                           making.learner_version)
+                self.episodes[i] = InFlight(genotype, origin, parent, key, making.archive_generation,
+                                            making.learner_version)
             self.pool.submit(ids, genotypes, making.keys)
 
     # ---- the loop ---------------------------------------------------------------------------------
 
     def run(self) -> str:
         """Blocks until a budget is reached; returns what stopped the run."""
+        self.session_start = self.block_start = time.perf_counter()
         calls = None
         reason = None
         per_call = self.config.evaluation.chunk_steps * self.chunks * self.pool.num_slots
@@ -201,12 +223,12 @@ class AsyncPipeline:
             calls = self.pool.start(self.chunks) if self.pool.outstanding else None  # the workers go on
             self._write_ready_checkpoint()
             if self.learner is not None and rows:
-                self.adds.append(self.learner.add.remote(rows))
+                self.adds.append(self.learner.add_rows.remote(rows))
             for i, fitness, descriptor, length in zip(*finished):
                 self.finished.append((self.episodes.pop(i), float(fitness), descriptor, int(length)))
             while len(self.finished) >= self.batch_size and reason is None:
                 self._block()
-                reason = self.co.done()
+                reason = self.state.done()
         self._finish()
         return reason
 
@@ -221,11 +243,11 @@ class AsyncPipeline:
             return None
         if self.making or (self._may_make() >= self.batch_size and not behind):
             return None
-        return self.co.done() or f"time limit {self.config.budget.time_limit}"  # budget used, block unfilled
+        return self.state.done() or f"the time limit ({self.config.budget.time_limit})"  # budget used, block unfilled
 
     def _block(self) -> None:
         """The next B finished evaluations: one insert, one train() queued, a metrics row, a checkpoint."""
-        co, B, g = self.co, self.batch_size, self.co.generation
+        state, B, g = self.state, self.batch_size, self.state.generation
         block, self.finished = self.finished[:B], self.finished[B:]
         block.sort(key=lambda e: ORIGINS.index(e[0].origin))  # grouped by origin, in ORIGINS order
         episodes = [e[0] for e in block]
@@ -235,8 +257,7 @@ class AsyncPipeline:
         evaluation = Evaluation(np.array([e[1] for e in block], np.float32), np.stack([e[2] for e in block]),
                                 np.array([e[3] for e in block], np.int32))
         start = time.perf_counter()
-        row = co.insert_batch(g, np.concatenate(list(groups.values())), groups, parent_ids, evaluation,
-                         np.stack([e.key for e in episodes]), None)
+        columns = insert_offspring(state, g, groups, parent_ids, evaluation, np.stack([e.key for e in episodes]), None)
         self.times["insert"] += time.perf_counter() - start
         start = time.perf_counter()
         if self.learner is not None:
@@ -247,40 +268,32 @@ class AsyncPipeline:
             self.trains_sent += 1
             self._learner_behind()  # collects the metrics of trains that finished
         self.times["learn"] += time.perf_counter() - start
-        co.generation += 1
-        co.evaluations += B
-        metrics = co.archive.metrics()
         now = time.perf_counter()
-        seconds = now - self.block_start
-        self.block_start = now
-        co.elapsed += seconds
-        row.update(self._staleness(g, episodes))
-        row.update(co.learner_row(self.learner_metrics) if self.learner_metrics else {})
+        seconds, self.block_start = now - self.block_start, now
         env_steps = int(evaluation.episode_lengths.sum())
-        row.update({"generation": g, "evaluations": co.evaluations, "time": co.elapsed, "time_generation": seconds,
-                    "env_steps": env_steps, "env_steps_per_s": env_steps / seconds if seconds > 0 else None,
-                    "slot_occupancy": env_steps / self.slot_steps if self.slot_steps else None,
-                    "learner_busy": self.learner_seconds / seconds if seconds > 0 else None,
-                    "learner_steps_lost": self.learner_steps_lost,
-                    **{k: metrics[k] for k in ("qd_score", "coverage", "max_fitness", "mean_fitness", "num_elites")},
-                    **{f"time_{phase}": self.times[phase] for phase in
-                       ("select", "vary", "evaluate", "insert", "learn", "checkpoint")}})
+        columns.update(self._staleness(g, episodes))
+        columns.update(M.learner_columns(self.learner_metrics) if self.learner_metrics else {})
+        columns.update({M.ENV_STEPS: env_steps, M.ENV_STEPS_PER_S: M.rate(env_steps, seconds),
+                        M.SLOT_OCCUPANCY: env_steps / self.slot_steps if self.slot_steps else None,
+                        M.LEARNER_BUSY: M.rate(self.learner_seconds, seconds),
+                        M.LEARNER_STEPS_LOST: self.learner_steps_lost})
+        phases = {phase: self.times[phase] for phase in ("select", "vary", "evaluate", "insert", "learn", "checkpoint")}
         self.times.clear()
         self.slot_steps, self.learner_seconds, self.learner_steps_lost = 0, 0.0, 0
-        co.last_row = row
-        if co.generation % self.config.checkpoint.every == 0:
+        every = self.config.checkpoint.every
+        state.close_generation(columns, seconds, phases, checkpoint=False)
+        if state.generation % every == 0:
             # The learner's part comes after this block's train(); one not written by then is replaced.
-            self.pending_checkpoint = co.start_checkpoint()
-        co.run.append_row(row)
-        co.on_generation(row)
+            self.pending_checkpoint = state.start_checkpoint()
 
-    def _staleness(self, g: int, episodes: list[Episode]) -> dict:
+    @staticmethod
+    def _staleness(g: int, episodes: list[InFlight]) -> dict:
         archive = np.array([g - e.archive_generation for e in episodes if e.origin != "init"], np.int64)
         learner = np.array([g - e.learner_version for e in episodes if e.origin in ("pg", "actor")], np.int64)
-        return {"staleness_p50": float(np.median(archive)) if len(archive) else 0.0,
-                "staleness_max": int(archive.max()) if len(archive) else 0,
-                "staleness_archive": np.bincount(archive).tolist() if len(archive) else [],
-                "staleness_learner": np.bincount(learner).tolist() if len(learner) else []}
+        return {M.STALENESS_P50: float(np.median(archive)) if len(archive) else 0.0,
+                M.STALENESS_MAX: int(archive.max()) if len(archive) else 0,
+                M.STALENESS_ARCHIVE: np.bincount(archive).tolist() if len(archive) else [],
+                M.STALENESS_LEARNER: np.bincount(learner).tolist() if len(learner) else []}
 
     def _write_ready_checkpoint(self, wait: bool = False) -> None:
         if self.pending_checkpoint is None:
@@ -291,7 +304,7 @@ class AsyncPipeline:
         start = time.perf_counter()
         if ref is not None and self._from_learner([ref]) is None:
             return  # the learner was lost before it gave this block's state: the next checkpoint will do
-        self.co.write_checkpoint(*self.pending_checkpoint)
+        self.state.write_checkpoint(*self.pending_checkpoint)
         self.pending_checkpoint = None
         self.times["checkpoint"] += time.perf_counter() - start
 
@@ -299,7 +312,7 @@ class AsyncPipeline:
         """The learner's calls done and the run's state checkpointed; unfinished episodes are dropped."""
         if self.learner is not None:
             self._from_learner(self.adds + self.trains)
-        self.pending_checkpoint = self.co.start_checkpoint()
+        self.pending_checkpoint = self.state.start_checkpoint()
         self._write_ready_checkpoint(wait=True)
         dropped = len(self.episodes) + len(self.finished) + self.batch_size * len(self.making)
         if dropped:

@@ -1,4 +1,4 @@
-"""`gacqd replay` on a tiny real archive of genuinely evaluated ant policies (T = 10): choosing the elite,
+"""`gacqd playback` on a tiny real archive of genuinely evaluated ant policies (T = 10): choosing the elite,
 reproducing its stored fitness and descriptor, errors, a real gRPC archive service, the CLI, rendering."""
 
 from __future__ import annotations
@@ -18,8 +18,9 @@ from archive_store.tessellation import Grid
 from evaluators.rollout import EvaluatorConfig, policy_keys
 from services.archive.client import ArchiveClient
 from services.archive.server import ArchiveServer, create_store
-from services.cli import build_parser
+from services.cli import build_parser, main
 from services.run import playback as R
+from services.run import render
 
 T = 10
 B = 6
@@ -37,7 +38,7 @@ def run(tmp_path_factory):
     """A run directory whose archive holds the elites among B policies evaluated in one batch, each under its
     own key, and inserted with that key and slot as the coordinator records them: the elites of the first 3
     in the snapshot, the others' only in the journal."""
-    evaluator = R._evaluator(EvaluatorConfig("ant_uni", episode_length=T))
+    evaluator = R.evaluator(EvaluatorConfig("ant_uni", episode_length=T))
     genotypes = np.asarray(evaluator.policy.init_genotypes(jax.random.PRNGKey(0), B))
     keys = policy_keys(jax.random.PRNGKey(SEED), B)
     slots = np.stack([np.arange(B), np.full(B, B)], axis=1)
@@ -84,16 +85,16 @@ def test_find_elite_best_cell_and_near_pick_the_right_rows(run):
 def test_replay_reproduces_the_stored_fitness_and_descriptor_exactly(run):
     for i in range(len(run["cells"])):  # every elite, from the snapshot and from the journal
         elite = R.find_elite(run["dir"], cell=int(run["cells"][i]))
-        out = R.replay(elite)  # its own key, in its own slot of a batch of 6: bit for bit
+        out = R.play(elite)  # its own key, in its own slot of a batch of 6: bit for bit
         assert (out["key_from"], out["slot"], out["exact"]) == ("archive", list(elite.eval_slot), True)
         assert out["return"] == run["fitness"][i] and out["descriptor"] == run["descriptors"][i].tolist()
         assert out["steps"] == T and not out["terminated"]
-    seeded = R.replay(elite, seed=SEED + 1)  # another key: another initial state, another return
+    seeded = R.play(elite, seed=SEED + 1)  # another key: another initial state, another return
     assert (seeded["key_from"], seeded["exact"], seeded["slot"]) == ("seed", False, [0, 1])
     assert seeded["return"] != run["fitness"][i] and seeded["key"] == R.episode_key(SEED + 1).tolist()
-    assert R.replay(elite, key=R.episode_key(SEED + 1))["return"] == seeded["return"]  # the same key given raw
+    assert R.play(elite, key=R.episode_key(SEED + 1))["return"] == seeded["return"]  # the same key given raw
     with pytest.raises(ValueError, match="Gaussian-head"):
-        R.replay(elite, stochastic=True)
+        R.play(elite, stochastic=True)
 
 
 def test_an_elite_without_its_evaluation_recorded_replays_seed_0(run, tmp_path):
@@ -103,7 +104,7 @@ def test_an_elite_without_its_evaluation_recorded_replays_seed_0(run, tmp_path):
     store.close()
     elite = R.find_elite(str(tmp_path))
     assert elite.eval_key is None and elite.eval_slot is None
-    out = R.replay(elite)
+    out = R.play(elite)
     assert (out["key_from"], out["exact"], out["key"]) == ("seed", False, R.episode_key(0).tolist())
 
 
@@ -127,13 +128,12 @@ def test_bad_choices_get_precise_errors(run, tmp_path):
         R.find_elite(str(tmp_path))
     create_store(str(tmp_path / "archive"), "ant_uni", GRID, episode_length=T).close()
     for kwargs in ({}, {"near": [0.5] * 4}):
-        with pytest.raises(LookupError, match="is empty: no elite to replay"):
+        with pytest.raises(LookupError, match="is empty: no elite to play back"):
             R.find_elite(str(tmp_path), **kwargs)
 
 
 def _cli(argv: list[str], capsys) -> tuple[int, str, str]:
-    args = build_parser().parse_args(["replay", *argv])
-    code = args.func(args)
+    code = main(["playback", *argv])
     out = capsys.readouterr()
     return code, out.out, out.err
 
@@ -159,7 +159,7 @@ def test_through_a_real_archive_service(run, tmp_path, capsys):
                 R.find_elite(client, cell=empty_cell)
             with pytest.raises(ValueError, match="out of range"):
                 R.find_elite(client, cell=10_000)
-            assert R.replay(elite)["return"] == run["fitness"][best]  # the key and slot came over the wire
+            assert R.play(elite)["return"] == run["fitness"][best]  # the key and slot came over the wire
         # a served directory can be read while the server runs (nothing is written to it)
         assert R.find_elite(directory).cell == run["cells"][best]
 
@@ -192,16 +192,16 @@ def test_cli_on_a_run_directory(run, capsys):
     code, _, err = _cli([run["dir"], "--cell", "99999"], capsys)
     assert code == 1 and "out of range" in err
     with pytest.raises(SystemExit):  # argparse: --cell and --best are exclusive, --near needs numbers
-        build_parser().parse_args(["replay", run["dir"], "--cell", "1", "--best"])
+        build_parser().parse_args(["playback", run["dir"], "--cell", "1", "--best"])
     with pytest.raises(SystemExit):
-        build_parser().parse_args(["replay", run["dir"], "--near", "a,b"])
+        build_parser().parse_args(["playback", run["dir"], "--near", "a,b"])
 
 
 def _gl_available() -> bool:
     from evaluators.tasks import make_task
 
     try:
-        R._renderer(make_task("ant_uni").mj_model, 16, 16).close()
+        render._renderer(make_task("ant_uni").mj_model, 16, 16).close()
         return True
     except RuntimeError:
         return False
@@ -210,14 +210,14 @@ def _gl_available() -> bool:
 def test_render_writes_a_gif_of_the_episode(run, tmp_path, capsys):
     elite = R.find_elite(run["dir"], best=True)
     with pytest.raises(ValueError, match=r"\.gif"):
-        R.render(elite, str(tmp_path / "x.mp4"))
+        render.render(elite, str(tmp_path / "x.mp4"))
     code, out, err = _cli([run["dir"], "--seed", str(SEED), "--video", str(tmp_path / "x.mp4"), "--json"], capsys)
     assert code == 1 and ".gif" in err and json.loads(out)["steps"] == T  # the printout still comes
     if not _gl_available():
         pytest.skip("no OpenGL context (EGL/OSMesa) can be created here")
     qpos, ret = R.trajectory(elite, seed=SEED)
-    assert qpos.shape[0] == T + 1 and ret == pytest.approx(R.replay(elite, seed=SEED)["return"], rel=1e-5, abs=1e-4)
-    path = R.render(elite, str(tmp_path / "elite.gif"), seed=SEED, width=160, height=120, fps=20)
+    assert qpos.shape[0] == T + 1 and ret == pytest.approx(R.play(elite, seed=SEED)["return"], rel=1e-5, abs=1e-4)
+    path = render.render(elite, str(tmp_path / "elite.gif"), seed=SEED, width=160, height=120, fps=20)
     with Image.open(path) as gif:
         assert gif.size == (160, 120) and gif.n_frames == T + 1 and gif.info["duration"] == 50
         frames = []
@@ -234,8 +234,9 @@ def test_render_writes_a_gif_of_the_episode(run, tmp_path, capsys):
 def test_render_without_an_opengl_context_says_so(run, tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("MUJOCO_GL", "glfw")  # GLFW cannot make a context without a display
     elite = R.find_elite(run["dir"], best=True)
-    with pytest.raises(RuntimeError, match=r"rendering needs an OpenGL context \(EGL or OSMesa.*printout\) still works"):
-        R.render(elite, str(tmp_path / "elite.gif"), seed=SEED)
+    with pytest.raises(RuntimeError,
+                       match=r"rendering needs an OpenGL context \(EGL or OSMesa.*printout\) still works"):
+        render.render(elite, str(tmp_path / "elite.gif"), seed=SEED)
     assert not os.path.exists(tmp_path / "elite.gif")
     code, out, err = _cli([run["dir"], "--seed", str(SEED), "--video", str(tmp_path / "elite.gif")], capsys)
     assert code == 1 and "rendering needs an OpenGL context" in err and f"steps alive {T} of {T}" in out

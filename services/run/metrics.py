@@ -1,0 +1,63 @@
+"""The columns of a run's metrics rows (`metrics.jsonl`, `metrics.csv`: one row per generation), each named
+here once. The loops' rows are made by `services.run.state.RunState.close_generation`; the readers (the
+progress line, compare, profile) name columns by these constants.
+"""
+
+from __future__ import annotations
+
+from archive_store.archive import ORIGINS
+
+# counters
+GENERATION, EVALUATIONS, TIME = "generation", "evaluations", "time"  # time: wall-clock over every session
+# the archive after the generation (the archive service's Metrics of the same names)
+QD_SCORE, COVERAGE, MAX_FITNESS, MEAN_FITNESS, NUM_ELITES = (
+    "qd_score", "coverage", "max_fitness", "mean_fitness", "num_elites")
+ARCHIVE = (QD_SCORE, COVERAGE, MAX_FITNESS, MEAN_FITNESS, NUM_ELITES)
+CURVES = (QD_SCORE, COVERAGE, MAX_FITNESS)  # what plots and comparisons show unless told otherwise
+# seconds: each phase of the generation, and the whole generation
+PHASES = ("select", "vary", "train", "evaluate", "insert", "learn", "checkpoint")
+TIME_GENERATION = "time_generation"
+# throughput
+ENV_STEPS, ENV_STEPS_PER_S, LEARNER_STEPS_PER_S = "env_steps", "env_steps_per_s", "learner_steps_per_s"
+# the learner's last train()
+CRITIC_LOSS, ACTOR_LOSS, ALPHA, REPLAY_SIZE = "critic_loss", "actor_loss", "alpha", "replay_size"
+LEARNER = (CRITIC_LOSS, ACTOR_LOSS, ALPHA, REPLAY_SIZE)
+TRAIN_RETURN = "train_return"  # single-policy: the mean return of the training episodes
+# async: staleness of the inserted offspring (generations), the services' use, the learner's losses
+STALENESS_P50, STALENESS_MAX = "staleness_p50", "staleness_max"
+STALENESS_ARCHIVE, STALENESS_LEARNER = "staleness_archive", "staleness_learner"  # counts per value (JSON only)
+SLOT_OCCUPANCY, LEARNER_BUSY, LEARNER_STEPS_LOST = "slot_occupancy", "learner_busy", "learner_steps_lost"
+
+
+def phase(name: str) -> str:
+    """The column of a phase's seconds: `time_select`, ..."""
+    return f"time_{name}"
+
+
+def offspring(origin: str) -> str:
+    """The column of the generation's offspring of an origin (init, ga, pg, actor)."""
+    return f"offspring_{origin}"
+
+
+def added(origin: str) -> str:
+    """The column of those offspring the archive added (a new or better elite)."""
+    return f"added_{origin}"
+
+
+COLUMNS = (GENERATION, EVALUATIONS, TIME, *ARCHIVE, *map(offspring, ORIGINS), *map(added, ORIGINS),
+           *map(phase, PHASES), TIME_GENERATION, ENV_STEPS, ENV_STEPS_PER_S, LEARNER_STEPS_PER_S, *LEARNER,
+           TRAIN_RETURN, STALENESS_P50, STALENESS_MAX, SLOT_OCCUPANCY, LEARNER_BUSY, LEARNER_STEPS_LOST)
+REQUIRED = (GENERATION, EVALUATIONS, TIME)  # numbers on every row
+NULLABLE = (QD_SCORE, COVERAGE, MAX_FITNESS, MEAN_FITNESS)  # numbers, or null while the archive is empty
+
+
+def learner_columns(metrics: dict) -> dict:
+    """The columns of a learner's (or single-policy trainer's) `train()` answer that ran."""
+    row = {k: metrics[k] for k in LEARNER if k in metrics}
+    if metrics.get("train_seconds"):
+        row[LEARNER_STEPS_PER_S] = metrics["critic_steps"] / metrics["train_seconds"]
+    return row
+
+
+def rate(count: float, seconds: float) -> float | None:
+    return count / seconds if seconds > 0 else None

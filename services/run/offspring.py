@@ -1,0 +1,116 @@
+"""What both GAC loops do with a batch of offspring: make it (select, vary) and insert it with its origins.
+
+    make      batch 0: B random policies; after it, 2 n_ga + n_pg parents selected from the archive (uniform
+              over filled cells), GA iso+line here, PG variation of n_pg parents and the greedy actor on the
+              learner (its calls run after those sent before them)
+    insert    the whole batch in one request (request id RUN:GENERATION), an origin per row (init, ga, pg,
+              actor), so each addition counts for the operator that made it
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+import numpy as np
+import ray
+
+from archive_store.archive import ORIGINS, Status
+from archive_store.store import RequestIdReused
+from learner.networks import PolicyNetwork
+from services.run import metrics as M
+from services.run.config import RunConfig
+from services.run.state import RunState
+
+log = logging.getLogger("gacqd.run")
+
+
+def batch_split(config: RunConfig, with_actor: bool = True) -> dict[str, int]:
+    """Offspring per origin for one generation (after the first): the actor takes one of the PG slots
+    (`with_actor=False`: a batch made from a learner state whose actor is in an earlier batch already)."""
+    b = config.batch_size
+    n_ga = int(round((1.0 - config.variation.p_pg) * b))
+    n_actor = 1 if config.variation.actor_injection and b - n_ga > 0 and with_actor else 0
+    return {"ga": n_ga, "pg": b - n_ga - n_actor, "actor": n_actor}
+
+
+def ga_iso_line(x: np.ndarray, y: np.ndarray, iso_sigma: float, line_sigma: float,
+                rng: np.random.Generator) -> np.ndarray:
+    """Iso+line variation (Vassiliades & Mouret 2018): x + iso_sigma * N(0, I) + line_sigma * N(0, 1) * (y - x)."""
+    iso = rng.standard_normal(x.shape, np.float32) * iso_sigma
+    line = rng.standard_normal((len(x), 1), np.float32) * line_sigma
+    return (x + iso + line * (y - x)).astype(np.float32)
+
+
+class Offspring:
+    """One batch of offspring by origin, parts of it still being made on the learner (Ray object refs)."""
+
+    def __init__(self, groups: dict[str, Any], parent_ids: dict[str, np.ndarray]):
+        self.groups, self.parent_ids = groups, parent_ids
+
+    @property
+    def pending(self) -> list[ray.ObjectRef]:
+        return [v for v in self.groups.values() if isinstance(v, ray.ObjectRef)]
+
+    def wait(self) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+        """(genotypes by origin, [n, 2] parent ids by origin), in the batch's order: ga, pg, actor."""
+        for origin, value in self.groups.items():
+            if isinstance(value, ray.ObjectRef):
+                genotypes = ray.get(value)
+                self.groups[origin] = genotypes[None] if origin == "actor" else genotypes
+        return self.groups, self.parent_ids
+
+
+def make_offspring(state: RunState, policy: PolicyNetwork, learner, index: int, with_actor: bool = True) -> Offspring:
+    """Batch `index`'s B offspring, from the archive and learner as they are now (see the module docstring)."""
+    c = state.config
+    k_init, k_vary, _ = state.keys(index)
+    if index == 0:
+        return Offspring({"init": np.asarray(policy.init_genotypes(k_init, c.batch_size))},
+                         {"init": np.full((c.batch_size, 2), -1, np.int64)})
+    split = batch_split(c, with_actor)
+    n_ga, n_pg = split["ga"], split["pg"]
+    n_parents = 2 * n_ga + n_pg
+    rng = state.rng(index)
+    selected = state.archive.select(n_parents, seed=int(rng.integers(2**62))) if n_parents else None
+    groups, parent_ids = {}, {}
+    if n_ga:
+        x, y = selected["genotypes"][:n_ga], selected["genotypes"][n_ga:2 * n_ga]
+        groups["ga"] = ga_iso_line(x, y, c.variation.iso_sigma, c.variation.line_sigma, rng)
+        parent_ids["ga"] = np.stack([selected["ids"][:n_ga], selected["ids"][n_ga:2 * n_ga]], axis=1)
+    if n_pg:
+        groups["pg"] = learner.vary.remote(selected["genotypes"][2 * n_ga:], np.asarray(k_vary))
+        parent_ids["pg"] = np.stack([selected["ids"][2 * n_ga:], np.full(n_pg, -1)], axis=1)
+    if split["actor"]:
+        groups["actor"] = learner.actor.remote()
+        parent_ids["actor"] = np.full((1, 2), -1, np.int64)
+    return Offspring(groups, parent_ids)
+
+
+def insert_offspring(state: RunState, g: int, groups: dict, parent_ids: dict, evaluation, keys: np.ndarray,
+                     slots: np.ndarray | None) -> dict:
+    """Generation `g`'s one insert (as QDax adds a whole batch at once): offspring of several operators
+    competing for a cell are decided together, and each addition counts for its own origin. `evaluation` has
+    the batch's fitness and descriptors (in the order of `groups`), `keys` its evaluation keys and `slots` its
+    (slot, batch size), where a playback can repeat them bit for bit (None for streamed episodes). Returns
+    the row's offspring and additions per origin."""
+    genotypes = np.concatenate(list(groups.values())).astype(np.float32)
+    origins = np.concatenate([np.full(len(v), ORIGINS.index(o), np.uint8) for o, v in groups.items()])
+    metadata = {"generation": g, "parents": np.concatenate(list(parent_ids.values())), "eval_key": keys}
+    if slots is not None:
+        metadata["eval_slot"] = slots
+    columns = {M.offspring(origin): int(np.sum(origins == ORIGINS.index(origin))) for origin in groups}
+    request_id = f"{state.run_id}:{g}"
+    try:
+        reply = state.archive.insert(genotypes, evaluation.fitness, evaluation.descriptors, origins,
+                                     request_id=request_id, metadata=metadata)
+    except RequestIdReused:
+        # Resumed after this generation's insert had landed: its re-run selected from an archive that
+        # already held it, so its offspring differ. The archive keeps the first batch (one per generation).
+        log.warning("generation %d had reached the archive before the interruption (request %s): its re-run's "
+                    "offspring are not inserted again, and its additions are not counted", g, request_id)
+        return columns
+    new = reply["status"] <= Status.IMPROVED
+    for origin in groups:
+        columns[M.added(origin)] = int(np.sum(new & (origins == ORIGINS.index(origin))))
+    return columns

@@ -1,0 +1,165 @@
+"""A run directory: the files of one run.
+
+    config.toml          the resolved config (`gacqd resume` reads it back)
+    run.json             run id (it prefixes the archive's request ids), creation time, preset, task
+    metrics.jsonl/.csv   one row per generation (`services.run.metrics`)
+    archive/             the embedded archive's store (snapshot + journal), unless the run used a remote one
+    checkpoints/         checkpoint.msgpack (counters, the last row, the learner's networks and optimizers) and
+                         replay_buffer-G.msgpack (the learner's replay buffer at generation G, every `replay_every`)
+    plots/               curves and the archive picture, written when the run ends
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+import time
+import uuid
+from typing import Any
+
+import jax
+
+from archive_store.journal import atomic_write
+from archive_store.serialization import pack, unpack_trusted
+from services.run.config import RunConfig, load_toml, to_toml
+from services.run.metrics import COLUMNS
+
+CHECKPOINT = "checkpoint.msgpack"
+BUFFER_PREFIX = "replay_buffer-"  # replay_buffer-GENERATION.msgpack: the learner's replay buffer
+
+
+class RunDirectoryError(Exception):
+    """A folder that cannot be used as asked: not a run, already a run, or holding other files."""
+
+
+class RunDirectory:
+    """The files of one run; metrics rows are appended as each generation ends."""
+
+    def __init__(self, path: str):
+        self.path = os.path.abspath(path)
+        self.checkpoints = os.path.join(self.path, "checkpoints")
+        self.plots = os.path.join(self.path, "plots")
+        self.archive = os.path.join(self.path, "archive")
+        self.metrics_jsonl = os.path.join(self.path, "metrics.jsonl")
+        self.metrics_csv = os.path.join(self.path, "metrics.csv")
+        self._created = False  # `create` wrote here ...
+        self._made_root: str | None = None  # ... in this new folder (None: in the path's own, empty, folder)
+
+    @property
+    def is_run(self) -> bool:
+        return os.path.exists(os.path.join(self.path, "config.toml"))
+
+    def create(self, config: RunConfig) -> dict:
+        """Make the run's folders and first files. Refuses a folder that holds a run or any other file."""
+        if self.is_run:
+            raise RunDirectoryError(f"{self.path} already holds a run: resume it with `gacqd resume {self.path}` "
+                                    "or choose another --run-dir")
+        if os.path.isdir(self.path) and os.listdir(self.path):
+            raise RunDirectoryError(f"{self.path} is not empty and holds no run: give a new or empty folder as "
+                                    "--run-dir (a run writes several files and folders there)")
+        if os.path.exists(self.path) and not os.path.isdir(self.path):
+            raise RunDirectoryError(f"{self.path} is a file, not a folder: give a new or empty folder as --run-dir")
+        self._created, self._made_root = True, self._topmost_missing()
+        for d in (self.path, self.checkpoints, self.plots):
+            os.makedirs(d, exist_ok=True)
+        atomic_write(os.path.join(self.path, "config.toml"), to_toml(config).encode())
+        info = {"run_id": uuid.uuid4().hex, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                "preset": config.preset, "task": config.task.name}
+        atomic_write(os.path.join(self.path, "run.json"), json.dumps(info, indent=2).encode())
+        self.write_rows([])
+        return info
+
+    def _topmost_missing(self) -> str | None:
+        """The topmost folder of the run's path that does not exist yet (None: the path exists)."""
+        path, missing = self.path, None
+        while not os.path.exists(path):
+            missing, path = path, os.path.dirname(path)
+        return missing
+
+    def remove_created(self) -> None:
+        """Remove what `create` made, so a run that failed to start leaves nothing that looks like a run: the
+        folders it made, or (where the run's folder was there before, empty) what it wrote in it."""
+        if not self._created:
+            return
+        if self._made_root is not None:
+            shutil.rmtree(self._made_root, ignore_errors=True)
+        elif os.path.isdir(self.path):
+            for name in os.listdir(self.path):
+                target = os.path.join(self.path, name)
+                shutil.rmtree(target, ignore_errors=True) if os.path.isdir(target) else os.remove(target)
+        self._created = False
+
+    def open(self) -> tuple[RunConfig, dict]:
+        """The run's config and run.json; RunDirectoryError where the folder holds no run."""
+        if not os.path.isdir(self.path):
+            raise RunDirectoryError(f"{self.path} does not exist: give the folder of a run (`gacqd run --run-dir`)")
+        if not self.is_run:
+            raise RunDirectoryError(f"{self.path} is not a run directory (no config.toml)")
+        with open(os.path.join(self.path, "run.json")) as f:
+            return load_toml(os.path.join(self.path, "config.toml")), json.load(f)
+
+    def write_config(self, config: RunConfig) -> None:
+        """Replace the run's config (a resume that extends its budget)."""
+        atomic_write(os.path.join(self.path, "config.toml"), to_toml(config).encode())
+
+    def rows(self) -> list[dict]:
+        if not os.path.exists(self.metrics_jsonl):
+            return []
+        with open(self.metrics_jsonl) as f:
+            return [json.loads(line) for line in f if line.strip()]
+
+    def write_rows(self, rows: list[dict]) -> None:
+        """Rewrite both metrics files with exactly `rows` (used on create and on resume)."""
+        atomic_write(self.metrics_jsonl, "".join(json.dumps(r) + "\n" for r in rows).encode())
+        with open(self.metrics_csv + ".tmp", "w", newline="") as f:
+            writer = csv.DictWriter(f, COLUMNS, extrasaction="ignore")
+            writer.writeheader()
+            writer.writerows(rows)
+        os.replace(self.metrics_csv + ".tmp", self.metrics_csv)
+
+    def append_row(self, row: dict) -> None:
+        with open(self.metrics_jsonl, "a") as f:
+            f.write(json.dumps(row) + "\n")
+        with open(self.metrics_csv, "a", newline="") as f:
+            csv.DictWriter(f, COLUMNS, extrasaction="ignore").writerow(row)
+
+    # ---- checkpoints -------------------------------------------------------------------------------
+
+    def save_checkpoint(self, checkpoint: dict, replay_buffer: Any | None) -> None:
+        """The checkpoint, and with it (every `replay_every`) the replay buffer in a file of its generation.
+        The buffer's file is written first and the older ones removed only once the checkpoint is: a run killed
+        in between leaves a buffer newer than its checkpoint, which `load_checkpoint` passes over."""
+        generation = checkpoint["generation"]
+        if replay_buffer is not None:
+            atomic_write(self._buffer_path(generation),
+                         pack({"generation": generation, "leaves": jax.tree.leaves(replay_buffer)}))
+        atomic_write(os.path.join(self.checkpoints, CHECKPOINT), pack(checkpoint))
+        kept = self._buffer_generation(generation)
+        for g in self._buffer_generations():
+            if g != kept:
+                os.remove(self._buffer_path(g))
+
+    def load_checkpoint(self) -> tuple[dict | None, dict | None]:
+        """The last checkpoint and the newest replay buffer saved at or before it (None for either missing)."""
+        def read(path):
+            with open(path, "rb") as f:
+                return unpack_trusted(f.read())
+
+        path = os.path.join(self.checkpoints, CHECKPOINT)
+        if not os.path.exists(path):
+            return None, None
+        checkpoint = read(path)
+        generation = self._buffer_generation(checkpoint["generation"])
+        return checkpoint, None if generation is None else read(self._buffer_path(generation))
+
+    def _buffer_path(self, generation: int) -> str:
+        return os.path.join(self.checkpoints, f"{BUFFER_PREFIX}{generation}.msgpack")
+
+    def _buffer_generations(self) -> list[int]:
+        names = (n for n in os.listdir(self.checkpoints) if n.startswith(BUFFER_PREFIX) and n.endswith(".msgpack"))
+        return sorted(int(n[len(BUFFER_PREFIX):-len(".msgpack")]) for n in names)
+
+    def _buffer_generation(self, at: int) -> int | None:
+        return max((g for g in self._buffer_generations() if g <= at), default=None)

@@ -1,0 +1,216 @@
+"""The state of a run that every loop shares: its counters, its randomness, its metrics rows and checkpoints.
+
+A loop (`services.run.loops`) runs generations and, for each, hands `close_generation` the columns it
+measured; the run state adds the counters, the archive's metrics and the timings, writes the row and, every
+`checkpoint.every` generations, a checkpoint. Randomness is a pure function of (seed, generation), so a
+resumed run needs no RNG state: `keys(g)`, `rng(g)` and the run's one start state `start_key(config)`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+
+import jax
+import numpy as np
+import ray
+
+from learner.replay import Batch, ReplayState
+from services.archive.client import ArchiveClient
+from services.run import metrics as M
+from services.run.config import RunConfig
+from services.run.run_dir import RunDirectory
+
+log = logging.getLogger("gacqd.run")
+START_STREAM = 2**32 - 1  # fold_in stream of a run's start key; generations use streams 0, 1, 2, ...
+REPLAY_TREE = jax.tree.structure(ReplayState(Batch(*[0] * 5), 0, 0))
+
+
+def start_key(config: RunConfig) -> tuple[int, int] | None:
+    """The raw key of the run's one start state (`task.start = "fixed"`), drawn from its seed; None for a
+    fresh random start per evaluation."""
+    if config.task.start == "random":
+        return None
+    key = np.asarray(jax.random.fold_in(jax.random.PRNGKey(config.seed), START_STREAM), np.uint32)
+    return int(key[0]), int(key[1])
+
+
+class RunState:
+    """Counters, the metrics rows and the checkpoints of one run, over the archive and the learner service
+    (the GAC learner or the single-policy trainer; None for MAP-Elites)."""
+
+    def __init__(self, config: RunConfig, run: RunDirectory, run_info: dict, archive: ArchiveClient,
+                 learner=None, on_generation: Callable[[dict], None] | None = None):
+        self.config, self.run, self.run_id = config, run, run_info["run_id"]
+        self.archive, self.learner = archive, learner
+        self.on_generation = on_generation or (lambda row: None)
+        self.generation = 0  # generations completed
+        self.evaluations = 0
+        self.elapsed = 0.0  # wall-clock seconds over every session of the run
+        self.last_row: dict | None = None  # the metrics row of generation `generation - 1`
+        self._base_key = jax.random.PRNGKey(config.seed)
+
+    # ---- randomness: a pure function of (seed, generation) ---------------------------------------
+
+    def keys(self, generation: int) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """(random policies / GA, PG variation, evaluation) keys of a generation."""
+        return tuple(jax.random.split(jax.random.fold_in(self._base_key, generation), 3))
+
+    def rng(self, generation: int) -> np.random.Generator:
+        return np.random.default_rng([self.config.seed, generation])
+
+    # ---- the budget ------------------------------------------------------------------------------
+
+    def done(self) -> str | None:
+        """Why the run stops now (a budget reached), or None."""
+        return budget_reached(self.config, self.generation, self.evaluations, self.elapsed)
+
+    # ---- a generation's row -----------------------------------------------------------------------
+
+    def close_generation(self, columns: dict, seconds: float, phases: dict[str, float], busy_phase: str = "evaluate",
+                         checkpoint: bool = True) -> dict:
+        """Count generation `generation` (B evaluations) done after `seconds` of wall-clock and write its metrics
+        row: the loop's `columns`, the phases' seconds, the counters, the archive's metrics and the env steps'
+        rate (over `busy_phase`). With `checkpoint`, a checkpoint follows every `checkpoint.every` generations
+        (its seconds are the row's `time_checkpoint`); a loop that checkpoints on its own passes False."""
+        g = self.generation
+        self.generation += 1
+        self.evaluations += self.config.batch_size
+        self.elapsed += seconds
+        archive = self.archive.metrics()
+        row = {**columns, M.GENERATION: g, M.EVALUATIONS: self.evaluations,
+               **{k: archive[k] for k in M.ARCHIVE}, **{M.phase(p): s for p, s in phases.items()},
+               M.TIME_GENERATION: seconds, M.TIME: self.elapsed}
+        if M.ENV_STEPS in row and M.ENV_STEPS_PER_S not in row:
+            row[M.ENV_STEPS_PER_S] = M.rate(row[M.ENV_STEPS], phases.get(busy_phase, 0.0))
+        self.last_row = row  # a checkpoint carries it: a run stopped before its row is written keeps it
+        if checkpoint and self.generation % self.config.checkpoint.every == 0:
+            start = time.perf_counter()
+            self.checkpoint()
+            spent = time.perf_counter() - start
+            self.elapsed += spent
+            row.update({M.phase("checkpoint"): spent, M.TIME_GENERATION: seconds + spent, M.TIME: self.elapsed})
+        self.run.append_row(row)
+        self.on_generation(row)
+        return row
+
+    # ---- checkpoints -------------------------------------------------------------------------------
+
+    def checkpoint(self) -> None:
+        """Counters and the learner's networks and optimizers (+ the replay buffer every `replay_every`)."""
+        self.write_checkpoint(*self.start_checkpoint())
+
+    def start_checkpoint(self) -> tuple[dict, ray.ObjectRef | None]:
+        """A checkpoint of now, the learner's part still on its way: the counters and an object ref to the
+        learner's `state()` (it runs after the learner calls sent before it). `write_checkpoint` saves it."""
+        checkpoint = {"generation": self.generation, "evaluations": self.evaluations, "elapsed": self.elapsed,
+                      "run_id": self.run_id, "time": time.time(), "row": self.last_row}
+        if self.learner is None:
+            return checkpoint, None
+        c = self.config.checkpoint
+        with_buffer = c.replay_every > 0 and self.generation % c.replay_every == 0
+        return checkpoint, self.learner.state.remote(include_replay=with_buffer)
+
+    def write_checkpoint(self, checkpoint: dict, learner_state: ray.ObjectRef | None) -> None:
+        replay_buffer = None
+        if learner_state is not None:
+            saved = ray.get(learner_state)
+            checkpoint["learner"] = {**saved, "state": jax.tree.leaves(saved["state"]._replace(replay=None))}
+            replay_buffer = saved["state"].replay  # None unless asked for: it has a file of its own
+        if checkpoint["generation"] % self.config.checkpoint.archive_snapshot_every == 0:
+            self.archive.snapshot()
+        self.run.save_checkpoint(checkpoint, replay_buffer)
+
+    def restore(self) -> int:
+        """Continue from the last checkpoint (if any); returns the generation it resumes at. The metrics files
+        are made to agree with it: rows past it are dropped (those generations run again), and the row of its
+        last generation, if the run stopped before writing it, is written from the checkpoint's copy."""
+        checkpoint, replay_buffer = self.run.load_checkpoint()
+        rows = [r for r in self.run.rows() if checkpoint and r[M.GENERATION] < checkpoint["generation"]]
+        if checkpoint and checkpoint.get("row") and (not rows or rows[-1][M.GENERATION] < checkpoint["generation"] - 1):
+            rows.append(checkpoint["row"])
+        self.run.write_rows(rows)
+        if checkpoint is None:
+            return 0
+        self.generation, self.evaluations = checkpoint["generation"], checkpoint["evaluations"]
+        self.elapsed = checkpoint["elapsed"]
+        self.last_row = rows[-1] if rows else None
+        self._restore_learner(checkpoint, replay_buffer)
+        return self.generation
+
+    def _restore_learner(self, checkpoint: dict, replay_buffer: dict | None) -> None:
+        if self.learner is None or "learner" not in checkpoint:
+            return
+        template = ray.get(self.learner.state.remote(include_replay=False))
+        treedef = jax.tree.structure(template["state"])
+        leaves = checkpoint["learner"]["state"]
+        if treedef.num_leaves != len(leaves):
+            raise ValueError(f"the checkpoint's learner state has {len(leaves)} arrays, this config's "
+                             f"{treedef.num_leaves}: the config changed since the checkpoint")
+        state = jax.tree.unflatten(treedef, leaves)
+        if replay_buffer is not None:
+            state = state._replace(replay=jax.tree.unflatten(REPLAY_TREE, replay_buffer["leaves"]))
+            log.info("replay buffer restored from generation %d", replay_buffer["generation"])
+        ray.get(self.learner.restore.remote({**checkpoint["learner"], "state": state}))
+
+    def learner_lost(self, err: Exception) -> int:
+        """The learner's process or node was lost (`err`): Ray restarts the actor fresh, and it is given the
+        last checkpoint's state. Returns the critic steps lost (those trained since that checkpoint)."""
+        deadline = time.monotonic() + 300
+        while True:  # calls fail while Ray restarts the actor
+            try:
+                ray.get(self.learner.where.remote())
+                break
+            except ray.exceptions.RayActorError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.5)
+        checkpoint, replay_buffer = self.run.load_checkpoint()
+        if checkpoint is not None and "learner" in checkpoint:
+            at = checkpoint["generation"]
+            self._restore_learner(checkpoint, replay_buffer)
+        else:
+            at = 0  # no checkpoint yet: the restarted learner starts afresh
+        c = self.config.learner
+        lost = (self.generation - at) * c.num_loops * c.critic_steps
+        kept = (f"the replay buffer of generation {replay_buffer['generation']}" if replay_buffer
+                else "an empty replay buffer")
+        log.warning("the learner was lost at generation %d (%s); Ray restarted it and it continues from the checkpoint "
+                    "of generation %d with %s: %d critic steps lost", self.generation, type(err).__name__, at, kept,
+                    lost)
+        return lost
+
+
+def budget_reached(config: RunConfig, generations: int, evaluations: int, elapsed: float) -> str | None:
+    """Which budget limit `generations`, `evaluations` and `elapsed` seconds reach (as the run would say it)."""
+    b = config.budget
+    if b.generations and generations >= b.generations:
+        return f"the generation budget ({b.generations:,})"
+    if b.evaluations and evaluations >= b.evaluations:
+        return f"the evaluation budget ({b.evaluations:,})"
+    if elapsed >= b.seconds:
+        return f"the time limit ({b.time_limit})"
+    return None
+
+
+def generations_planned(config: RunConfig) -> int | None:
+    """The generations the budget allows (None with a time limit only)."""
+    b = config.budget
+    counts = ([b.generations] if b.generations else []) + ([math.ceil(b.evaluations / config.batch_size)]
+                                                             if b.evaluations else [])
+    return min(counts) if counts else None
+
+
+def eta_seconds(config: RunConfig, row: dict, seconds_per_generation: float) -> float | None:
+    """Seconds until the first budget limit at `seconds_per_generation` (the recent pace)."""
+    b = config.budget
+    left = []
+    if b.generations:
+        left.append((b.generations - row[M.GENERATION] - 1) * seconds_per_generation)
+    if b.evaluations:
+        left.append(-(-(b.evaluations - row[M.EVALUATIONS]) // config.batch_size) * seconds_per_generation)
+    if math.isfinite(b.seconds):
+        left.append(b.seconds - row[M.TIME])
+    return max(0.0, min(left)) if left else None

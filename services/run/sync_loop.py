@@ -1,0 +1,106 @@
+"""The `sync` pipeline: the paper's Algorithm "Generalized Actor-Critic QD-RL", one generation at a time.
+
+    select    2 n_ga + n_pg parents from the archive service (uniform over filled cells)
+    vary      GA iso+line on n_ga pairs (here), PG variation of n_pg parents (learner), the greedy actor
+    evaluate  all B offspring on the evaluator pool (transitions stay in Ray's object store)
+    insert    the whole batch into the archive service in one request (request id RUN:GENERATION)
+    learn     the pool's transition references to the learner, then train(): G loops of G_critic / G_actor
+
+Generation 0 evaluates B random policies. Reproducible for a seed.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import ray
+
+from services.run import metrics as M
+from services.run.offspring import batch_split, insert_offspring, make_offspring
+from services.run.state import RunState
+
+
+class Phases:
+    """The seconds of a generation's phases, each lap ending one."""
+
+    def __init__(self):
+        self.start = self.clock = time.perf_counter()
+        self.seconds: dict[str, float] = {}
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        self.seconds[name] = self.seconds.get(name, 0.0) + now - self.clock
+        self.clock = now
+
+    @property
+    def total(self) -> float:
+        return time.perf_counter() - self.start
+
+
+class SyncLoop:
+    """Generations over an evaluator pool, the archive service and a learner (None for MAP-Elites)."""
+
+    streaming, trainer = False, False  # the services it needs (services.run.pipelines)
+
+    def __init__(self, state: RunState, pool, learner=None):
+        self.state, self.pool, self.learner = state, pool, learner
+        self.policy = pool.evaluator.policy
+
+    @staticmethod
+    def describe(config) -> str:
+        """What `compile` compiles."""
+        t = config.task
+        return f"the {t.name} rollout ({config.batch_size} policies x {t.episode_length} steps)"
+
+    def compile(self) -> dict[str, float]:
+        """Compile a generation's programs (or load them from the persistent cache) before the first one: the
+        rollout on every worker and, concurrently, the learner's updates. Seconds per part."""
+        learner = self.learner.compile.remote(batch_split(self.state.config)["pg"]) if self.learner else None
+        seconds = {"rollout": max(self.pool.warmup(self.state.config.batch_size))}
+        if learner is not None:
+            seconds["learner"] = ray.get(learner)
+        return seconds
+
+    def run(self) -> str:
+        """Run to the budget; returns what stopped it."""
+        while (reason := self.state.done()) is None:
+            self.step()
+        if self.state.generation % self.state.config.checkpoint.every:
+            self.state.checkpoint()
+        return reason
+
+    def step(self) -> dict:
+        """One generation; returns its metrics row."""
+        state, g, phases = self.state, self.state.generation, Phases()
+        lost = 0
+        try:
+            groups, parent_ids = self._offspring(g, phases)
+        except ray.exceptions.RayActorError as err:  # the learner was lost while it made them
+            lost += state.learner_lost(err)
+            groups, parent_ids = make_offspring(state, self.policy, self.learner, g).wait()  # the same parents
+        phases.lap("vary")
+        result = self.pool.evaluate(np.concatenate(list(groups.values())).astype(np.float32), state.keys(g)[2])
+        phases.lap("evaluate")
+        columns = insert_offspring(state, g, groups, parent_ids, result.evaluation, result.keys, result.slots)
+        phases.lap("insert")
+        columns[M.ENV_STEPS] = int(np.sum(result.evaluation.episode_lengths))
+        if self.learner is not None:
+            try:
+                trained = self._learn(result.transitions)
+            except ray.exceptions.RayActorError as err:
+                lost += state.learner_lost(err)
+                trained = self._learn(result.transitions)  # the transitions are still in the object store
+            columns.update(M.learner_columns(trained))
+            columns[M.LEARNER_STEPS_LOST] = lost
+        phases.lap("learn")
+        return state.close_generation(columns, phases.total, {**phases.seconds, "checkpoint": 0.0})
+
+    def _offspring(self, g: int, phases: Phases):
+        offspring = make_offspring(self.state, self.policy, self.learner, g)
+        phases.lap("select")
+        return offspring.wait()
+
+    def _learn(self, transitions: list[ray.ObjectRef]) -> dict:
+        added = self.learner.add_episodes.remote(transitions)  # straight from the object store
+        return ray.get([added, self.learner.train.remote()])[1]

@@ -1,0 +1,146 @@
+"""What a new user meets, command by command, through the real `gacqd` processes: expected failures are one
+line and a non-zero exit (no traceback, no folder left that looks like a run, no files for a server that
+could not listen), SIGTERM to the run's process group checkpoints, a finished run answers `resume` at once
+and takes a larger budget, and the help, the task table and the messages say what they should.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import socket
+import subprocess
+import time
+import tomllib
+
+import pytest
+from processes import gacqd, kill_tree, wait_for_rows
+from test_run import TINY, B
+
+from services.run import config as cfg
+from services.run.run_dir import RunDirectory
+
+ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
+SETTINGS = [a for s in TINY if not s.startswith("budget.") for a in ("--set", s)]
+
+
+def _one_line_error(result: subprocess.CompletedProcess, command: str, message: str) -> None:
+    assert result.returncode != 0, result.stdout
+    assert "Traceback" not in result.stderr, result.stderr
+    assert re.fullmatch(f"gacqd {command}: .*{message}.*\n", result.stderr), result.stderr
+
+
+def _run(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run(gacqd(*args), capture_output=True, text=True, timeout=timeout, env=ENV)
+
+
+def test_expected_errors_are_one_line_and_leave_nothing_behind(tmp_path):
+    _one_line_error(_run("resume", str(tmp_path / "missing")), "resume", "does not exist")
+    _one_line_error(_run("resume", str(tmp_path)), "resume", "is not a run directory")
+    bad = _run("run", "--set", "task.name=nope", "--run-dir", str(tmp_path / "nope"))
+    _one_line_error(bad, "run", re.escape("task.name must be one of ['ant_uni'"))
+    assert not os.path.exists(tmp_path / "nope")
+    _one_line_error(_run("run", "--set", "task.name=nope", "--show-config"), "run", "task.name must be one of")
+    _one_line_error(_run("run", "--set", "batch_size=0", "--show-config"), "run", "batch_size must be >= 1, got 0")
+    assert "batch_size: batch_size" not in _run("run", "--set", "batch_size=0", "--show-config").stderr
+
+    with socket.socket() as taken:  # a port in use: refused before the archive's files are made
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        result = _run("archive", "serve", "--dir", str(tmp_path / "archive"), "--port", str(port))
+    _one_line_error(result, "archive serve", f"could not listen on 127.0.0.1:{port}")
+    assert not os.path.exists(tmp_path / "archive")
+
+
+def test_help_shows_defaults_and_examples_and_show_config_only_what_a_run_reads():
+    def shown(*command: str) -> str:  # the help, its lines joined as argparse wraps them
+        return " ".join(_run(*command, "--help").stdout.split())
+
+    top = shown()
+    assert "examples: gacqd run --preset pga-me-td3" in top and "gacqd resume runs/RUN_DIR --generations 60" in top
+    run_help = shown("run")
+    assert "a preset (see `gacqd run --list-presets`) (default: pga-me-td3)" in run_help
+    assert "1,000,000 evaluations" in run_help and "example: gacqd run" in run_help
+    assert "(default: 50051)" in shown("archive", "serve") and "(default: None)" not in run_help
+    td3 = tomllib.loads(_run("run", "--preset", "pga-me-td3", "--show-config").stdout)
+    assert "alpha_init" not in td3["learner"]["actor_critic"] and "single_policy" not in td3
+    assert td3["learner"]["actor_critic"]["policy_noise"] == 0.2 and "slots" not in td3["evaluation"]
+    sac = tomllib.loads(_run("run", "--preset", "pga-me-sac", "--show-config").stdout)
+    assert "policy_noise" not in sac["learner"]["actor_critic"] and sac["learner"]["actor_critic"]["alpha_init"] == 1.0
+    assert cfg.from_dict(cfg.RunConfig, td3) == cfg.resolve("pga-me-td3")  # the same config back
+
+
+def test_the_task_table_is_whole_in_a_pipe_and_quiet(tmp_path):
+    result = subprocess.run(gacqd("tasks"), capture_output=True, text=True, timeout=120, env=ENV, cwd=tmp_path)
+    assert result.returncode == 0 and "halfcheetah_uni" in result.stdout and "walker2d_uni" in result.stdout
+    assert "settotalmass" not in result.stdout + result.stderr  # MuJoCo's warning for brax's half_cheetah.xml
+    assert os.listdir(tmp_path) == []  # no MUJOCO_LOG.TXT in the working folder
+
+
+def test_sigterm_to_the_process_group_checkpoints_and_a_finished_run_takes_a_larger_budget(tmp_path):
+    """SIGTERM to the run's whole process group (as `timeout`, Slurm or a container stop send it): the driver
+    checkpoints through Ray's processes, which run in sessions of their own, and says which generation it
+    saved; the resumed run finishes it. Resuming the finished run answers at once, before any service starts;
+    `--generations` extends it."""
+    run_dir = str(tmp_path / "run")
+    proc = subprocess.Popen(gacqd("run", "--preset", "pga-me-td3", "--generations", "6", "--run-dir", run_dir,
+                                  "--quiet", *SETTINGS), env=ENV, start_new_session=True, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    run = RunDirectory(run_dir)
+    try:
+        wait_for_rows(proc, run, 2)
+        os.killpg(proc.pid, signal.SIGTERM)
+        out, _ = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            kill_tree(proc)
+    checkpoint = run.load_checkpoint()[0]
+    saved = checkpoint["generation"]
+    assert proc.returncode == 130 and 2 <= saved < 6 and "learner" in checkpoint, out
+    assert f"interrupted: checkpoint of generation {saved} written ({saved * B} evaluations)" in out
+    assert "each generation: 8 evaluations of up to 10 steps; the learner's train() of G = 3 loops: 6 critic" in out
+
+    resumed = _run("resume", run_dir, "--quiet", timeout=600)
+    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
+    assert [r["generation"] for r in run.rows()] == list(range(6))
+    assert "done, the generation budget (6) reached: 6 generations, 48 evaluations" in resumed.stdout
+
+    start = time.monotonic()
+    finished = _run("resume", run_dir)
+    _one_line_error(finished, "resume", r"has finished: the generation budget \(6\) is reached.*--generations N")
+    assert time.monotonic() - start < 15  # no Ray, no compilation
+    longer = _run("resume", run_dir, "--generations", "7", "--quiet", timeout=600)
+    assert longer.returncode == 0, longer.stdout + longer.stderr
+    assert len(run.rows()) == 7 and run.open()[0].budget.generations == 7
+
+
+def test_the_progress_line_counts_generations_of_the_budget():
+    import io
+
+    from services.run.session import Progress
+
+    stream = io.StringIO()
+    progress = Progress(cfg.resolve("pga-me-td3", ["budget.generations=50"]), stream=stream)
+    progress({"generation": 9, "evaluations": 1280, "qd_score": 1.0, "coverage": 2.0, "max_fitness": 3.0,
+              "time_generation": 1.5, "env_steps_per_s": 10.0, "time": 15.0})
+    assert re.match(r"gen +10/50 +evals +1,280", stream.getvalue())
+
+
+def test_the_package_license_is_an_spdx_expression():
+    """setuptools deprecates the `project.license` table (builds fail from 2027-02)."""
+    with open(os.path.join(os.path.dirname(os.path.dirname(__file__)), "pyproject.toml"), "rb") as f:
+        assert tomllib.load(f)["project"]["license"] == "Apache-2.0"
+
+
+@pytest.mark.parametrize("relative", ["report", os.path.join("out", "report")])
+def test_compare_prints_its_output_folder_as_given(relative, tmp_path):
+    from test_compare import write_run
+
+    finals = {"qd_score": 10.0, "coverage": 20.0, "max_fitness": 3.0}
+    runs = [write_run(str(tmp_path / "runs"), "pga-me-td3", "ant_uni", seed, finals) for seed in (0, 1)]
+    result = subprocess.run(gacqd("compare", *runs, "--out", relative), capture_output=True, text=True, timeout=120,
+                            env=ENV, cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert f"wrote {os.path.join(relative, 'compare.json')}" in result.stdout and str(tmp_path) not in result.stdout
