@@ -25,8 +25,7 @@ import time
 import numpy as np
 
 from benchmarks.common import card_name, versions, write_records
-
-PHASES = ("select", "vary", "evaluate", "insert", "learn", "checkpoint")
+from services.run import metrics as M
 
 
 def run_config(task: str, mode: str, slots: int, loops: int, batch_size: int, episode_length: int, seed: int,
@@ -45,17 +44,17 @@ def measure(rows: list[dict], skip: int) -> dict:
     if len(rows) < skip + 2:
         raise RuntimeError(f"only {len(rows)} generations ran: too few to measure after skipping {skip}")
     first, last, kept = rows[skip], rows[-1], rows[skip + 1:]
-    seconds = last["time"] - first["time"]
-    prof = profile(kept, "async" if "slot_occupancy" in last else "sync")
-    return {"evaluations_per_s": (last["evaluations"] - first["evaluations"]) / seconds,
-            "seconds_per_generation": float(np.median([r["time_generation"] for r in kept])),
-            "phase_seconds": {p: float(np.mean([r.get(f"time_{p}", 0.0) for r in kept])) for p in PHASES},
+    seconds = last[M.TIME] - first[M.TIME]
+    prof = profile(kept, "async" if M.SLOT_OCCUPANCY in last else "sync")
+    return {"evaluations_per_s": (last[M.EVALUATIONS] - first[M.EVALUATIONS]) / seconds,
+            "seconds_per_generation": float(np.median([r[M.TIME_GENERATION] for r in kept])),
+            "phase_seconds": {p: float(np.mean([r.get(M.phase(p), 0.0) for r in kept])) for p in M.PHASES},
             "staleness_p50": prof["staleness"]["archive"]["p50"], "staleness_max": prof["staleness"]["archive"]["max"],
             "learner_staleness_p50": prof["staleness"]["learner"]["p50"],
             "learner_staleness_max": prof["staleness"]["learner"]["max"],
             "idle_share": prof["idle_share"], "generations_measured": len(kept),
-            "learner_steps_per_s": float(np.median([r["learner_steps_per_s"] for r in kept
-                                                    if r.get("learner_steps_per_s")] or [math.nan]))}
+            "learner_steps_per_s": float(np.median([r[M.LEARNER_STEPS_PER_S] for r in kept
+                                                    if r.get(M.LEARNER_STEPS_PER_S)] or [math.nan]))}
 
 
 def one(args, mode: str, slots: int, loops: int, root: str) -> dict:
@@ -72,7 +71,7 @@ def one(args, mode: str, slots: int, loops: int, root: str) -> dict:
     record = {"mode": mode, "slots": slots if mode == "async" else None, "G": loops, "task": args.task,
               "batch_size": args.batch_size, "episode_length": args.episode_length, "card": card_name(),
               **measure(rows, min(skip, len(rows) - 2)), "generations": len(rows),
-              "evaluations": rows[-1]["evaluations"], "wall_s": time.perf_counter() - start,
+              "evaluations": rows[-1][M.EVALUATIONS], "wall_s": time.perf_counter() - start,
               "chunk_steps": config.evaluation.chunk_steps, "chunks_per_poll": config.evaluation.chunks_per_poll}
     return record
 
@@ -90,18 +89,18 @@ def quality(args, root: str) -> list[dict]:
                                 [f"budget.evaluations={args.evaluations}"], args.set)
             run_dir = os.path.join(root, f"{mode}_s{seed}")
             summary = execute(config, run_dir, quiet=True)
-            finals = {k: summary[k] for k in ("evaluations", "qd_score", "coverage", "max_fitness")}
+            finals = {k: summary[k] for k in (M.EVALUATIONS, *M.CURVES)}
             records.append({"mode": mode, "seed": seed, "run_dir": run_dir, **finals,
-                            "seconds": RunDirectory(run_dir).rows()[-1]["time"]})
+                            "seconds": RunDirectory(run_dir).rows()[-1][M.TIME]})
             print(records[-1], file=sys.stderr, flush=True)
     result = compare([r["run_dir"] for r in records], os.path.join(root, "compare"))
     runs = {r["run_dir"]: RunDirectory(r["run_dir"]).rows() for r in records}
-    t_equal = min(rows[-1]["time"] for rows in runs.values())  # every run had reached this wall-clock
+    t_equal = min(rows[-1][M.TIME] for rows in runs.values())  # every run had reached this wall-clock
     for r in records:
         rows = runs[r["run_dir"]]
-        reached = [row for row in rows if row["time"] <= t_equal] or rows[:1]
-        r["at_equal_time"] = {"time": t_equal, **{k: reached[-1][k] for k in ("evaluations", "qd_score",
-                                                                              "max_fitness")}}
+        reached = [row for row in rows if row[M.TIME] <= t_equal] or rows[:1]
+        r["at_equal_time"] = {M.TIME: t_equal, **{k: reached[-1][k] for k in (M.EVALUATIONS, M.QD_SCORE,
+                                                                              M.MAX_FITNESS)}}
     return [{"quality": records, "tests": result["tests"], "summary": result["summary"], "card": card_name()}]
 
 

@@ -14,9 +14,10 @@ import argparse
 
 import numpy as np
 
+from services.run import metrics as M
 from services.run.compare import group_runs, label, load_run
 
-METRICS = ("qd_score", "coverage", "max_fitness")
+METRICS = M.CURVES
 
 
 def at_evaluations(run, evaluations: float) -> dict:

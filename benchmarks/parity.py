@@ -35,9 +35,11 @@ import time
 
 import numpy as np
 
+from services.run import metrics as M
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 IMPLEMENTATIONS = ("gacqd", "qdax")
-METRICS = ("qd_score", "coverage", "max_fitness")
+METRICS = M.CURVES  # QDax's default_qd_metrics names them the same
 
 
 def settings(args: argparse.Namespace) -> dict:
@@ -63,7 +65,7 @@ def run_gacqd(s: dict, seed: int) -> list[dict]:
     with tempfile.TemporaryDirectory(prefix="gacqd-parity-") as root:
         summary = execute(config, os.path.join(root, "run"), quiet=True)
         rows = RunDirectory(summary["run_dir"]).rows()
-    return [{"evaluations": r["evaluations"], "time": r["time"], **{m: r[m] for m in METRICS}} for r in rows]
+    return [{M.EVALUATIONS: r[M.EVALUATIONS], M.TIME: r[M.TIME], **{m: r[m] for m in METRICS}} for r in rows]
 
 
 # ---- QDax 0.5.0 ----------------------------------------------------------------------------------

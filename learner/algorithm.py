@@ -66,13 +66,3 @@ class ActorCritic:
     pg_loss: Callable[..., Any]
     q_values: Callable[..., Any]
 
-
-def make_actor_critic(config: ActorCriticConfig, obs_size: int, action_size: int) -> ActorCritic:
-    """The algorithm named by `config.algorithm` for these observation and action sizes."""
-    if config.algorithm == "td3":
-        from learner.td3 import make_td3
-
-        return make_td3(config, obs_size, action_size)
-    from learner.sac import make_sac
-
-    return make_sac(config, obs_size, action_size)

@@ -16,8 +16,16 @@ import jax.numpy as jnp
 import optax
 from jax.flatten_util import ravel_pytree
 
-from learner.algorithm import ActorCritic, ActorCriticConfig, make_actor_critic
+from learner.algorithm import ActorCritic, ActorCriticConfig
 from learner.replay import Batch, FIFOReplay, ReplayState
+from learner.sac import make_sac
+from learner.td3 import make_td3
+
+
+def make_actor_critic(config: ActorCriticConfig, obs_size: int, action_size: int) -> ActorCritic:
+    """The actor-critic named by `config.algorithm` (TD3; SAC and DroQ share `make_sac`) for these sizes."""
+    make = make_td3 if config.algorithm == "td3" else make_sac
+    return make(config, obs_size, action_size)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -28,8 +28,8 @@ import optax
 import pytest
 from point_env import PointReach
 
-from learner.algorithm import ActorCriticConfig, make_actor_critic
-from learner.gac import Learner, LearnerConfig
+from learner.algorithm import ActorCriticConfig
+from learner.gac import Learner, LearnerConfig, make_actor_critic
 from learner.networks import CriticMLP, TwinCritic
 from learner.replay import Batch, FIFOReplay
 from learner.single_policy import SinglePolicyConfig, SinglePolicyTrainer

@@ -25,6 +25,8 @@ import subprocess
 import sys
 import time
 
+from services.run import metrics as M
+
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 TASKS = ("ant_uni", "halfcheetah_uni", "humanoid_uni")
 SEEDS = (0, 1, 2)
@@ -78,7 +80,7 @@ def last_row(run_dir: str) -> dict | None:
 
 def evaluations_done(run_dir: str) -> int:
     row = last_row(run_dir)
-    return row["evaluations"] if row else 0
+    return row[M.EVALUATIONS] if row else 0
 
 
 def finished(run_dir: str, run: Run, evaluations: int) -> bool:
@@ -86,8 +88,8 @@ def finished(run_dir: str, run: Run, evaluations: int) -> bool:
     row = last_row(run_dir)
     if row is None:
         return False
-    return row["evaluations"] >= evaluations or (run.seconds is not None
-                                                 and row["time"] >= run.seconds - row["time_generation"])
+    return row[M.EVALUATIONS] >= evaluations or (run.seconds is not None
+                                                 and row[M.TIME] >= run.seconds - row[M.TIME_GENERATION])
 
 
 def command(run: Run, run_dir: str, evaluations: int, extra: list[str]) -> list[str]:

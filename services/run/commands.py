@@ -9,6 +9,7 @@ import sys
 import time
 
 from services.arguments import CommandError, client_from_args, config_overrides, tls_from_args
+from services.run import metrics as M
 
 
 def _log(message: str) -> None:
@@ -28,10 +29,10 @@ def _service_logging() -> None:
 
 
 def _report(summary: dict) -> int:
-    best = summary["max_fitness"]
+    best = summary[M.MAX_FITNESS]
     print(f"done, {summary['stopped_by']} reached: {summary['generations']:,} generations, "
-          f"{summary['evaluations']:,} evaluations, QD-score {summary['qd_score']:,.1f}, coverage "
-          f"{summary['coverage']:.1f}%, max fitness {'-' if best is None else f'{best:.2f}'}")
+          f"{summary[M.EVALUATIONS]:,} evaluations, QD-score {summary[M.QD_SCORE]:,.1f}, coverage "
+          f"{summary[M.COVERAGE]:.1f}%, max fitness {'-' if best is None else f'{best:.2f}'}")
     print(f"results: {summary['run_dir']}  (metrics: {summary['metrics']})")
     print("plots:   " + "\n         ".join(summary["plots"]))
     return 0

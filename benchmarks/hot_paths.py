@@ -1,0 +1,126 @@
+"""The per-generation hot paths, timed in this process: to compare two versions of the code on one machine.
+
+    python -m benchmarks.hot_paths --label after --out after.json            # from a checkout's root
+    (cd OTHER_CHECKOUT && python /path/to/benchmarks/hot_paths.py --label before --out before.json)
+
+    rollout    the fixed rollout, ant_uni, B = 32, T = 100 (bare: on the device, to block_until_ready)
+    chunk      one streaming chunk, ant_uni, N = 32 slots, C = 25 steps, every slot busy
+    train      the learner's train(): TD3 at ant sizes, G = 50 loops of 2 critic + 1 actor steps, batch 256
+    archive    an archive store's insert of 128 ant genotypes (journal fsync on) then select of 128
+
+Each is the median of `--repeats` timed calls after a warm-up (compilation not included). The script runs
+against whichever code is importable (it adapts to the streaming evaluator's older constructor).
+"""
+
+from __future__ import annotations
+
+import argparse
+import inspect
+import json
+import statistics
+import sys
+import tempfile
+import time
+
+import jax
+import numpy as np
+
+
+def median_seconds(fn, repeats: int) -> float:
+    fn()  # warm-up: compilation and first-call costs
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def rollout(repeats: int) -> float:
+    from evaluators.rollout import EvaluatorConfig, build_evaluator, policy_keys
+
+    evaluator = build_evaluator(EvaluatorConfig("ant_uni", episode_length=100))
+    genotypes = np.asarray(evaluator.policy.init_genotypes(jax.random.PRNGKey(0), 32))
+    keys = policy_keys(jax.random.PRNGKey(1), 32)
+    return median_seconds(lambda: jax.block_until_ready(evaluator(genotypes, keys)), repeats)
+
+
+def chunk(repeats: int) -> float:
+    from evaluators.rollout import EvaluatorConfig, build_evaluator, policy_keys
+    from evaluators.streaming import StreamingEvaluator
+
+    evaluator = build_evaluator(EvaluatorConfig("ant_uni", episode_length=1000))
+    if "episode" in inspect.signature(StreamingEvaluator).parameters:
+        stream = StreamingEvaluator(evaluator.episode, 32, 25)
+    else:  # the constructor before evaluators.episode
+        stream = StreamingEvaluator(evaluator.task, evaluator.policy, 1000, 32, 25)
+    n = 32 * (repeats + 2)
+    genotypes = np.asarray(evaluator.policy.init_genotypes(jax.random.PRNGKey(0), n)) * 0.0  # calm: no falls
+    stream.submit(np.arange(n), genotypes.astype(np.float32), policy_keys(jax.random.PRNGKey(1), n))
+
+    def advance():
+        _, rows, _ = stream.advance()
+        jax.block_until_ready(rows)
+
+    return median_seconds(advance, repeats)
+
+
+def train(repeats: int) -> float:
+    from learner.algorithm import ActorCriticConfig
+    from learner.gac import Learner, LearnerConfig
+    from learner.replay import Batch
+
+    learner = Learner(LearnerConfig(ActorCriticConfig("td3"), num_loops=50, replay_capacity=100_000), 27, 8)
+    state = learner.init(jax.random.PRNGKey(0))
+    rng = np.random.default_rng(0)
+    rows = 20_000
+    batch = Batch(rng.normal(size=(rows, 27)).astype(np.float32), rng.uniform(-1, 1, (rows, 8)).astype(np.float32),
+                  rng.normal(size=rows).astype(np.float32), rng.normal(size=(rows, 27)).astype(np.float32),
+                  np.zeros(rows, np.float32))
+    holder = {"state": learner.add(state, batch, np.ones(rows, bool))}
+
+    def step():
+        holder["state"], metrics = learner.train(holder["state"])
+        jax.block_until_ready(metrics)
+
+    return median_seconds(step, repeats)
+
+
+def archive(repeats: int) -> float:
+    from archive_store.store import ArchiveStore
+    from archive_store.tessellation import CVT
+
+    rng = np.random.default_rng(0)
+    with tempfile.TemporaryDirectory() as directory:
+        store = ArchiveStore.create(directory, CVT(1024, 4, seed=0), 6472)
+        count = {"g": 0}
+
+        def insert_select():
+            g = count["g"] = count["g"] + 1
+            fitness = (rng.normal(size=128) + 0.02 * g).astype(np.float32)
+            store.insert(f"r{g}", rng.normal(size=(128, 6472)).astype(np.float32), fitness,
+                         rng.uniform(size=(128, 4)).astype(np.float32))
+            store.archive.rows(store.archive.select(128, rng), genotypes=True)
+
+        seconds = median_seconds(insert_select, repeats)
+        store.close()
+    return seconds
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--label", required=True)
+    p.add_argument("--repeats", type=int, default=7)
+    p.add_argument("--out", required=True)
+    args = p.parse_args(argv)
+    record = {"label": args.label, "repeats": args.repeats}
+    for name, fn in (("rollout", rollout), ("chunk", chunk), ("train", train), ("archive", archive)):
+        record[f"{name}_seconds"] = fn(args.repeats)
+        print(f"{args.label}: {name} {record[f'{name}_seconds'] * 1000:.1f} ms", file=sys.stderr, flush=True)
+    with open(args.out, "w") as f:
+        json.dump(record, f)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
