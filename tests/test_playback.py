@@ -82,7 +82,7 @@ def test_find_elite_best_cell_and_near_pick_the_right_rows(run):
     assert _files(os.path.join(run["dir"], "archive")) == before
 
 
-def test_replay_reproduces_the_stored_fitness_and_descriptor_exactly(run):
+def test_playback_reproduces_the_stored_fitness_and_descriptor_exactly(run):
     for i in range(len(run["cells"])):  # every elite, from the snapshot and from the journal
         elite = R.find_elite(run["dir"], cell=int(run["cells"][i]))
         out = R.play(elite)  # its own key, in its own slot of a batch of 6: bit for bit
