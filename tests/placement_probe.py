@@ -8,6 +8,7 @@ import sys
 import tempfile
 
 from services.run import config as cfg
+from services.run.pipelines import loop_class
 from services.run.run_dir import RunDirectory
 from services.run.runtime import start_local_ray
 from services.run.session import Services
@@ -16,13 +17,14 @@ gpus, workers = float(sys.argv[1]), int(sys.argv[2])
 start_local_ray(num_cpus=workers + 2, num_gpus=gpus, log_to_driver=False)
 config = cfg.resolve("pga-me-td3", ["task.episode_length=10", "batch_size=8", "archive.cvt_cells=32",
                                     f"evaluation.num_workers={workers}", "learner.replay_capacity=1000"])
-run = RunDirectory(tempfile.mkdtemp())
-run.create(config)
-services = Services(config, run)
-try:
-    import ray
+with tempfile.TemporaryDirectory() as folder:
+    run = RunDirectory(folder)
+    run.create(config)
+    services = Services(config, run, loop_class(config))
+    try:
+        import ray
 
-    print(json.dumps({"learner": ray.get(services.learner.gpu_ids.remote()),
-                      "workers": services.pool.worker_gpu_ids(), "worker_gpus": services.pool.gpus_per_worker}))
-finally:
-    services.close()
+        print(json.dumps({"learner": ray.get(services.learner.gpu_ids.remote()),
+                          "workers": services.pool.worker_gpu_ids(), "worker_gpus": services.pool.gpus_per_worker}))
+    finally:
+        services.close()
