@@ -309,6 +309,14 @@ class Archive:
         """One row per elite: cell, fitness, descriptor columns d0..d{D-1}, metadata."""
         return table_of(self.rows(self.filled_cells))
 
+    def description(self) -> dict:
+        """What never changes for this archive: sizes, the descriptor bounds, the tessellation, the QD offset
+        and the origin names (a service's `Info`, with its store's info)."""
+        t = self.tessellation
+        return {"genotype_size": self.genotype_size, "descriptor_size": t.descriptor_size,
+                "descriptor_bounds": [t.low.tolist(), t.high.tolist()], "num_cells": t.num_cells,
+                "tessellation": t.to_dict(), "qd_offset": self.qd_offset, "origins": list(ORIGINS)}
+
     # ---- state -------------------------------------------------------------------------------
 
     STATE_FIELDS = ("genotypes", "fitness", "descriptors", "ids", "generation", "origin", "parents", "inserted_at",

@@ -135,6 +135,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fps", type=float, default=None, help="GIF frame rate (default: real time)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
+    p = _parser(sub, "view", "a live web page of a run and its archive (or of an archive service)",
+                "services.view.commands:view",
+                description="Serve a page that shows, as they change: the archive (a panel per pair of descriptor "
+                "dimensions, each cell coloured by its elite's fitness or origin; click one for its elite and the "
+                "command that plays it back), QD-score, coverage and max fitness against evaluations and wall-clock, "
+                "evaluations per second, the phases' seconds, staleness, each operator's variation utility and the "
+                "run's config. Nothing is fetched from the network.",
+                epilog="examples:\n  gacqd view runs/RUN_DIR\n  gacqd view --archive 127.0.0.1:50051 --token T\n"
+                       "  ssh -L 8050:127.0.0.1:8050 head   # then, on the head: gacqd view /data/runs/RUN_DIR")
+    p.add_argument("run_dir", nargs="?", default=None, metavar="RUN_DIR", help="a run directory (live or finished)")
+    add_archive_access(p, what="an archive service (with a RUN_DIR: the one the run used)")
+    p.add_argument("--host", default="127.0.0.1", help="address the page listens on (beyond loopback: a token or TLS)")
+    p.add_argument("--port", type=int, default=8050, help="port (0: any free one)")
+    p.add_argument("--view-token", default=None, help="a token the page asks for (open it as /?token=TOKEN)")
+    p.add_argument("--tls-cert", default=None, help="PEM certificate (with --tls-key: serve the page over HTTPS)")
+    p.add_argument("--tls-key", default=None)
+    p.add_argument("--insecure", action="store_true",
+                   help="allow a non-loopback --host with neither --view-token nor TLS")
+
     archive = sub.add_parser("archive", help="the archive service: serve it, or read one",
                              formatter_class=Formatter).add_subparsers(dest="archive_command", required=True)
     p = _parser(archive, "serve", "serve a durable archive over gRPC (SIGTERM drains and snapshots)",

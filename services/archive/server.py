@@ -177,11 +177,7 @@ class ArchiveService:
     def info(self, req: Message) -> dict:
         """What never changes for this archive (cacheable): the live counts are in `metrics`."""
         req.done()
-        store, archive = self.store, self.store.archive
-        t = archive.tessellation
-        return {**store.info, "genotype_size": archive.genotype_size, "descriptor_size": t.descriptor_size,
-                "descriptor_bounds": [t.low.tolist(), t.high.tolist()], "num_cells": t.num_cells,
-                "tessellation": t.to_dict(), "qd_offset": archive.qd_offset, "origins": list(ORIGINS)}
+        return {**self.store.info, **self.store.archive.description()}
 
     def insert(self, req: Message) -> dict:
         archive = self.store.archive
@@ -322,8 +318,9 @@ class ArchiveService:
                 _offer(events, _CLOSED)
 
     def _publish(self, result) -> None:
+        changed = np.unique(result.cells[result.status <= Status.IMPROVED]).astype(np.int64)
         event = {"event": "insert", "seq": self.store.seq, **{s.name.lower(): result.count(s) for s in Status},
-                 **self.store.archive.metrics()}
+                 "cells": changed, **self.store.archive.metrics()}
         with self._watchers_lock:
             for events in self._watchers:
                 _offer(events, event)  # a slow watcher loses its oldest event, never blocks inserts

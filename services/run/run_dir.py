@@ -4,8 +4,10 @@
     run.json             run id (it prefixes the archive's request ids), creation time, preset, task
     metrics.jsonl/.csv   one row per generation (`services.run.metrics`)
     archive/             the embedded archive's store (snapshot + journal), unless the run used a remote one
+    archive.address      while the run runs: HOST:PORT of its embedded archive service (`gacqd view` follows it)
     checkpoints/         checkpoint.msgpack (counters, the last row, the learner's networks and optimizers) and
                          replay_buffer-G.msgpack (the learner's replay buffer at generation G, every `replay_every`)
+    tensorboard/         the metrics rows as TensorBoard scalars (`tensorboard --logdir RUN_DIR`)
     plots/               curves and the archive picture, written when the run ends
 """
 
@@ -27,6 +29,7 @@ from services.run.config import RunConfig, load_toml, to_toml
 from services.run.metrics import COLUMNS
 
 CHECKPOINT = "checkpoint.msgpack"
+ARCHIVE_ADDRESS = "archive.address"  # HOST:PORT of the run's embedded archive service while the run runs
 BUFFER_PREFIX = "replay_buffer-"  # replay_buffer-GENERATION.msgpack: the learner's replay buffer
 
 
@@ -44,6 +47,8 @@ class RunDirectory:
         self.archive = os.path.join(self.path, "archive")
         self.metrics_jsonl = os.path.join(self.path, "metrics.jsonl")
         self.metrics_csv = os.path.join(self.path, "metrics.csv")
+        self.archive_address = os.path.join(self.path, ARCHIVE_ADDRESS)
+        self.tensorboard = os.path.join(self.path, "tensorboard")
         self._created = False  # `create` wrote here ...
         self._made_root: str | None = None  # ... in this new folder (None: in the path's own, empty, folder)
 

@@ -20,6 +20,7 @@ import time
 from typing import TextIO
 
 from services.run import metrics as M
+from services.run import tensorboard
 from services.run.config import RunConfig
 from services.run.pipelines import Loop, loop_class
 from services.run.run_dir import RunDirectory
@@ -114,13 +115,16 @@ class Services:
             connect_ray(address, log_to_driver=False)
         else:
             start_local_ray(log_to_driver=False)
-        self.server = self.archive = self.pool = self.learner = None
+        self.server = self.archive = self.pool = self.learner = self.address_file = None
         try:
             if archive:
                 self.archive = ArchiveClient(archive, token=token, tls=tls)
             else:
                 self.server = self._embedded_archive(config, run)
                 self.archive = ArchiveClient(self.server.address)
+                self.address_file = run.archive_address  # for `gacqd view RUN_DIR` while the run runs
+                with open(self.address_file, "w") as f:
+                    f.write(self.server.address)
             problem = archive_mismatch(self.archive.info(), config)
             if problem:
                 raise ValueError(f"the archive at {self.archive.address} {problem}")
@@ -192,6 +196,8 @@ class Services:
             ray.kill(self.learner)
         if self.archive is not None:
             self.archive.close()
+        if self.address_file is not None and os.path.exists(self.address_file):
+            os.remove(self.address_file)
         if self.server is not None:
             self.server.stop()
         if self.started_ray:
@@ -276,12 +282,20 @@ def execute(config: RunConfig, run_dir: str, resume: bool = False, address: str 
     started = False
     try:
         services = Services(config, run, loop_cls, address, archive, token, tls)
+        scalars = None
         try:
             progress = Progress(config, quiet)
-            state = RunState(config, run, info, services.archive, services.learner, on_generation=progress)
+            state = RunState(config, run, info, services.archive, services.learner)
             if resume:
                 start = state.restore()
                 log.info("resuming %s at generation %d (%d evaluations)", run.path, start, state.evaluations)
+            scalars = tensorboard.run_writer(run, resume)
+
+            def on_generation(row: dict) -> None:
+                progress(row)
+                scalars(row)
+
+            state.on_generation = on_generation
             loop = loop_cls(state, services.pool, services.learner)
             with _sigterm_as_interrupt():
                 compile_ahead(loop, config, services.learner is not None)
@@ -301,6 +315,8 @@ def execute(config: RunConfig, run_dir: str, resume: bool = False, address: str 
                 log.warning("plots skipped: %s", err)
                 plots = []
         finally:
+            if scalars is not None:
+                scalars.close()
             services.close()
     except BaseException:
         if not started and not resume:

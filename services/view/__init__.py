@@ -1,0 +1,1 @@
+"""`gacqd view`: a live web page of a run and its archive (services.view.server), its page in static/."""
