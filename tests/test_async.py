@@ -6,12 +6,15 @@ learner once; a run killed with SIGKILL resumes without losing or double-countin
 
 from __future__ import annotations
 
+import contextlib
 import os
 import subprocess
+import time
 
 import jax
 import numpy as np
 import pytest
+import ray
 from processes import gacqd, kill_tree, wait_for_rows
 
 from archive_store.archive import ORIGINS
@@ -30,17 +33,17 @@ from services.run.state import start_key
 B, T, BLOCKS, TASK = 16, 20, 16, "walker2d_uni"  # 256 evaluations
 ASYNC = [f"task.name={TASK}", f"task.episode_length={T}", f"batch_size={B}", "archive.cvt_cells=32",
          "learner.num_loops=3",
-         "learner.pg_steps=3", "learner.replay_capacity=20000", "learner.actor_critic.critic_hidden=[32, 32]",
+         "learner.pg_steps=3", "learner.replay_capacity=20000", "learner.batch_size=32",
+         "learner.actor_critic.critic_hidden=[32, 32]",
          "pipeline=async", "evaluation.slots=8", "evaluation.chunk_steps=5", "evaluation.chunks_per_poll=2",
          "checkpoint.archive_snapshot_every=1000", f"budget.generations={BLOCKS}", "budget.evaluations=0"]
 
 
-@pytest.fixture(scope="module")
-def recorded_run(ray_session, tmp_path_factory):
-    """An async run of BLOCKS x B evaluations, with every insert and every submission to the pool recorded
-    (the real calls go on unchanged)."""
-    inserts, submitted = [], []
-    insert, submit = ArchiveClient.insert, StreamingPool.submit
+@contextlib.contextmanager
+def recording_inserts():
+    """Every insert of the runs inside, recorded (the real calls go on unchanged)."""
+    inserts = []
+    insert = ArchiveClient.insert
 
     def recording_insert(self, genotypes, fitness, descriptors, origin="ga", metadata=None, request_id=None):
         inserts.append({"genotypes": np.array(genotypes), "fitness": np.array(fitness),
@@ -48,18 +51,26 @@ def recorded_run(ray_session, tmp_path_factory):
                         "keys": np.array(metadata["eval_key"]), "request_id": request_id})
         return insert(self, genotypes, fitness, descriptors, origin, metadata, request_id)
 
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(ArchiveClient, "insert", recording_insert)
+        yield inserts
+
+
+@pytest.fixture(scope="module")
+def recorded_run(ray_session, tmp_path_factory):
+    """An async run of BLOCKS x B evaluations, with every insert and every submission to the pool recorded
+    (the real calls go on unchanged)."""
+    submitted = []
+    submit = StreamingPool.submit
+
     def recording_submit(self, ids, genotypes, keys):
         submitted.append(np.array(genotypes))
         return submit(self, ids, genotypes, keys)
 
-    patch = pytest.MonkeyPatch()
-    patch.setattr(ArchiveClient, "insert", recording_insert)
-    patch.setattr(StreamingPool, "submit", recording_submit)
     config = cfg.resolve("pga-me-td3", ASYNC + ["checkpoint.replay_every=1"])
-    try:
+    with recording_inserts() as inserts, pytest.MonkeyPatch.context() as patch:
+        patch.setattr(StreamingPool, "submit", recording_submit)
         summary = execute(config, str(tmp_path_factory.mktemp("async") / "run"), quiet=True)
-    finally:
-        patch.undo()
     return config, summary, inserts, np.concatenate(submitted)
 
 
@@ -153,3 +164,83 @@ def test_kill_9_then_resume_loses_and_double_counts_no_evaluation(ray_session, t
         assert store.archive.num_elites == after[-1]["num_elites"]
     finally:
         store.close()
+
+
+SETTINGS = [s for s in ASYNC if not s.startswith("budget.")] + ["budget.evaluations=0"]
+
+
+def test_a_resumed_run_makes_its_next_batches_under_new_keys(ray_session, tmp_path, monkeypatch):
+    """Batches are made ahead of the blocks that insert them, so at a stop some batches past the checkpoint's
+    generation number exist, and some of their episodes may be inserted already. The resumed run goes on from
+    the batch count in its checkpoint: no batch number (its selection seed, its GA noise, its evaluation keys)
+    is used twice, and no evaluation key of an inserted episode comes again."""
+    import services.run.async_loop as async_loop
+    from services.run.state import RunState
+
+    made, make = [], async_loop.make_offspring
+    monkeypatch.setattr(async_loop, "make_offspring", lambda *args, **kw: made.append(args[3]) or make(*args, **kw))
+    close = RunState.close_generation
+
+    def interrupted_after_block_3(self, *args, **kw):  # as Ctrl-C there: the run checkpoints, then stops
+        row = close(self, *args, **kw)
+        if self.generation == 4 and not self.run.load_checkpoint()[0]:
+            raise KeyboardInterrupt
+        return row
+
+    run_dir = str(tmp_path / "run")
+    config = cfg.resolve("pga-me-td3", SETTINGS + ["budget.generations=8", "checkpoint.every=100"])
+    with recording_inserts() as inserts:
+        with monkeypatch.context() as interrupt, pytest.raises(KeyboardInterrupt):
+            interrupt.setattr(RunState, "close_generation", interrupted_after_block_3)
+            execute(config, run_dir, quiet=True)
+        checkpoint = RunDirectory(run_dir).load_checkpoint()[0]
+        first_session = len(made)
+        assert checkpoint["generation"] == 4 and first_session > 4  # batches 4, ... made before the stop
+        execute(config, run_dir, resume=True, quiet=True)
+    assert len(set(made)) == len(made) and len(made) > first_session, made  # every batch number once
+    assert [i["request_id"].split(":")[1] for i in inserts] == [str(g) for g in range(8)]
+    keys = np.concatenate([i["keys"] for i in inserts])
+    assert len(np.unique(keys, axis=0)) == len(keys) == 8 * B
+
+
+def test_checkpoints_are_written_off_the_loop_thread(ray_session, tmp_path, monkeypatch):
+    """A slow disk (each checkpoint write takes 0.4 s here) does not slow the blocks: the writes run on a
+    thread of their own, in order, and the run's last checkpoint is complete."""
+    write = RunDirectory.save_checkpoint
+
+    def slow_write(self, checkpoint, replay_buffer=None):
+        time.sleep(0.4)
+        write(self, checkpoint, replay_buffer)
+
+    monkeypatch.setattr(RunDirectory, "save_checkpoint", slow_write)
+    blocks = 6
+    summary = execute(cfg.resolve("pga-me-td3", SETTINGS + [f"budget.generations={blocks}"]), str(tmp_path / "run"),
+                      quiet=True)
+    run = RunDirectory(summary["run_dir"])
+    rows = run.rows()
+    assert sum(r["time_checkpoint"] for r in rows) < 0.2 * blocks * 0.4  # (on the loop thread: all of it)
+    checkpoint = run.load_checkpoint()[0]
+    assert checkpoint["generation"] == blocks and checkpoint["row"] == rows[-1]
+
+
+def test_a_lost_learner_rewinds_the_train_calls_its_offspring_count_from(ray_session, tmp_path):
+    """The learner restored after a loss holds the state of the last checkpoint: the offspring it makes next
+    count their learner staleness from that checkpoint's train() calls, not from those sent before the loss,
+    and (without a replay checkpoint) it varies nothing until its replay holds a training batch again."""
+    from services.run.async_loop import AsyncLoop
+    from services.run.session import Services
+    from services.run.state import RunState
+
+    config = cfg.resolve("pga-me-td3", SETTINGS + ["budget.generations=3"])
+    run = RunDirectory(execute(config, str(tmp_path / "run"), quiet=True)["run_dir"])
+    services = Services(config, run, AsyncLoop)
+    try:
+        state = RunState(config, run, run.open()[1], services.archive, services.learner)
+        assert state.restore() == 3
+        loop = AsyncLoop(state, services.pool, services.learner)
+        loop.trains_sent, state.replay_rows = 7, 10_000  # as after four more blocks, their train() calls sent
+        ray.kill(services.learner, no_restart=False)  # Ray restarts it: a new, empty process
+        assert loop._from_learner([services.learner.where.remote()]) is None  # seen lost, and restored
+        assert loop.trains_sent == 3 and state.replay_rows == 0 and not state.replay_ready
+    finally:
+        services.close()

@@ -234,3 +234,23 @@ def test_kill_9_then_resume_loses_at_most_the_generation_in_flight(tmp_path):
     store.close()
 
 
+
+
+def test_offspring_are_all_ga_until_the_learner_replay_holds_a_training_batch(ray_session, tmp_path):
+    """PG variation and the greedy actor train on the replay: before it holds a training batch (a fresh run's
+    first generation here, where B x T = 80 transitions < 100, and the first generations after a resume
+    without a replay checkpoint) every offspring is GA, and from then on the batch is split as configured."""
+    settings = [s for s in TINY if not s.startswith("budget.")] + ["learner.batch_size=100", "budget.evaluations=0"]
+    run_dir = execute(cfg.resolve("pga-me-td3", settings + ["budget.generations=3"]), str(tmp_path / "run"),
+                      quiet=True)["run_dir"]
+    execute(cfg.resolve("pga-me-td3", settings + ["budget.generations=6"]), run_dir, resume=True, quiet=True)
+    rows = RunDirectory(run_dir).rows()
+    assert [r["generation"] for r in rows] == list(range(6))
+    for lifetime in (rows[:3], rows[3:]):  # a learner's life: the first session's, then the resumed one's
+        held = 0
+        for row in lifetime:
+            if row["generation"] > 0:
+                varied = row.get("offspring_pg", 0) + row.get("offspring_actor", 0)
+                assert (varied > 0) == (held >= 100) and row["offspring_ga"] == B - varied, (row["generation"], held)
+            held += row["env_steps"]
+    assert any(r.get("offspring_pg", 0) for r in rows[:3]) and any(r.get("offspring_pg", 0) for r in rows[3:])

@@ -32,7 +32,8 @@ from services.run.session import execute
 
 B, T, GENERATIONS = 8, 10, 2
 TINY = [f"task.episode_length={T}", f"batch_size={B}", "archive.cvt_cells=32", "learner.num_loops=3",
-        "learner.pg_steps=3", "learner.replay_capacity=5000", "learner.actor_critic.critic_hidden=[32, 32]",
+        "learner.pg_steps=3", "learner.replay_capacity=5000", "learner.batch_size=32",
+        "learner.actor_critic.critic_hidden=[32, 32]",
         "single_policy.warmup_steps=5", f"budget.generations={GENERATIONS}", "budget.evaluations=0"]
 # QDax's per-step reward offsets (its `reward_offset` of each task), written out here as the reference
 QD_OFFSET_PER_STEP = {"ant_uni": 3.24, "halfcheetah_uni": 9.231, "humanoid_uni": 0.0, "walker2d_uni": 1.413,

@@ -20,14 +20,17 @@ Staleness, per offspring, in generations: the block it was inserted in minus the
 its parents were selected (`archive`), and minus the train() calls the learner had run when it made it
 (`learner`, PG offspring and the actor). Both are 0 in `sync`. Each metrics row has their counts.
 
-Resume is as in `sync`: a checkpoint holds the counters of a block and the learner state after that block's
-train(); episodes queued or running at a stop are dropped (they were not counted), and a block that had
-reached the archive after the last checkpoint is refused by its request id when it is run again.
+Resume is as in `sync`: a checkpoint holds the counters of a block, the number of batches made (a resumed run
+makes its next batches under new keys) and the learner state after that block's train(); episodes queued or
+running at a stop are dropped (they were not counted), and a block that had reached the archive after the
+last checkpoint is refused by its request id when it is run again. Checkpoints are written by a thread of
+their own once the learner's part is ready, every `checkpoint.every` blocks or `checkpoint.every_seconds`.
 """
 
 from __future__ import annotations
 
 import collections
+import concurrent.futures
 import logging
 import math
 import time
@@ -79,12 +82,18 @@ class AsyncLoop:
         self.making: list[Making] = []
         self.next_id = 0
         g = state.generation  # a resumed run's (the loop is made once the state is restored)
-        self.batches_made = g  # batch 0 (random policies) only for a fresh run
+        # batch 0 (random policies) only for a fresh run; a resumed one goes on with the batch numbers (their
+        # keys) after those made before its checkpoint, so no evaluation already inserted is made again
+        self.batches_made = state.loop_state.get("batches_made", g)
+        state.checkpoint_extra = lambda: {"batches_made": self.batches_made}
         self.trains_sent = g  # one per block; the learner's state saw this many
         self.actor_version = g - 1  # the learner state whose actor was injected last
         self.trains: list[ray.ObjectRef] = []  # train() calls not yet seen to finish
         self.adds: list[ray.ObjectRef] = []
         self.pending_checkpoint: tuple[dict, ray.ObjectRef | None] | None = None
+        # checkpoints are written by a thread of their own, in the order they were taken
+        self.writer = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="checkpoint")
+        self.writes: list[concurrent.futures.Future] = []
         self.learner_metrics: dict = {}
         self.learner_seconds = 0.0  # train() seconds finished since the last block
         self.learner_steps_lost = 0  # critic steps lost with a lost learner since the last block
@@ -139,7 +148,7 @@ class AsyncLoop:
             # One greedy actor per learner state: batches made before the next train() give its slot to PG.
             with_actor = self.actor_version < self.trains_sent
             offspring = make_offspring(self.state, self.policy, self.learner, self.batches_made, with_actor=with_actor)
-            if with_actor:
+            if "actor" in offspring.groups:
                 self.actor_version = self.trains_sent
             keys = policy_keys(self.state.keys(self.batches_made)[2], B)
             self.making.append(Making(offspring, keys, self.state.generation, self.trains_sent))
@@ -166,7 +175,10 @@ class AsyncLoop:
     def _learner_lost(self, err: Exception) -> None:
         """The learner's process or node was lost: it is restored from the last checkpoint, and its calls in
         flight are given up (the batches it was making are dropped: they were never evaluations)."""
-        self.learner_steps_lost += self.state.learner_lost(err)
+        self._collect_writes(wait=True)  # the restart reads the newest checkpoint from disk
+        restart = self.state.learner_lost(err)
+        self.learner_steps_lost += restart.steps_lost
+        self.trains_sent = restart.generation  # the restored state has seen the train() calls up to its checkpoint
         self.making, self.trains, self.adds, self.pending_checkpoint = [], [], [], None
         self.actor_version = -1
 
@@ -202,6 +214,15 @@ class AsyncLoop:
     def run(self) -> str:
         """Blocks until a budget is reached; returns what stopped the run."""
         self.session_start = self.block_start = time.perf_counter()
+        try:
+            reason = self._run()
+            self._finish()
+            return reason
+        finally:  # an interrupted run's own checkpoint is written after these
+            concurrent.futures.wait(self.writes)
+            self.writer.shutdown()
+
+    def _run(self) -> str:
         calls = None
         reason = None
         per_call = self.config.evaluation.chunk_steps * self.chunks * self.pool.num_slots
@@ -226,10 +247,10 @@ class AsyncLoop:
                 self.adds.append(self.learner.add_rows.remote(rows))
             for i, fitness, descriptor, length in zip(*finished):
                 self.finished.append((self.episodes.pop(i), float(fitness), descriptor, int(length)))
+            self.state.add_transitions(int(np.sum(finished.episode_lengths)))  # sent with their rows, above
             while len(self.finished) >= self.batch_size and reason is None:
                 self._block()
                 reason = self.state.done()
-        self._finish()
         return reason
 
     def _idle(self) -> str | None:
@@ -280,9 +301,8 @@ class AsyncLoop:
         phases = {phase: self.times[phase] for phase in ("select", "vary", "evaluate", "insert", "learn", "checkpoint")}
         self.times.clear()
         self.slot_steps, self.learner_seconds, self.learner_steps_lost = 0, 0.0, 0
-        every = self.config.checkpoint.every
         state.close_generation(columns, seconds, phases, checkpoint=False)
-        if state.generation % every == 0:
+        if state.checkpoint_due():
             # The learner's part comes after this block's train(); one not written by then is replaced.
             self.pending_checkpoint = state.start_checkpoint()
 
@@ -296,17 +316,30 @@ class AsyncLoop:
                 M.STALENESS_LEARNER: np.bincount(learner).tolist() if len(learner) else []}
 
     def _write_ready_checkpoint(self, wait: bool = False) -> None:
-        if self.pending_checkpoint is None:
-            return
-        ref = self.pending_checkpoint[1]
-        if ref is not None and not wait and not ray.wait([ref], timeout=0)[0]:
-            return  # the learner is still training this block: written when it is done, or replaced
-        start = time.perf_counter()
-        if ref is not None and self._from_learner([ref]) is None:
-            return  # the learner was lost before it gave this block's state: the next checkpoint will do
-        self.state.write_checkpoint(*self.pending_checkpoint)
-        self.pending_checkpoint = None
-        self.times["checkpoint"] += time.perf_counter() - start
+        """Hand the pending checkpoint to the writer thread once the learner's part of it is ready (with
+        `wait`: wait for it, and for the writer). The loop thread spends no time on files or fsyncs."""
+        self._collect_writes(wait=False)
+        if self.pending_checkpoint is not None:
+            ref = self.pending_checkpoint[1]
+            if ref is not None and not wait and not ray.wait([ref], timeout=0)[0]:
+                return  # the learner is still training this block: written when it is done, or replaced
+            start = time.perf_counter()
+            if ref is not None and self._from_learner([ref]) is None:
+                return  # the learner was lost before it gave this block's state: the next checkpoint will do
+            self.writes.append(self.writer.submit(self.state.write_checkpoint, *self.pending_checkpoint))
+            self.pending_checkpoint = None
+            self.times["checkpoint"] += time.perf_counter() - start
+        if wait:
+            self._collect_writes(wait=True)
+
+    def _collect_writes(self, wait: bool) -> None:
+        """Checkpoint writes that ended (all of them, with `wait`); a write that failed fails the run here."""
+        if wait:
+            concurrent.futures.wait(self.writes)
+        done = [w for w in self.writes if w.done()]
+        self.writes = [w for w in self.writes if not w.done()]
+        for write in done:
+            write.result()
 
     def _finish(self) -> None:
         """The learner's calls done and the run's state checkpointed; unfinished episodes are dropped."""

@@ -101,12 +101,15 @@ class EvaluationConfig:
 @dataclasses.dataclass(frozen=True)
 class CheckpointConfig:
     every: int = 1  # generations between checkpoints of the networks, optimizers, RNG and counters
+    every_seconds: float = 0.0  # also one when this many seconds passed since the last (0: by generations only)
     replay_every: int = 0  # generations between checkpoints that include the replay buffer (0: never)
     archive_snapshot_every: int = 50  # generations between archive snapshots (the journal covers the rest)
 
     def __post_init__(self) -> None:
         if self.every < 1:
             raise ValueError(f"every must be >= 1, got {self.every}")
+        if not self.every_seconds >= 0:
+            raise ValueError(f"every_seconds must be >= 0, got {self.every_seconds}")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -2,7 +2,8 @@
 
     make      batch 0: B random policies; after it, 2 n_ga + n_pg parents selected from the archive (uniform
               over filled cells), GA iso+line here, PG variation of n_pg parents and the greedy actor on the
-              learner (its calls run after those sent before them)
+              learner (its calls run after those sent before them); all GA until the learner's replay holds
+              a training batch (`RunState.replay_ready`)
     insert    the whole batch in one request (request id RUN:GENERATION), an origin per row (init, ga, pg,
               actor), so each addition counts for the operator that made it
 """
@@ -32,6 +33,11 @@ def batch_split(config: RunConfig, with_actor: bool = True) -> dict[str, int]:
     n_ga = int(round((1.0 - config.variation.p_pg) * b))
     n_actor = 1 if config.variation.actor_injection and b - n_ga > 0 and with_actor else 0
     return {"ga": n_ga, "pg": b - n_ga - n_actor, "actor": n_actor}
+
+
+def ga_only(batch_size: int) -> dict[str, int]:
+    """The split of a batch made before the learner can vary: every offspring GA."""
+    return {"ga": batch_size, "pg": 0, "actor": 0}
 
 
 def ga_iso_line(x: np.ndarray, y: np.ndarray, iso_sigma: float, line_sigma: float,
@@ -68,7 +74,9 @@ def make_offspring(state: RunState, policy: PolicyNetwork, learner, index: int, 
     if index == 0:
         return Offspring({"init": np.asarray(policy.init_genotypes(k_init, c.batch_size))},
                          {"init": np.full((c.batch_size, 2), -1, np.int64)})
-    split = batch_split(c, with_actor)
+    # before the learner's replay holds a training batch (a fresh run's first generations, a resumed run or a
+    # restarted learner without a replay checkpoint), PG variation would follow critics of zero rows
+    split = batch_split(c, with_actor) if learner is None or state.replay_ready else ga_only(c.batch_size)
     n_ga, n_pg = split["ga"], split["pg"]
     n_parents = 2 * n_ga + n_pg
     rng = state.rng(index)

@@ -1,9 +1,11 @@
 """The state of a run that every loop shares: its counters, its randomness, its metrics rows and checkpoints.
 
-A loop (`services.run.loops`) runs generations and, for each, hands `close_generation` the columns it
+A loop (`services.run.pipelines`) runs generations and, for each, hands `close_generation` the columns it
 measured; the run state adds the counters, the archive's metrics and the timings, writes the row and, every
-`checkpoint.every` generations, a checkpoint. Randomness is a pure function of (seed, generation), so a
-resumed run needs no RNG state: `keys(g)`, `rng(g)` and the run's one start state `start_key(config)`.
+`checkpoint.every` generations (or `checkpoint.every_seconds`), a checkpoint. Randomness is a pure function
+of (seed, generation), so a resumed run needs no RNG state: `keys(g)`, `rng(g)` and the run's one start state
+`start_key(config)`. Transitions handed to the learner are counted (`replay_rows`): PG variation waits until
+its replay holds a training batch.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import logging
 import math
 import time
 from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import numpy as np
@@ -37,6 +40,14 @@ def start_key(config: RunConfig) -> tuple[int, int] | None:
     return int(key[0]), int(key[1])
 
 
+class LearnerRestart(NamedTuple):
+    """A lost learner, restarted: the generation of the checkpoint it continues from (the train() calls its
+    state has seen) and the critic steps lost since."""
+
+    generation: int
+    steps_lost: int
+
+
 class RunState:
     """Counters, the metrics rows and the checkpoints of one run, over the archive and the learner service
     (the GAC learner or the single-policy trainer; None for MAP-Elites)."""
@@ -50,6 +61,11 @@ class RunState:
         self.evaluations = 0
         self.elapsed = 0.0  # wall-clock seconds over every session of the run
         self.last_row: dict | None = None  # the metrics row of generation `generation - 1`
+        # transitions the learner holds, as the loops hand them on: PG variation waits for a training batch
+        self.replay_rows = 0
+        self.loop_state: dict = {}  # what a loop keeps in the checkpoint beside the counters (`checkpoint_extra`)
+        self.checkpoint_extra: Callable[[], dict] = dict
+        self._last_checkpoint = time.monotonic()
         self._base_key = jax.random.PRNGKey(config.seed)
 
     # ---- randomness: a pure function of (seed, generation) ---------------------------------------
@@ -60,6 +76,18 @@ class RunState:
 
     def rng(self, generation: int) -> np.random.Generator:
         return np.random.default_rng([self.config.seed, generation])
+
+    # ---- the learner's replay ---------------------------------------------------------------------
+
+    def add_transitions(self, count: int) -> None:
+        """`count` transitions were sent to the learner (ahead of any call sent after this)."""
+        self.replay_rows = min(self.replay_rows + int(count), self.config.learner.replay_capacity)
+
+    @property
+    def replay_ready(self) -> bool:
+        """Whether the learner's replay holds a training batch: until then PG variation and the greedy actor
+        would train on the empty buffer's zero rows, and offspring are all GA."""
+        return self.replay_rows >= self.config.learner.batch_size
 
     # ---- the budget ------------------------------------------------------------------------------
 
@@ -86,7 +114,7 @@ class RunState:
         if M.ENV_STEPS in row and M.ENV_STEPS_PER_S not in row:
             row[M.ENV_STEPS_PER_S] = M.rate(row[M.ENV_STEPS], phases.get(busy_phase, 0.0))
         self.last_row = row  # a checkpoint carries it: a run stopped before its row is written keeps it
-        if checkpoint and self.generation % self.config.checkpoint.every == 0:
+        if checkpoint and self.checkpoint_due():
             start = time.perf_counter()
             self.checkpoint()
             spent = time.perf_counter() - start
@@ -98,6 +126,13 @@ class RunState:
 
     # ---- checkpoints -------------------------------------------------------------------------------
 
+    def checkpoint_due(self) -> bool:
+        """Whether the generation just closed is one to checkpoint: every `checkpoint.every` generations, and
+        also once `checkpoint.every_seconds` have passed since the last checkpoint started."""
+        c = self.config.checkpoint
+        return self.generation % c.every == 0 or (
+            c.every_seconds > 0 and time.monotonic() - self._last_checkpoint >= c.every_seconds)
+
     def checkpoint(self) -> None:
         """Counters and the learner's networks and optimizers (+ the replay buffer every `replay_every`)."""
         self.write_checkpoint(*self.start_checkpoint())
@@ -105,8 +140,9 @@ class RunState:
     def start_checkpoint(self) -> tuple[dict, ray.ObjectRef | None]:
         """A checkpoint of now, the learner's part still on its way: the counters and an object ref to the
         learner's `state()` (it runs after the learner calls sent before it). `write_checkpoint` saves it."""
+        self._last_checkpoint = time.monotonic()
         checkpoint = {"generation": self.generation, "evaluations": self.evaluations, "elapsed": self.elapsed,
-                      "run_id": self.run_id, "time": time.time(), "row": self.last_row}
+                      "run_id": self.run_id, "time": time.time(), "row": self.last_row, "loop": self.checkpoint_extra()}
         if self.learner is None:
             return checkpoint, None
         c = self.config.checkpoint
@@ -137,10 +173,12 @@ class RunState:
         self.generation, self.evaluations = checkpoint["generation"], checkpoint["evaluations"]
         self.elapsed = checkpoint["elapsed"]
         self.last_row = rows[-1] if rows else None
+        self.loop_state = checkpoint.get("loop") or {}
         self._restore_learner(checkpoint, replay_buffer)
         return self.generation
 
     def _restore_learner(self, checkpoint: dict, replay_buffer: dict | None) -> None:
+        self.replay_rows = 0
         if self.learner is None or "learner" not in checkpoint:
             return
         template = ray.get(self.learner.state.remote(include_replay=False))
@@ -152,12 +190,13 @@ class RunState:
         state = jax.tree.unflatten(treedef, leaves)
         if replay_buffer is not None:
             state = state._replace(replay=jax.tree.unflatten(REPLAY_TREE, replay_buffer["leaves"]))
+            self.replay_rows = int(state.replay.size)
             log.info("replay buffer restored from generation %d", replay_buffer["generation"])
         ray.get(self.learner.restore.remote({**checkpoint["learner"], "state": state}))
 
-    def learner_lost(self, err: Exception) -> int:
+    def learner_lost(self, err: Exception) -> LearnerRestart:
         """The learner's process or node was lost (`err`): Ray restarts the actor fresh, and it is given the
-        last checkpoint's state. Returns the critic steps lost (those trained since that checkpoint)."""
+        last checkpoint's state (and its replay buffer, if it has one; else the replay starts empty)."""
         deadline = time.monotonic() + 300
         while True:  # calls fail while Ray restarts the actor
             try:
@@ -172,7 +211,7 @@ class RunState:
             at = checkpoint["generation"]
             self._restore_learner(checkpoint, replay_buffer)
         else:
-            at = 0  # no checkpoint yet: the restarted learner starts afresh
+            at, self.replay_rows = 0, 0  # no checkpoint yet: the restarted learner starts afresh
         c = self.config.learner
         lost = (self.generation - at) * c.num_loops * c.critic_steps
         kept = (f"the replay buffer of generation {replay_buffer['generation']}" if replay_buffer
@@ -180,7 +219,7 @@ class RunState:
         log.warning("the learner was lost at generation %d (%s); Ray restarted it and it continues from the checkpoint "
                     "of generation %d with %s: %d critic steps lost", self.generation, type(err).__name__, at, kept,
                     lost)
-        return lost
+        return LearnerRestart(at, lost)
 
 
 def budget_reached(config: RunConfig, generations: int, evaluations: int, elapsed: float) -> str | None:

@@ -77,7 +77,7 @@ class SyncLoop:
         try:
             groups, parent_ids = self._offspring(g, phases)
         except ray.exceptions.RayActorError as err:  # the learner was lost while it made them
-            lost += state.learner_lost(err)
+            lost += state.learner_lost(err).steps_lost
             groups, parent_ids = make_offspring(state, self.policy, self.learner, g).wait()  # the same parents
         phases.lap("vary")
         result = self.pool.evaluate(np.concatenate(list(groups.values())).astype(np.float32), state.keys(g)[2])
@@ -89,8 +89,9 @@ class SyncLoop:
             try:
                 trained = self._learn(result.transitions)
             except ray.exceptions.RayActorError as err:
-                lost += state.learner_lost(err)
+                lost += state.learner_lost(err).steps_lost
                 trained = self._learn(result.transitions)  # the transitions are still in the object store
+            state.add_transitions(columns[M.ENV_STEPS])
             columns.update(M.learner_columns(trained))
             columns[M.LEARNER_STEPS_LOST] = lost
         phases.lap("learn")
