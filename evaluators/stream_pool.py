@@ -58,15 +58,11 @@ class StreamingWorker:
     @ray.method(num_returns=2)
     def advance(self, chunks: int) -> tuple[Finished, StreamRows]:
         """`chunks` chunks (idle slots step too: the shape stays fixed); the episodes that ended, and the rows."""
-        finished, rows = [], []
-        for _ in range(chunks):
-            done, chunk_rows, _ = self.stream.advance()
-            finished.append(done)
-            rows.append(chunk_rows)
+        finished, rows, _ = self.stream.advance(chunks)  # dispatched one after the other, then read
         rows = jax.device_get(rows)
         flat = lambda name: np.concatenate([np.reshape(getattr(r, name), (-1,) + getattr(r, name).shape[2:])  # noqa: E731
                                             for r in rows])
-        return (Finished(*(np.concatenate(field) for field in zip(*finished))),
+        return (finished,
                 StreamRows(flat("obs"), flat("actions"), flat("rewards"), flat("next_obs"),
                            flat("terminations").astype(np.float32), flat("valid")))
 

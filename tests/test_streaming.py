@@ -151,4 +151,5 @@ def test_a_worker_killed_mid_chunk_loses_no_submitted_episode(ray_session, walke
     np.testing.assert_allclose(fitness, fixed.fitness[done - 100], rtol=1e-4, atol=1e-4)
     first_rows = ray_session.get(rows[0])  # by reference: [chunks x N x C] rows, `valid` where a step ran
     assert first_rows.obs.shape == (SLOTS * CHUNK, evaluator.task.obs_size)
-    assert first_rows.valid.sum() == sum(min(n, CHUNK) for n in fixed.episode_lengths[:SLOTS])
+    # the slot of the episode that fell at step 6 took the next queued one at step 7, inside the chunk
+    assert sorted(fixed.episode_lengths[:SLOTS].tolist()) == [6, 7, 11] and first_rows.valid.sum() == SLOTS * CHUNK
