@@ -7,6 +7,7 @@ learner once; a run killed with SIGKILL resumes without losing or double-countin
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import subprocess
 import time
@@ -130,6 +131,23 @@ def test_the_profile_of_an_async_run_counts_its_staleness_and_occupancy(recorded
     assert result["evaluations_per_s"] == pytest.approx(BLOCKS * B / sum(r["time_generation"] for r in rows))
 
 
+def test_fresh_offspring_keep_their_archive_staleness_within_the_bound(ray_session, tmp_path):
+    """With N slots and r = evaluation.in_flight_per_elite, a batch made from an archive of E elites is
+    inserted at most min(floor(r x E / B), ceil(N / B)) blocks later (E at most the elites after the block
+    before its own): a young archive is selected from fresh, and the offspring in flight grow with it."""
+    b, slots, r = 8, 32, 0.75
+    settings = [s for s in ASYNC if not s.startswith(("batch_size", "evaluation.slots", "budget.generations"))]
+    config = cfg.resolve("map-elites", settings + [f"batch_size={b}", f"evaluation.slots={slots}",
+                                                   f"evaluation.in_flight_per_elite={r}", "budget.generations=16"])
+    rows = RunDirectory(execute(config, str(tmp_path / "run"), quiet=True)["run_dir"]).rows()
+    elites = [0] + [row["num_elites"] for row in rows[:-1]]
+    bounds = [min(math.floor(r * e / b), math.ceil(slots / b)) for e in elites]
+    staleness = [len(row["staleness_archive"]) - 1 for row in rows]  # the largest value counted
+    assert all(s <= bound for s, bound in zip(staleness, bounds)), list(zip(staleness, bounds))
+    assert [row["staleness_max"] for row in rows] == [max(s, 0) for s in staleness]
+    assert bounds[1] == 0 < max(bounds) and max(staleness) >= 1  # fresh at first, more in flight later
+
+
 def test_kill_9_then_resume_loses_and_double_counts_no_evaluation(ray_session, tmp_path):
     run_dir = str(tmp_path / "killed")
     settings = [a for s in ASYNC if not s.startswith("budget.") for a in ("--set", s)]
@@ -188,7 +206,8 @@ def test_a_resumed_run_makes_its_next_batches_under_new_keys(ray_session, tmp_pa
         return row
 
     run_dir = str(tmp_path / "run")
-    config = cfg.resolve("pga-me-td3", SETTINGS + ["budget.generations=8", "checkpoint.every=100"])
+    config = cfg.resolve("pga-me-td3", SETTINGS + ["budget.generations=8", "checkpoint.every=100",
+                                                   "evaluation.in_flight_per_elite=100"])  # two batches at once
     with recording_inserts() as inserts:
         with monkeypatch.context() as interrupt, pytest.raises(KeyboardInterrupt):
             interrupt.setattr(RunState, "close_generation", interrupted_after_block_3)

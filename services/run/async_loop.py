@@ -2,15 +2,15 @@
 
 The GAC loop with the services working at the same time instead of in turn:
 
-    make      while fewer than (slots + B) episodes are queued, running or waiting to be inserted, a batch of
-              B offspring: parents selected from the archive as it is, GA here, PG variation and the greedy
+    make      a batch of B offspring while fewer batches are in flight (made, not yet inserted) than the archive
+              allows (below): parents selected from the archive as it is, GA here, PG variation and the greedy
               actor queued on the learner (so they use its parameters after every train() sent before); one
               actor per learner state, so a batch made before the next train() has one more PG offspring
     evaluate  every worker advances its N slots `chunks_per_poll` chunks per call (evaluators.stream_pool);
               a finished or fallen episode's slot takes the next queued genotype; the next call is sent
               before this loop does its own bookkeeping, so the workers do not wait for it
-    insert    every B finished evaluations (in the order they finished) are one insert, request id
-              RUN:GENERATION as in `sync`: a block of B evaluations is this pipeline's generation
+    insert    each batch, once all its B evaluations have finished and in the order the batches were made, is
+              one insert, request id RUN:GENERATION as in `sync`: a batch is this pipeline's generation
     learn     transitions go to the learner as the workers return them (object refs, ahead of the train
               calls); each block queues one train() of G loops, so G keeps its meaning: G loops per B
               evaluations. No new offspring are made while more than one block's train() is still to run,
@@ -19,6 +19,13 @@ The GAC loop with the services working at the same time instead of in turn:
 Staleness, per offspring, in generations: the block it was inserted in minus the blocks the archive held when
 its parents were selected (`archive`), and minus the train() calls the learner had run when it made it
 (`learner`, PG offspring and the actor). Both are 0 in `sync`. Each metrics row has their counts.
+
+Fresh offspring: the batches in flight are at most 1 + min(floor(r x E / B), ceil(slots / B)), E the archive's
+elites when a batch is made and r = `evaluation.in_flight_per_elite`: the offspring in flight beyond one batch
+never outnumber r x E (a small archive, which each block changes most, is selected from fresh; a full one
+feeds every slot). Batches are inserted in the order they were made, so a batch is inserted at most that
+bound minus one blocks after its parents were selected: its archive staleness is at most
+min(floor(r x E / B), ceil(slots / B)).
 
 Resume is as in `sync`: a checkpoint holds the counters of a block, the number of batches made (a resumed run
 makes its next batches under new keys) and the learner state after that block's train(); episodes queued or
@@ -57,6 +64,7 @@ class InFlight(NamedTuple):
     key: np.ndarray  # [2] uint32
     archive_generation: int  # blocks in the archive when its parents were selected
     learner_version: int  # train() calls before it was made (the learner state it saw)
+    batch: int  # the batch it was made in (batches are inserted whole, in the order they were made)
 
 
 class Making(NamedTuple):
@@ -64,6 +72,7 @@ class Making(NamedTuple):
     keys: np.ndarray  # [B, 2] uint32
     archive_generation: int
     learner_version: int
+    batch: int
 
 
 class AsyncLoop:
@@ -78,7 +87,8 @@ class AsyncLoop:
         self.batch_size = self.config.batch_size
         self.chunks = self.config.evaluation.chunks_per_poll
         self.episodes: dict[int, InFlight] = {}  # in the pool, by episode id
-        self.finished: list[tuple[InFlight, float, np.ndarray, int]] = []  # to insert, in the order they ended
+        # the evaluations of each batch handed to the pool, in the order they were made: inserted once all in
+        self.finished: dict[int, list[tuple[InFlight, float, np.ndarray, int]]] = {}
         self.making: list[Making] = []
         self.next_id = 0
         g = state.generation  # a resumed run's (the loop is made once the state is restored)
@@ -129,20 +139,26 @@ class AsyncLoop:
         caps += [b.generations * B] if b.generations else []
         if not caps:
             return B  # time limit only
-        in_flight = len(self.episodes) + len(self.finished) + B * len(self.making)
+        in_flight = B * (len(self.finished) + len(self.making))  # a batch is in `finished` from its submission
         return min(caps) - self.state.evaluations - in_flight
+
+    def batches_allowed(self) -> int:
+        """Batches that may be in flight now: 1 + min(floor(r x E / B), ceil(slots / B)) (module docstring)."""
+        row = self.state.last_row or {}
+        lag = math.floor(self.config.evaluation.in_flight_per_elite * row.get(M.NUM_ELITES, 0) / self.batch_size)
+        return 1 + min(lag, math.ceil(self.pool.capacity / self.batch_size))
 
     # ---- making offspring -------------------------------------------------------------------------
 
     def _make(self) -> None:
-        """Start batches of offspring while the pool's queue is short and the learner keeps up."""
+        """Start batches of offspring while the archive allows more in flight and the learner keeps up."""
         B = self.batch_size
         while True:
-            waiting = len(self.episodes) + len(self.finished) + B * len(self.making)
             fresh = self.batches_made == 0
             if not fresh and self.state.generation == 0:  # nothing to select from before the first block is in
                 return
-            if waiting >= self.pool.capacity + B or self._may_make() < B or self._learner_behind():
+            in_flight = len(self.finished) + len(self.making)
+            if in_flight >= self.batches_allowed() or self._may_make() < B or self._learner_behind():
                 return
             start = time.perf_counter()
             # One greedy actor per learner state: batches made before the next train() give its slot to PG.
@@ -151,7 +167,7 @@ class AsyncLoop:
             if "actor" in offspring.groups:
                 self.actor_version = self.trains_sent
             keys = policy_keys(self.state.keys(self.batches_made)[2], B)
-            self.making.append(Making(offspring, keys, self.state.generation, self.trains_sent))
+            self.making.append(Making(offspring, keys, self.state.generation, self.trains_sent, self.batches_made))
             self.batches_made += 1
             self.times["select"] += time.perf_counter() - start
 
@@ -206,7 +222,8 @@ class AsyncLoop:
             parents = np.concatenate(list(parent_ids.values()))
             for i, genotype, origin, parent, key in zip(ids.tolist(), genotypes, origins, parents, making.keys):
                 self.episodes[i] = InFlight(genotype, origin, parent, key, making.archive_generation,
-                                            making.learner_version)
+                                            making.learner_version, making.batch)
+            self.finished[making.batch] = []
             self.pool.submit(ids, genotypes, making.keys)
 
     # ---- the loop ---------------------------------------------------------------------------------
@@ -246,9 +263,10 @@ class AsyncLoop:
             if self.learner is not None and rows:
                 self.adds.append(self.learner.add_rows.remote(rows))
             for i, fitness, descriptor, length in zip(*finished):
-                self.finished.append((self.episodes.pop(i), float(fitness), descriptor, int(length)))
+                episode = self.episodes.pop(i)
+                self.finished[episode.batch].append((episode, float(fitness), descriptor, int(length)))
             self.state.add_transitions(int(np.sum(finished.episode_lengths)))  # sent with their rows, above
-            while len(self.finished) >= self.batch_size and reason is None:
+            while self.finished and len(next(iter(self.finished.values()))) == self.batch_size and reason is None:
                 self._block()
                 reason = self.state.done()
         return reason
@@ -267,9 +285,9 @@ class AsyncLoop:
         return self.state.done() or f"the time limit ({self.config.budget.time_limit})"  # budget used, block unfilled
 
     def _block(self) -> None:
-        """The next B finished evaluations: one insert, one train() queued, a metrics row, a checkpoint."""
-        state, B, g = self.state, self.batch_size, self.state.generation
-        block, self.finished = self.finished[:B], self.finished[B:]
+        """The oldest batch, all evaluated: one insert, one train() queued, a metrics row, a checkpoint."""
+        state, g = self.state, self.state.generation
+        block = self.finished.pop(next(iter(self.finished)))
         block.sort(key=lambda e: ORIGINS.index(e[0].origin))  # grouped by origin, in ORIGINS order
         episodes = [e[0] for e in block]
         groups = {o: np.stack([e.genotype for e in episodes if e.origin == o])
@@ -347,6 +365,6 @@ class AsyncLoop:
             self._from_learner(self.adds + self.trains)
         self.pending_checkpoint = self.state.start_checkpoint()
         self._write_ready_checkpoint(wait=True)
-        dropped = len(self.episodes) + len(self.finished) + self.batch_size * len(self.making)
+        dropped = self.batch_size * (len(self.finished) + len(self.making))
         if dropped:
             log.info("%d offspring made but not inserted are dropped (not counted as evaluations)", dropped)

@@ -89,13 +89,17 @@ class EvaluationConfig:
     placement: Literal["spread", "pack"] = "spread"  # evaluator workers over a cluster's nodes
     # the async pipeline's streaming evaluators (evaluators.streaming):
     slots: int = 1024  # N: episode slots per worker, advanced together
-    chunk_steps: int = 25  # C: steps per compiled call; a finished episode's slot is refilled at the next
-    chunks_per_poll: int = 2  # chunks a worker runs per call, between which it refills slots from its queue
+    chunk_steps: int = 25  # C: steps per compiled call; a freed slot takes the next queued episode at once
+    chunks_per_poll: int = 2  # chunks a worker runs per call, dispatched before the first one is read
+    # offspring in flight beyond one batch per elite of the archive (services.run.async_loop: fresh offspring)
+    in_flight_per_elite: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("num_workers", "slots", "chunk_steps", "chunks_per_poll"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not self.in_flight_per_elite >= 0:
+            raise ValueError(f"in_flight_per_elite must be >= 0, got {self.in_flight_per_elite}")
 
 
 @dataclasses.dataclass(frozen=True)
