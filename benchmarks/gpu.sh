@@ -15,10 +15,14 @@
 #   evaluators          the rollout, bare and through the pool: evaluators.json (TASKS, BATCH_SIZES)
 #   evaluator_variants  XLA flags, sub-step unrolling and the CG solver on the bare ant rollout
 #   streaming           the streaming evaluator beside the fixed rollout: streaming.json (TASKS, SLOTS)
-#   learner             TD3/SAC/DroQ critic steps/s, train() and vary(): learner.json
+#   chunk_vs_rollout    the streaming chunk's seconds per slot-step beside the fixed rollout's at B = N (SLOTS):
+#                       chunk_vs_rollout_gpu.json
+#   learner             TD3/SAC/DroQ (ALGORITHMS) critic steps/s, train() and vary(): learner.json
 #   learner_variants    XLA variants of TD3's critic steps: learner_variant_LABEL.json
 #   end_to_end          whole `gacqd run`s, sync and async (TASK, G, SLOTS; QUALITY seeds each to EVALUATIONS):
 #                       end_to_end_TASK_gG.json
+#   time_to_quality     QD-score at wall-clock marks and equal evaluations (TASKS, CONFIGS, G, SEEDS, MARKS):
+#                       time_to_quality.json and .png
 #   runs                the PGA-ME presets on ant_uni, GENERATIONS each: runs.tar.gz
 #   reproduce           one call of a reproduction study (STUDY: baselines, main or g_sweep): reproduce/
 set -u
@@ -30,7 +34,10 @@ mkdir -p "$OUT"
 source .gpu/install.sh || { echo "gpu.sh: .gpu/install.sh failed (build .gpu with benchmarks/gpu_bundle.sh)" >&2; exit 1; }
 export GACQD_JAX_CACHE=/tmp/jax-cache PYTHONUNBUFFERED=1
 { nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv
-  python3 -c "import jax; print('jax', jax.__version__, jax.devices())"; } > "$OUT/machine.txt" 2>&1
+  python3 -c "import jax; print('jax', jax.__version__, jax.devices())"
+  python3 -c "import importlib.util as u; print({m: bool(u.find_spec(m)) for m in ('ray', 'mujoco', 'mujoco.mjx', 'brax',
+    'qdax', 'tensorboardX', 'matplotlib', 'scipy', 'PIL', 'psutil', 'grpc', 'msgpack')})"; } > "$OUT/machine.txt" 2>&1
+mkdir -p "$OUT/logs"  # one file back for all the logs (the device tool returns at most 8 files)
 
 left() { echo $((DEADLINE - SECONDS)); }
 
@@ -66,8 +73,24 @@ job_streaming() {
     --chunk "${CHUNK:-25}" --with-rows --deadline $(( $(left) - 60 )) --out "$OUT/streaming.json"
 }
 
+job_chunk_vs_rollout() {
+  # shellcheck disable=SC2086
+  python3 -m benchmarks.chunk_vs_rollout --sizes ${SLOTS:-1024 128} --episode-length 1000 --repeats 3 --label gpu \
+    --out "$OUT/chunk_vs_rollout_gpu.json"
+}
+
+job_time_to_quality() {
+  local marks=${MARKS:-30 60 120}
+  # shellcheck disable=SC2086
+  python3 -m benchmarks.time_to_quality --tasks ${TASKS:-ant_uni} --configs ${CONFIGS:-sync:128 async:1024 sync:1024} \
+    --G ${G:-150} --seeds ${SEEDS:-0} --marks $marks --deadline $(( $(left) - ${marks##* } - 90 )) \
+    --runs /tmp/ttq-runs --out "$OUT/time_to_quality.json" --plot "$OUT/time_to_quality.png"
+}
+
 job_learner() {
-  timeout "$(left)" python3 -m benchmarks.learner --repeats 2 --critic-loops 300 --out "$OUT/learner.json"
+  # shellcheck disable=SC2086
+  timeout "$(left)" python3 -m benchmarks.learner --repeats 2 --critic-loops 300 ${ALGORITHMS:+--algorithms $ALGORITHMS} \
+    --out "$OUT/learner.json"
 }
 
 job_learner_variants() {
@@ -116,8 +139,10 @@ for job in "$@"; do
     continue
   fi
   echo "== $job ($(left) s left)"
-  "job_$job" 2>&1 | grep -v -i warning | tee "$OUT/$job.log"
+  "job_$job" 2>&1 | grep -v -i warning | tee "$OUT/logs/$job.log"
   [ "${PIPESTATUS[0]}" -eq 0 ] || { echo "gpu.sh: job $job failed; going on" >&2; status=1; }
 done
+mv "$OUT/machine.txt" "$OUT/logs/"
+tar -czf "$OUT/logs.tar.gz" -C "$OUT" logs && rm -r "$OUT/logs"
 ls -la "$OUT"
 exit $status

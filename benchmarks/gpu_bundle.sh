@@ -5,13 +5,16 @@
 # x86_64 (ray, mujoco, mujoco-mjx, brax for its model files, and QDax 0.5.0 with jaxopt for the parity
 # benchmark), and .gpu/install.sh, which `benchmarks/gpu.sh` sources there. Carry `.gpu` with the call:
 #   bash benchmarks/gpu.sh JOB [JOB ...]
-# Versions: RAY_VERSION, MUJOCO_VERSION, MJX_VERSION, BRAX_VERSION, QDAX_VERSION.
+# Versions: RAY_VERSION, MUJOCO_VERSION, MJX_VERSION, BRAX_VERSION, QDAX_VERSION, TENSORBOARDX_VERSION,
+# PROTOBUF_VERSION.
 set -euo pipefail
 RAY_VERSION=${RAY_VERSION:-2.61.0}
 MUJOCO_VERSION=${MUJOCO_VERSION:-4.0.1}
 MJX_VERSION=${MJX_VERSION:-3.17.0}
 BRAX_VERSION=${BRAX_VERSION:-0.14.2}
 QDAX_VERSION=${QDAX_VERSION:-0.5.0}
+TENSORBOARDX_VERSION=${TENSORBOARDX_VERSION:-2.6.5}  # every run writes TensorBoard scalars
+PROTOBUF_VERSION=${PROTOBUF_VERSION:-7.37.0}
 out=.gpu
 grep -qxF '/.gpu/' .git/info/exclude 2>/dev/null || grep -qxF '/.gpu/' .gitignore || echo '/.gpu/' >> .git/info/exclude
 rm -rf "$out" && mkdir -p "$out/whl"
@@ -21,7 +24,8 @@ dl() {  # destination, requirement
     --platform manylinux2014_x86_64 --platform manylinux1_x86_64 -d "$1" "$2"
 }
 for p in "mujoco==$MUJOCO_VERSION" "mujoco-core==$MUJOCO_VERSION" "mujoco-mjx==$MJX_VERSION" trimesh jsonschema \
-         jsonschema-specifications referencing rpds-py "brax==$BRAX_VERSION" jaxopt "qdax==$QDAX_VERSION"; do
+         jsonschema-specifications referencing rpds-py "brax==$BRAX_VERSION" jaxopt "qdax==$QDAX_VERSION" \
+         "tensorboardX==$TENSORBOARDX_VERSION" "protobuf==$PROTOBUF_VERSION"; do
   dl "$out/whl" "$p"
 done
 # Ray's wheel is too large to travel whole: unpacked, without what a Python driver and its workers never load

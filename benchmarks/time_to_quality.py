@@ -1,0 +1,192 @@
+"""Time to quality: QD-score, coverage and max fitness at wall-clock marks and at equal evaluations, per pipeline.
+
+    python -m benchmarks.time_to_quality --tasks ant_uni humanoid_uni --configs sync:128 sync:1024 async:1024 \
+        async:4096 --G 150 5000 --seeds 0 --marks 30 60 120 300 --out benchmarks/results/time_to_quality.json \
+        --plot benchmarks/results/time_to_quality.png
+
+A configuration is `sync:B` (a sync run of batch B) or `async:N[:R]` (an async run of `--batch-size` B, N slots
+and R = `evaluation.in_flight_per_elite`, 1 unless given).
+Every one is a real `gacqd run` (pga-me-td3, T = `--episode-length`) for the last wall-clock mark after its
+compile, or until `--evaluations`. G is the critic loops of a generation of `--batch-size` offspring and is
+scaled with the batch (a sync run of B = 1024 at G = 150 runs 1,200 loops a generation), so every
+configuration trains the same critic steps per evaluation. The wall-clock of a row is the run's own (compile
+left out). Per record: the curves at each mark (the last row at or before it), at each evaluation mark (the
+first row at or past it), evaluations/s over the run, staleness, mean phase seconds, and the seconds each
+configuration took to reach the QD-score that `sync:B` (B = `--batch-size`) reached at `--reference`
+evaluations with the same task, G and seed. A record is written after each run; runs that would start past
+`--deadline` seconds are left out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+from benchmarks.common import card_name, versions, write_records
+from services.run import metrics as M
+
+
+def parse_config(spec: str) -> str:
+    """`sync:B` or `async:N[:R]`, checked."""
+    pipeline, *fields = spec.split(":")
+    try:
+        ok = (pipeline == "sync" and len(fields) == 1 or pipeline == "async" and len(fields) in (1, 2)) and \
+            int(fields[0]) >= 1 and (len(fields) == 1 or float(fields[1]) >= 0)
+    except ValueError:
+        ok = False
+    if not ok:
+        raise argparse.ArgumentTypeError(f"a configuration is sync:B or async:N[:R] (B, N positive ints, R >= 0), "
+                                         f"got {spec!r}")
+    return spec
+
+
+def run_config(args, task: str, spec: str, loops: int, seed: int):
+    from services.run import config as cfg
+
+    pipeline, size, *r = spec.split(":")
+    batch = int(size) if pipeline == "sync" else args.batch_size
+    budget = [f"budget.time_limit={max(args.marks)}s", f"budget.evaluations={args.evaluations}"]
+    return cfg.resolve("pga-me-td3", [
+        f"pipeline={pipeline}", f"batch_size={batch}", f"learner.num_loops={round(loops * batch / args.batch_size)}",
+        f"evaluation.slots={size if pipeline == 'async' else args.batch_size}",
+        *([f"evaluation.in_flight_per_elite={r[0]}"] if r else []),
+        f"task.episode_length={args.episode_length}", f"seed={seed}", *budget, *args.set], task=task)
+
+
+def curves(row: dict) -> dict:
+    return {M.EVALUATIONS: row[M.EVALUATIONS], M.TIME: row[M.TIME], **{k: row[k] for k in M.CURVES}}
+
+
+def at_marks(rows: list[dict], marks: list[float], evaluation_marks: list[int]) -> tuple[dict, dict]:
+    """The curves at each wall-clock mark (None before the first row or past the run's end) and at each
+    evaluation mark (None where the run did not get there)."""
+    times = [r[M.TIME] for r in rows]
+    at_seconds = {}
+    for mark in marks:
+        i = int(np.searchsorted(times, mark, side="right")) - 1
+        at_seconds[str(mark)] = curves(rows[i]) if i >= 0 and times[-1] >= mark else None
+    evaluations = [r[M.EVALUATIONS] for r in rows]
+    at_evaluations = {}
+    for mark in evaluation_marks:
+        i = int(np.searchsorted(evaluations, mark, side="left"))
+        at_evaluations[str(mark)] = curves(rows[i]) if i < len(rows) else None
+    return at_seconds, at_evaluations
+
+
+def one(args, task: str, spec: str, loops: int, seed: int, root: str) -> dict:
+    from services.run.profile import profile
+    from services.run.run_dir import RunDirectory
+    from services.run.session import execute
+
+    config = run_config(args, task, spec, loops, seed)
+    pipeline = config.pipeline
+    name = f"{task}_{spec.replace(':', '_')}_g{loops}_s{seed}"
+    start = time.perf_counter()
+    summary = execute(config, os.path.join(root, name), quiet=True)
+    wall = time.perf_counter() - start
+    rows = RunDirectory(summary["run_dir"]).rows()
+    prof = profile(rows, pipeline)
+    at_seconds, at_evaluations = at_marks(rows, args.marks, args.evaluation_marks)
+    step = max(1, len(rows) // 200)  # the curve for plots, at most ~200 points
+    return {"task": task, "config": spec, "pipeline": pipeline, "batch_size": config.batch_size,
+            "slots": config.evaluation.slots if pipeline == "async" else None, "G": loops,
+            "in_flight_per_elite": config.evaluation.in_flight_per_elite if pipeline == "async" else None,
+            "loops_per_generation": config.learner.num_loops, "seed": seed, "episode_length": args.episode_length,
+            "card": card_name(),
+            "evaluations": rows[-1][M.EVALUATIONS], "seconds": rows[-1][M.TIME],
+            "compile_and_start_s": wall - rows[-1][M.TIME], "evaluations_per_s": prof["evaluations_per_s"],
+            "staleness": prof["staleness"],
+            "phase_seconds_per_generation": {p: v["median_per_generation"] for p, v in prof["phases"].items()},
+            "at_seconds": at_seconds, "at_evaluations": at_evaluations,
+            "curve": [curves(r) for r in rows[::step] + ([rows[-1]] if (len(rows) - 1) % step else [])]}
+
+
+def seconds_to_reach(records: list[dict], reference: int, batch_size: int) -> None:
+    """Each record's seconds to reach its reference run's QD-score at `reference` evaluations (None if never)."""
+    for r in records:
+        ref = next((x for x in records if (x["task"], x["G"], x["seed"]) == (r["task"], r["G"], r["seed"])
+                    and x["config"] == f"sync:{batch_size}"), None)
+        target = ref and ref["at_evaluations"].get(str(reference))
+        r["reference"] = None if not target else {"config": ref["config"], "evaluations": reference,
+                                                  M.QD_SCORE: target[M.QD_SCORE], M.TIME: target[M.TIME]}
+        reached = [p for p in r["curve"] if target and p[M.QD_SCORE] >= target[M.QD_SCORE]]
+        r["seconds_to_reference"] = reached[0][M.TIME] if reached else None
+
+
+def plot(records: list[dict], path: str) -> None:
+    """QD-score against wall-clock and against evaluations, a row of two panels per (task, G)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = sorted({(r["task"], r["G"]) for r in records})
+    fig, axes = plt.subplots(len(groups), 2, figsize=(11, 3.6 * len(groups)), squeeze=False)
+    for (task, loops), (by_time, by_evals) in zip(groups, axes):
+        for r in (r for r in records if (r["task"], r["G"]) == (task, loops)):
+            label = f"{r['config']} (seed {r['seed']})"
+            qd = [p[M.QD_SCORE] for p in r["curve"]]
+            by_time.plot([p[M.TIME] for p in r["curve"]], qd, label=label)
+            by_evals.plot([p[M.EVALUATIONS] for p in r["curve"]], qd, label=label)
+        by_time.set(title=f"{task}, G = {loops}", xlabel="wall-clock after compile (s)", ylabel="QD-score")
+        by_evals.set(title=f"{task}, G = {loops}", xlabel="evaluations", ylabel="QD-score")
+        by_time.legend(fontsize=7)
+    fig.suptitle(f"time to quality on {records[0]['card']}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--tasks", nargs="+", default=["ant_uni"])
+    parser.add_argument("--configs", nargs="+", type=parse_config, default=["sync:128", "async:1024"])
+    parser.add_argument("--G", nargs="+", type=int, default=[150], help="critic loops per --batch-size offspring")
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0])
+    parser.add_argument("--batch-size", type=int, default=128)
+    parser.add_argument("--episode-length", type=int, default=1000)
+    parser.add_argument("--marks", nargs="+", type=float, default=[30, 60, 120, 300], help="wall-clock marks (s)")
+    parser.add_argument("--evaluation-marks", nargs="+", type=int, default=[1024, 2048, 5120, 7680, 10240])
+    parser.add_argument("--evaluations", type=int, default=0, help="also stop a run here (0: the time mark only)")
+    parser.add_argument("--reference", type=int, default=7680, help="evaluations of the sync run whose QD-score "
+                        "every configuration is timed to reach")
+    parser.add_argument("--set", nargs="*", default=[], help="more config overrides, key=value")
+    parser.add_argument("--runs", default=None, help="where the run directories go (default: a temp folder)")
+    parser.add_argument("--deadline", type=float, default=math.inf, help="seconds after which no new run starts")
+    parser.add_argument("--out", default=None)
+    parser.add_argument("--plot", default=None, help="a PNG of QD-score against wall-clock and evaluations")
+    args = parser.parse_args(argv)
+    root = args.runs or tempfile.mkdtemp(prefix="gacqd-ttq-")
+    os.makedirs(root, exist_ok=True)
+    start, records = time.monotonic(), []
+    for task in args.tasks:
+        for loops in args.G:
+            for seed in args.seeds:
+                for spec in args.configs:
+                    what = f"{task} {spec} G={loops} seed {seed}"
+                    if time.monotonic() - start > args.deadline:
+                        print(f"deadline: {what} left out", file=sys.stderr, flush=True)
+                        continue
+                    try:
+                        records.append({**one(args, task, spec, loops, seed, root), "versions": versions()})
+                    except Exception as err:  # noqa: BLE001 -- one failed run must not lose the others
+                        print(f"{what} failed: {type(err).__name__}: {err}", file=sys.stderr, flush=True)
+                        continue
+                    seconds_to_reach(records, args.reference, args.batch_size)
+                    r = records[-1]
+                    print(f"{what}: {r['evaluations']} evaluations in {r['seconds']:.1f} s "
+                          f"({r['evaluations_per_s']:.1f}/s), QD-score {r['curve'][-1][M.QD_SCORE]:.1f}, staleness "
+                          f"max {r['staleness']['archive']['max']:g}", file=sys.stderr, flush=True)
+                    write_records(args.out, records)
+                    if args.plot:
+                        plot(records, args.plot)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
