@@ -151,16 +151,14 @@ def make_chunk(episode: Episode, chunk_steps: int, queue_size: int):
 
     @functools.partial(jax.jit, donate_argnums=(0, 1))
     def chunk(slots: Slots, queue: Queue, start_key: jax.Array | None):
-        # the fixed start: one reset a chunk, and a refill is then only a select, cheap enough for every step
+        # the fixed start: one reset a chunk, and a refill is then a select; with random starts a reset of
+        # every slot. Either runs only at the steps where a slot is free and an episode is queued.
         fixed = None if start_key is None else episode.start(jnp.zeros(2, jnp.uint32), start_key)[:2]
 
         def env_step(carry, _):
             slots, queue, result = carry
-            if fixed is None:  # a reset per refilled slot: only at the steps where a slot was freed
-                slots, queue = jax.lax.cond(jnp.any(~slots.busy) & (queue.head < queue.tail),
-                                            lambda s, q: refill(s, q, None, None), lambda s, q: (s, q), slots, queue)
-            else:
-                slots, queue = refill(slots, queue, start_key, fixed)
+            slots, queue = jax.lax.cond(jnp.any(~slots.busy) & (queue.head < queue.tail),
+                                        lambda s, q: refill(s, q, start_key, fixed), lambda s, q: (s, q), slots, queue)
             slots, row = jax.vmap(slot_step)(slots)
             ended = slots.busy & (~slots.alive | (slots.t == episode_length))
             entry = jnp.where(ended, slots.position % queue_size, queue_size)  # past the end: dropped

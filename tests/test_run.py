@@ -38,8 +38,15 @@ TINY = [f"task.episode_length={T}", f"batch_size={B}", "archive.cvt_cells=32", "
 # QDax's per-step reward offsets (its `reward_offset` of each task), written out here as the reference
 QD_OFFSET_PER_STEP = {"ant_uni": 3.24, "halfcheetah_uni": 9.231, "humanoid_uni": 0.0, "walker2d_uni": 1.413,
                       "hopper_uni": 0.9}
+# every preset on ant_uni, and the mission's other tasks (walker2d and hopper are held to their hand-computed
+# steps in test_tasks.py, and to QDax's QD-score offsets below)
 RUNS = [(preset, "ant_uni") for preset in cfg.preset_names()] + [
-    ("pga-me-td3", task) for task in ("halfcheetah_uni", "humanoid_uni", "walker2d_uni", "hopper_uni")]
+    ("pga-me-td3", task) for task in ("halfcheetah_uni", "humanoid_uni")]
+
+
+def test_every_task_has_qdaxs_qd_score_offset():
+    """The archive's QD-score counts an elite of fitness -offset x T as 0, offset QDax's per-step one."""
+    assert {name: spec.reward_offset for name, spec in TASKS.items()} == QD_OFFSET_PER_STEP
 
 
 @pytest.fixture(scope="module")
