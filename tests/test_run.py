@@ -30,7 +30,7 @@ from services.run.offspring import batch_split
 from services.run.run_dir import RunDirectory, RunDirectoryError
 from services.run.session import execute
 
-B, T, GENERATIONS = 8, 10, 2
+B, T, GENERATIONS = 8, 10, 3
 TINY = [f"task.episode_length={T}", f"batch_size={B}", "archive.cvt_cells=32", "learner.num_loops=3",
         "learner.pg_steps=3", "learner.replay_capacity=5000", "learner.batch_size=32",
         "learner.actor_critic.critic_hidden=[32, 32]",
@@ -51,7 +51,7 @@ def test_every_task_has_qdaxs_qd_score_offset():
 
 @pytest.fixture(scope="module")
 def runs(ray_session, tmp_path_factory):
-    """Each (preset, task) of RUNS run once for 2 generations: {(preset, task): (config, summary, rows)}."""
+    """Each (preset, task) of RUNS run once for 3 generations: {(preset, task): (config, summary, rows)}."""
     root = tmp_path_factory.mktemp("runs")
     out = {}
     for preset, task in RUNS:
@@ -114,20 +114,25 @@ def test_preset_runs_and_writes_sane_metrics(runs, preset, task):
 
 @pytest.mark.parametrize("preset", ["pga-me-td3", "map-elites"])
 def test_a_generation_is_one_insert_and_its_additions_are_counted_per_origin(runs, preset):
-    """The archive saw one insert per generation (request id RUN:GENERATION) holding every origin; the
-    metrics' added_ORIGIN are that insert's additions by origin, each counted once: no cell is added twice
-    in a generation, and the last generation's elites (none replaced since) are exactly those counts."""
+    """The archive saw at most one insert per generation (request id RUN:GENERATION) holding every origin (a
+    generation whose offspring the client found all hopeless sends none, and adds nothing); the metrics'
+    added_ORIGIN are that insert's additions by origin, each counted once: no cell is added twice in a
+    generation, and the last generation's elites (none replaced since) are exactly those counts."""
     config, summary, rows = runs[preset, "ant_uni"]
     run_id = json.load(open(os.path.join(summary["run_dir"], "run.json")))["run_id"]
     store = ArchiveStore(os.path.join(summary["run_dir"], "archive"))
     requests, archive = dict(store.recent), store.archive
     store.close()
-    assert list(requests) == [f"{run_id}:{g}" for g in range(GENERATIONS)]
+    ids = [f"{run_id}:{g}" for g in range(GENERATIONS)]
+    assert list(requests) == [i for i in ids if i in requests] and ids[0] in requests and len(requests) >= 2
     elites = archive.filled_cells
     for g, row in enumerate(rows):
-        result, _ = requests[f"{run_id}:{g}"]  # the rows the client sent (it answers hopeless ones itself)
-        added = result.ids >= 0
         counts = {o: row.get(f"added_{o}", 0) for o in ORIGINS}
+        if ids[g] not in requests:
+            assert sum(counts.values()) == 0
+            continue
+        result, _ = requests[ids[g]]  # the rows the client sent (it answers hopeless ones itself)
+        added = result.ids >= 0
         assert sum(counts.values()) == int(np.sum(added)) == len(set(result.cells[added]))
         survivors = {o: int(np.sum((archive.generation[elites] == g) & (archive.origin[elites] == ORIGINS.index(o))))
                      for o in ORIGINS}
@@ -199,7 +204,7 @@ def test_a_genotype_evaluated_in_two_generations_of_a_td3_run_scores_the_same(ru
     archive, info, _ = read_store(os.path.join(summary["run_dir"], "archive"))
     assert info["start_key"] == list(start_key(config))
     filled = archive.filled_cells
-    first, later = (filled[archive.generation[filled] == g][0] for g in (0, 1))
+    first, later = filled[archive.generation[filled] == 0][0], filled[archive.generation[filled] >= 1][0]
     elite = playback.find_elite(summary["run_dir"], cell=int(first))
     other = playback.find_elite(summary["run_dir"], cell=int(later))
     assert not np.array_equal(elite.eval_key, other.eval_key) and elite.eval_slot != other.eval_slot
