@@ -19,24 +19,12 @@ idle: `rollout_valid_share`, `chunk_valid_share`).
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
-import time
 
 import jax
 import numpy as np
 
-from benchmarks.common import card_name, versions, write_records
-
-
-def median_seconds(fn, repeats: int) -> float:
-    fn()  # warm-up (compiled before)
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+from benchmarks.common import card_name, median_seconds, versions, write_records
 
 
 def measure(task: str, n: int, chunk: int, episode_length: int, repeats: int, kind: str, start: str) -> dict:

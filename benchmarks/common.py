@@ -5,10 +5,25 @@ from __future__ import annotations
 import json
 import os
 import platform
+import statistics
 import subprocess
+import time
+from collections.abc import Callable
 from importlib import metadata
 
 import jax
+
+
+def median_seconds(fn: Callable[[], object], repeats: int) -> float:
+    """The median wall-clock seconds of `repeats` calls of `fn`, after one untimed call (compilation and
+    first-call costs)."""
+    fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
 
 
 def card_name() -> str:

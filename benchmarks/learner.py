@@ -14,14 +14,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
 import sys
 import time
 
 import jax
 import numpy as np
 
-from benchmarks.common import card_name, versions, write_records
+from benchmarks.common import card_name, median_seconds, versions, write_records
 from learner.algorithm import ActorCriticConfig
 from learner.gac import Learner, LearnerConfig
 from learner.replay import Batch
@@ -29,15 +28,6 @@ from services.run.runtime import use_compilation_cache
 
 SIZES = {"ant_uni": (27, 8), "humanoid_uni": (276, 17)}
 
-
-def timed(fn, repeats: int) -> float:
-    fn()  # warm-up / compile
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
 
 
 def bench(algorithm: str, task: str, unroll: int, rows: int, repeats: int, loops: int = 500,
@@ -57,7 +47,7 @@ def bench(algorithm: str, task: str, unroll: int, rows: int, repeats: int, loops
                                                  actor_steps=actor_steps)
         jax.block_until_ready(metrics)
 
-    critic_s = timed(lambda: train(loops, critic_steps=10, actor_steps=0), repeats)
+    critic_s = median_seconds(lambda: train(loops, critic_steps=10, actor_steps=0), repeats)
     common = {"algorithm": algorithm, "task": task, "card": card_name(), "critic_steps_per_s": loops * 10 / critic_s,
               "unroll": unroll, "presample": True, "batch_size": 256, "prng": jax.config.jax_default_prng_impl,
               "xla_flags": os.environ.get("XLA_FLAGS", ""), "critic_hidden": [256, 256], "replay_rows": rows,
@@ -65,11 +55,11 @@ def bench(algorithm: str, task: str, unroll: int, rows: int, repeats: int, loops
     if critic_only:
         return common
     parents = learner.policy.init_genotypes(jax.random.PRNGKey(1), 64)
-    vary_s = timed(lambda: jax.block_until_ready(learner.vary(holder["state"], parents, jax.random.PRNGKey(2))),
-                   repeats)
+    vary = lambda: jax.block_until_ready(learner.vary(holder["state"], parents, jax.random.PRNGKey(2)))  # noqa: E731
+    vary_s = median_seconds(vary, repeats)
     train_ms = {}
     for g in (150, 2500, 25000):
-        train_ms[str(g)] = 1e3 * timed(lambda g=g: train(g), 1 if g >= 25000 else repeats)
+        train_ms[str(g)] = 1e3 * median_seconds(lambda g=g: train(g), 1 if g >= 25000 else repeats)
     return {**common, "vary_64x100_ms": 1e3 * vary_s, "train_ms": train_ms}
 
 
