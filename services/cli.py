@@ -65,6 +65,17 @@ def _service_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="plain log lines instead of the live progress line")
 
 
+def _listen_arguments(p: argparse.ArgumentParser, port: int, token: str, token_help: str, tls_help: str,
+                      insecure_help: str) -> None:
+    """Where a server listens, and what guards it beyond loopback (a token, TLS, or --insecure)."""
+    p.add_argument("--host", default="127.0.0.1", help=f"address to listen on (beyond loopback: {token} or TLS)")
+    p.add_argument("--port", type=int, default=port, help="port (0: any free one)")
+    p.add_argument(token, default=None, help=token_help)
+    p.add_argument("--tls-cert", default=None, help=f"PEM certificate (with --tls-key: {tls_help})")
+    p.add_argument("--tls-key", default=None)
+    p.add_argument("--insecure", action="store_true", help=insecure_help)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="gacqd", formatter_class=Formatter, epilog=EXAMPLES,
                                      description="Generalized Actor-Critic QD-RL (PGA-ME with TD3 / SAC / DroQ) "
@@ -146,13 +157,8 @@ def build_parser() -> argparse.ArgumentParser:
                        "  ssh -L 8050:127.0.0.1:8050 head   # then, on the head: gacqd view /data/runs/RUN_DIR")
     p.add_argument("run_dir", nargs="?", default=None, metavar="RUN_DIR", help="a run directory (live or finished)")
     add_archive_access(p, what="an archive service (with a RUN_DIR: the one the run used)")
-    p.add_argument("--host", default="127.0.0.1", help="address the page listens on (beyond loopback: a token or TLS)")
-    p.add_argument("--port", type=int, default=8050, help="port (0: any free one)")
-    p.add_argument("--view-token", default=None, help="a token the page asks for (open it as /?token=TOKEN)")
-    p.add_argument("--tls-cert", default=None, help="PEM certificate (with --tls-key: serve the page over HTTPS)")
-    p.add_argument("--tls-key", default=None)
-    p.add_argument("--insecure", action="store_true",
-                   help="allow a non-loopback --host with neither --view-token nor TLS")
+    _listen_arguments(p, 8050, "--view-token", "a token the page asks for (open it as /?token=TOKEN)",
+                      "serve the page over HTTPS", "allow a non-loopback --host with neither --view-token nor TLS")
 
     archive = sub.add_parser("archive", help="the archive service: serve it, or read one",
                              formatter_class=Formatter).add_subparsers(dest="archive_command", required=True)
@@ -165,13 +171,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dir", required=True, help="archive directory (created, or recovered if it exists)")
     _config_arguments(p, preset_default=None)
     p.add_argument("--seed", type=int, default=None, help="the runs' seed, which draws their start state")
-    p.add_argument("--host", default="127.0.0.1", help="address to listen on (beyond loopback: a token or TLS)")
-    p.add_argument("--port", type=int, default=50051, help="port (0: any free one)")
-    p.add_argument("--token", default=None, help="bearer token clients must send")
-    p.add_argument("--tls-cert", default=None, help="PEM certificate (with --tls-key: serve TLS)")
-    p.add_argument("--tls-key", default=None)
-    p.add_argument("--insecure", action="store_true",
-                   help="allow a non-loopback --host with neither --token nor TLS (anyone who can reach it may write)")
+    _listen_arguments(p, 50051, "--token", "bearer token clients must send", "serve TLS",
+                      "allow a non-loopback --host with neither --token nor TLS (anyone who can reach it may write)")
     p.add_argument("--max-streams", type=int, default=None,
                    help="open Watch streams at most (default: half the 16 worker threads, so unary calls are served)")
     shape = p.add_mutually_exclusive_group()
