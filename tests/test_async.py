@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import signal
 import subprocess
 import time
 
@@ -258,8 +259,14 @@ def test_a_lost_learner_rewinds_the_train_calls_its_offspring_count_from(ray_ses
         assert state.restore() == 3
         loop = AsyncLoop(state, services.pool, services.learner)
         loop.trains_sent, state.replay_rows = 7, 10_000  # as after four more blocks, their train() calls sent
-        ray.kill(services.learner, no_restart=False)  # Ray restarts it: a new, empty process
-        assert loop._from_learner([services.learner.where.remote()]) is None  # seen lost, and restored
+        # A call in flight when the learner dies: sent to a stopped process, which is then killed (Ray restarts
+        # it, new and empty). A call made after the kill could instead wait for the restarted process.
+        pid = ray.get(services.learner.where.remote())[0]
+        os.kill(pid, signal.SIGSTOP)
+        in_flight = services.learner.where.remote()
+        assert not ray.wait([in_flight], timeout=1.0)[0]  # pushed to the stopped process, not answered
+        os.kill(pid, signal.SIGKILL)
+        assert loop._from_learner([in_flight]) is None  # seen lost, and restored
         assert loop.trains_sent == 3 and state.replay_rows == 0 and not state.replay_ready
     finally:
         services.close()
