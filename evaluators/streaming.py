@@ -9,8 +9,9 @@ queue position) and the transitions of the slots' steps. The genotypes are input
 compilation.
 
 Per episode, the results are the fixed-batch rollout's (`evaluators.rollout.make_rollout`): the same reset
-and action keys, the same steps, rewards summed over a [T] row with zeros after the end, contacts averaged
-over the steps taken; transitions come back per chunk as rows tagged with their episode and step.
+and action keys, the same steps, the rewards summed and the contacts averaged over the steps taken (kept as
+running sums per slot, so a step costs O(N), not O(N x T)); transitions come back per chunk as rows tagged
+with their episode and step.
 """
 
 from __future__ import annotations
@@ -39,8 +40,8 @@ class Slots(NamedTuple):
     alive: jax.Array  # [N] bool: no termination yet
     busy: jax.Array  # [N] bool: the slot holds an episode that has not ended
     position: jax.Array  # [N] int32: the queue position of the slot's episode (-1: none yet)
-    rewards: jax.Array  # [N, T] float32, zero after the episode's end (the fixed rollout's row)
-    contacts: jax.Array  # [N, T, F] bool
+    fitness: jax.Array  # [N] float32: the rewards of the episode's steps so far, summed
+    contact_steps: jax.Array  # [N, F] int32: per foot, the steps so far taken from a state in contact
 
 
 class Queue(NamedTuple):
@@ -97,8 +98,8 @@ def make_chunk(episode: Episode, chunk_steps: int, queue_size: int):
         data, obs, action_key = jax.vmap(episode.start, in_axes=(0, None))(keys, None)
         slots = Slots(data, obs, jnp.zeros((num_slots, policy.genotype_size), jnp.float32), action_key,
                       jnp.zeros(num_slots, jnp.int32), jnp.zeros(num_slots, bool), jnp.zeros(num_slots, bool),
-                      jnp.full(num_slots, -1, jnp.int32), jnp.zeros((num_slots, episode_length), jnp.float32),
-                      jnp.zeros((num_slots, episode_length, num_feet), bool))
+                      jnp.full(num_slots, -1, jnp.int32), jnp.zeros(num_slots, jnp.float32),
+                      jnp.zeros((num_slots, num_feet), jnp.int32))
         queue = Queue(jnp.zeros((queue_size, policy.genotype_size), jnp.float32),
                       jnp.zeros((queue_size, 2), jnp.uint32), jnp.int32(0), jnp.int32(0))
         return slots, queue
@@ -130,14 +131,14 @@ def make_chunk(episode: Episode, chunk_steps: int, queue_size: int):
         new = slots._replace(data=data, obs=obs, genotypes=queue.genotypes[entry], action_key=action_key,
                              t=jnp.zeros_like(slots.t), alive=jnp.ones_like(slots.alive),
                              busy=jnp.ones_like(slots.busy), position=position.astype(jnp.int32),
-                             rewards=jnp.zeros_like(slots.rewards), contacts=jnp.zeros_like(slots.contacts))
+                             fitness=jnp.zeros_like(slots.fitness),
+                             contact_steps=jnp.zeros_like(slots.contact_steps))
         return _where(take, new, slots), queue._replace(head=queue.head + jnp.sum(take, dtype=jnp.int32))
 
     def slot_step(slot: Slots):
         step = episode.step(policy.unravel(slot.genotypes), slot.data, slot.obs, slot.action_key, slot.t)
         out = step.out
         valid = slot.busy & slot.alive & (slot.t < episode_length)
-        t = jnp.minimum(slot.t, episode_length - 1)
         alive = slot.alive & ~(out.terminated & valid)
         zero = lambda x: jnp.where(valid, x, jnp.zeros_like(x))  # noqa: E731
         row = ChunkRows(zero(slot.obs), zero(step.action), zero(out.reward), zero(out.obs), out.terminated & valid,
@@ -145,8 +146,8 @@ def make_chunk(episode: Episode, chunk_steps: int, queue_size: int):
                         jnp.where(slot.busy, slot.position, -1))
         slot = slot._replace(
             data=step.data, obs=out.obs, t=slot.t + valid, alive=alive,
-            rewards=slot.rewards.at[t].set(jnp.where(valid, out.reward, slot.rewards[t])),
-            contacts=slot.contacts.at[t].set(jnp.where(valid, step.contact, slot.contacts[t])))
+            fitness=slot.fitness + jnp.where(valid, out.reward, 0.0),
+            contact_steps=slot.contact_steps + (step.contact & valid))
         return slot, row
 
     @functools.partial(jax.jit, donate_argnums=(0, 1))
@@ -165,9 +166,9 @@ def make_chunk(episode: Episode, chunk_steps: int, queue_size: int):
             steps = jnp.maximum(slots.t, 1)
             result = result._replace(
                 finished=result.finished.at[entry].set(True, mode="drop"),
-                fitness=result.fitness.at[entry].set(jnp.sum(slots.rewards, axis=1), mode="drop"),
+                fitness=result.fitness.at[entry].set(slots.fitness, mode="drop"),
                 descriptors=result.descriptors.at[entry].set(
-                    jnp.sum(slots.contacts, axis=1, dtype=jnp.float32) / steps[:, None], mode="drop"),
+                    slots.contact_steps.astype(jnp.float32) / steps[:, None], mode="drop"),
                 episode_lengths=result.episode_lengths.at[entry].set(slots.t, mode="drop"))
             return (slots._replace(busy=slots.busy & ~ended), queue, result), row
 

@@ -11,8 +11,9 @@ from services.run.runtime import use_compilation_cache
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # The suite compiles many small programs and runs each for a few steps: XLA's backend optimization level 0
-# compiles them about a quarter faster (test_run.py's runs: 325 s -> 250 s on a cold cache) and computes the
-# same operations. Set before JAX is imported; every process the tests start (Ray's included) inherits it.
+# compiles them about a quarter faster (test_run.py's runs: 325 s -> 250 s on a cold cache). It computes the
+# same operations, rounded differently at times (test_streaming.py's tolerances say where that shows). Set
+# before JAX is imported; every process the tests start (Ray's included) inherits it.
 FAST_COMPILE = "--xla_backend_optimization_level=0"
 if FAST_COMPILE not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE}".strip()
