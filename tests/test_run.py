@@ -215,10 +215,12 @@ def test_a_genotype_evaluated_in_two_generations_of_a_td3_run_scores_the_same(ru
     assert start_key(cfg.resolve("pga-me-td3", ["task.start=random"])) is None  # a fresh start per evaluation
 
 
-def test_sync_runs_are_reproducible_for_a_seed(runs, tmp_path):
-    config = cfg.resolve("pga-me-td3", TINY)
-    again = RunDirectory(execute(config, str(tmp_path / "again"), quiet=True)["run_dir"]).rows()
-    first = runs["pga-me-td3", "ant_uni"][2]
+def test_sync_runs_are_reproducible_for_a_seed(runs):
+    """pga-me-original and pga-me-td3 differ only in G, which TINY sets: two runs of one config and seed."""
+    import dataclasses
+
+    (config, _, first), (other, _, again) = runs["pga-me-td3", "ant_uni"], runs["pga-me-original", "ant_uni"]
+    assert config != other and dataclasses.replace(other, description=config.description) == config
     for key in ("qd_score", "coverage", "max_fitness", "added_ga", "added_pg", "critic_loss"):
         assert [r.get(key, 0) for r in again] == pytest.approx([r.get(key, 0) for r in first], rel=1e-5), key
 
