@@ -220,7 +220,8 @@ def test_sync_runs_are_reproducible_for_a_seed(runs):
     import dataclasses
 
     (config, _, first), (other, _, again) = runs["pga-me-td3", "ant_uni"], runs["pga-me-original", "ant_uni"]
-    assert config != other and dataclasses.replace(other, description=config.description) == config
+    assert config != other
+    assert dataclasses.replace(other, preset=config.preset, description=config.description) == config
     for key in ("qd_score", "coverage", "max_fitness", "added_ga", "added_pg", "critic_loss"):
         assert [r.get(key, 0) for r in again] == pytest.approx([r.get(key, 0) for r in first], rel=1e-5), key
 

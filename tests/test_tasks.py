@@ -397,7 +397,7 @@ def test_episodes_start_where_brax_starts_them(name):
     task = make_task(name)
     brax_init = np.asarray(mjcf.load(model_path(task.spec.model_file)).init_q)
     np.testing.assert_allclose(task.init_qpos, brax_init, atol=1e-6)
-    qpos = np.stack([np.asarray(jax.jit(task.reset)(jax.random.PRNGKey(k)).qpos) for k in range(8)])
+    qpos = np.asarray(jax.jit(jax.vmap(task.reset))(jax.random.split(jax.random.PRNGKey(0), 8)).qpos)
     s = task.spec.reset_noise_scale
     free = task.mj_model.jnt_type[0] == mujoco.mjtJoint.mjJNT_FREE  # its quaternion is normalized after the noise
     coords = np.r_[0:3, 7:task.mj_model.nq] if free else np.arange(task.mj_model.nq)

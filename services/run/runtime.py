@@ -21,11 +21,12 @@ DEFAULT_CACHE_DIR = os.path.join(os.path.expanduser("~"), ".cache", "gacqd", "ja
 
 
 def compilation_cache_env(path: str | None = None) -> dict[str, str]:
-    """JAX's cache settings as environment variables: every compiled program is kept in `path` (default:
-    $GACQD_JAX_CACHE, else ~/.cache/gacqd/jax), the small ones too (a Ray actor or a resumed run starts ~10 %
-    faster than with JAX's 1 s threshold: its many sub-second programs are loaded, not compiled again)."""
+    """JAX's cache settings as environment variables: programs that took >= 0.5 s to compile are kept in
+    `path` (default: $GACQD_JAX_CACHE, else ~/.cache/gacqd/jax). Keeping every program makes a warm start
+    faster and a cold one slower (tests/test_learner.py warm 51 -> 37 s, test_tasks.py cold 195 -> 223 s on a
+    2-core CPU): 0.5 s keeps the programs that matter without writing the many small ones."""
     path = os.path.abspath(path or os.environ.get(CACHE_ENV) or DEFAULT_CACHE_DIR)
-    return {"JAX_COMPILATION_CACHE_DIR": path, "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+    return {"JAX_COMPILATION_CACHE_DIR": path, "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.5",
             "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
 
 
@@ -38,7 +39,7 @@ def use_compilation_cache(path: str | None = None) -> str:
         import jax
 
         jax.config.update("jax_compilation_cache_dir", env["JAX_COMPILATION_CACHE_DIR"])
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     return env["JAX_COMPILATION_CACHE_DIR"]
 
