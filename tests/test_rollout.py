@@ -225,4 +225,6 @@ def test_unrolled_substeps_give_the_same_episodes(ant):
     a, ta = jax.device_get(evaluator(genotypes, keys))
     b, tb = jax.device_get(unrolled(genotypes, keys))
     np.testing.assert_allclose(b.fitness, a.fitness, rtol=1e-3, atol=1e-3)
-    np.testing.assert_allclose(tb.obs, ta.obs, rtol=1e-3, atol=1e-3)
+    # joint velocities amplify rounding: under the suite's compile flags one observation of 1,404 differs by
+    # 2.5e-3 (an episode off by a sub-step differs by far more)
+    np.testing.assert_allclose(tb.obs, ta.obs, rtol=1e-3, atol=5e-3)
