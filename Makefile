@@ -1,6 +1,5 @@
 # The two commands: `make run` (the main job on the local default) and `make test` (the whole suite).
-# Both create .venv in the repo root when it is missing and install the project into it (--no-compile: a module is
-# byte-compiled when it is first imported, not every module of every package at install: 59 s -> 29 s here).
+# Both create .venv in the repo root when it is missing and install the project into it.
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
@@ -14,7 +13,7 @@ install: $(STAMP)
 $(STAMP): pyproject.toml requirements.lock
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade "pip>=24"
-	$(BIN)/python -m pip install --quiet --no-compile --constraint requirements.lock --editable ".[test]"
+	$(BIN)/python -m pip install --quiet --constraint requirements.lock --editable ".[test]"
 	@touch $@
 
 # The main job: PGA-ME (TD3) on ant_uni, short episodes, a small batch and the original PGA-ME's G = 150
