@@ -29,10 +29,8 @@ settings.load_profile("derandomized")
 
 # The files that take longest on a fresh clone first, so that make test's two processes (`-n 2 --dist loadfile
 # --no-loadscope-reorder`, each taking the next file as it finishes one) end at about the same time.
-SLOWEST_FIRST = ("test_run.py", "test_cluster.py", "test_resume.py", "test_async.py", "test_tasks.py",
-                 "test_first_use.py", "test_archive_faults.py", "test_pool.py", "test_rollout.py", "test_streaming.py",
-                 "test_placement.py", "test_view.py", "test_learner.py", "test_playback.py", "test_archive_service.py",
-                 "test_cli.py", "test_learner_service.py")
+SLOWEST_FIRST = ("test_run.py", "test_cluster.py", "test_resume.py", "test_tasks.py", "test_async.py",
+                 "test_first_use.py", "test_streaming.py", "test_rollout.py", "test_learner.py", "test_pool.py")
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
