@@ -13,8 +13,9 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # The suite compiles many small programs and runs each for a few steps, so it is built for fast compiles: XLA's
 # backend optimization level 0 (test_run.py's runs: 325 s -> 250 s on a cold cache) and XLA:CPU's elemental
 # emitters instead of its fusion emitters (an ant rollout's compile 6.0 s -> 3.2 s, test_tasks.py cold 184 s ->
-# 136 s). Both compute the same operations, rounded differently at times (test_streaming.py's tolerances say
-# where that shows). Set before JAX is imported; every process the tests start (Ray's included) inherits them.
+# 136 s). Both compute the same operations, rounded differently at times (the observation tolerances of
+# test_streaming.py and test_rollout.py say where that shows). Set before JAX is imported; every process the
+# tests start (Ray's included) inherits them.
 FAST_COMPILE = ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false")
 for flag in FAST_COMPILE:
     if flag.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):

@@ -6,6 +6,7 @@ are tried in test_resume.py.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -194,8 +195,6 @@ def test_a_genotype_evaluated_in_two_generations_of_a_td3_run_scores_the_same(ru
     """The paper's start state: every evaluation of a run starts from one state drawn from its seed (the
     archive records its key), so an elite of generation 0 evaluated again under the key and in the slot of an
     elite of generation 1 gives its stored fitness and descriptor, to float rounding."""
-    import dataclasses
-
     from archive_store.store import read_store
     from services.run import playback
     from services.run.state import start_key
@@ -216,9 +215,8 @@ def test_a_genotype_evaluated_in_two_generations_of_a_td3_run_scores_the_same(ru
 
 
 def test_sync_runs_are_reproducible_for_a_seed(runs):
-    """pga-me-original and pga-me-td3 differ only in G, which TINY sets: two runs of one config and seed."""
-    import dataclasses
-
+    """pga-me-original and pga-me-td3 differ only in G (which TINY sets) and their names: two runs of one config
+    and seed."""
     (config, _, first), (other, _, again) = runs["pga-me-td3", "ant_uni"], runs["pga-me-original", "ant_uni"]
     assert config != other
     assert dataclasses.replace(other, preset=config.preset, description=config.description) == config

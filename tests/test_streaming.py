@@ -87,8 +87,9 @@ def test_streamed_episodes_are_the_fixed_batch_rollouts(walker):
     np.testing.assert_array_equal(episodes["truncations"], transitions.truncations)
     np.testing.assert_allclose(episodes["rewards"], transitions.rewards, rtol=1e-3, atol=1e-3)
     np.testing.assert_allclose(episodes["actions"], transitions.actions, rtol=1e-3, atol=1e-3)
-    # the observations' joint velocities amplify rounding over 50 steps: at the suite's XLA optimization level 0,
-    # one element of 5,202 differs by 1.1e-3 (an episode off by one step differs by far more)
+    # the observations' joint velocities amplify rounding over 50 steps: under the suite's compile flags
+    # (conftest.py's FAST_COMPILE) one element of 5,202 differs by 1.1e-3 (an episode off by one step differs
+    # by far more)
     np.testing.assert_allclose(episodes["obs"], transitions.obs, rtol=1e-3, atol=2e-3)
 
     # A fallen episode freed its slot at once: fewer slot-steps than the fixed [6, 50] rollout's 300
