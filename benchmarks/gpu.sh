@@ -21,8 +21,8 @@
 #   learner_variants    XLA variants of TD3's critic steps: learner_variant_LABEL.json
 #   end_to_end          whole `gacqd run`s, sync and async (TASK, G, SLOTS; QUALITY seeds each to EVALUATIONS):
 #                       end_to_end_TASK_gG.json
-#   time_to_quality     QD-score at wall-clock marks and equal evaluations (TASKS, CONFIGS, G, SEEDS, MARKS):
-#                       time_to_quality.json and .png
+#   time_to_quality     QD-score at wall-clock marks and equal evaluations (TASKS, CONFIGS, G, SEEDS, MARKS; runs
+#                       stop at the last mark or at EVALUATIONS): time_to_quality.json and .png
 #   runs                the PGA-ME presets on ant_uni, GENERATIONS each: runs.tar.gz
 #   reproduce           one call of a reproduction study (STUDY: baselines, main or g_sweep): reproduce/
 set -u
@@ -84,7 +84,8 @@ job_time_to_quality() {
   # shellcheck disable=SC2086
   python3 -m benchmarks.time_to_quality --tasks ${TASKS:-ant_uni} --configs ${CONFIGS:-sync:128 async:1024 sync:1024} \
     --G ${G:-150} --seeds ${SEEDS:-0} --marks $marks --deadline $(( $(left) - ${marks##* } - 90 )) \
-    --runs /tmp/ttq-runs --out "$OUT/time_to_quality.json" --plot "$OUT/time_to_quality.png"
+    ${EVALUATIONS:+--evaluations "$EVALUATIONS"} --runs /tmp/ttq-runs --out "$OUT/time_to_quality.json" \
+    --plot "$OUT/time_to_quality.png"
 }
 
 job_learner() {
