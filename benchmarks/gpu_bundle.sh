@@ -15,6 +15,7 @@ BRAX_VERSION=${BRAX_VERSION:-0.14.2}
 QDAX_VERSION=${QDAX_VERSION:-0.5.0}
 TENSORBOARDX_VERSION=${TENSORBOARDX_VERSION:-2.6.5}  # every run writes TensorBoard scalars
 PROTOBUF_VERSION=${PROTOBUF_VERSION:-7.37.0}
+FLATBUFFERS_VERSION=${FLATBUFFERS_VERSION:-26.12.11}  # jax.export's serialization (evaluators/programs.py)
 out=.gpu
 grep -qxF '/.gpu/' .git/info/exclude 2>/dev/null || grep -qxF '/.gpu/' .gitignore || echo '/.gpu/' >> .git/info/exclude
 rm -rf "$out" && mkdir -p "$out/whl"
@@ -25,7 +26,7 @@ dl() {  # destination, requirement
 }
 for p in "mujoco==$MUJOCO_VERSION" "mujoco-core==$MUJOCO_VERSION" "mujoco-mjx==$MJX_VERSION" trimesh jsonschema \
          jsonschema-specifications referencing rpds-py "brax==$BRAX_VERSION" jaxopt "qdax==$QDAX_VERSION" \
-         "tensorboardX==$TENSORBOARDX_VERSION" "protobuf==$PROTOBUF_VERSION"; do
+         "tensorboardX==$TENSORBOARDX_VERSION" "protobuf==$PROTOBUF_VERSION" "flatbuffers==$FLATBUFFERS_VERSION"; do
   dl "$out/whl" "$p"
 done
 # Ray's wheel is too large to travel whole: unpacked, without what a Python driver and its workers never load

@@ -56,6 +56,12 @@ class Episode:
                 f"policy sizes (obs {policy.obs_size}, action {policy.action_size}) do not match task "
                 f"{task.name} (obs {task.obs_size}, action {task.action_size})")
 
+    @property
+    def identity(self) -> str:
+        """Everything that fixes this episode's programs (`evaluators.programs.cached_jit`)."""
+        return (f"{self.task.identity} policy {self.policy.spec!r} length {self.length} stochastic {self.stochastic} "
+                f"substep_unroll {self.substep_unroll}")
+
     def start(self, key: jax.Array, start_key: jax.Array | None) -> tuple[Any, jax.Array, jax.Array]:
         """(start state, its observation, the action key) of the episode of `key`."""
         reset_key, action_key = episode_keys(key, start_key)

@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from evaluators.episode import Episode, check_start_key
+from evaluators.programs import cached_jit
 from evaluators.tasks import TASKS, SolverSettings, Task, make_task
 from learner.networks import PolicyNetwork, PolicySpec
 
@@ -82,7 +83,7 @@ def make_rollout(episode: Episode, record_qpos: bool = False) -> RolloutFn:
         )
         return evaluation, transitions
 
-    return jax.jit(jax.vmap(one, in_axes=(0, 0, None)))
+    return cached_jit(jax.vmap(one, in_axes=(0, 0, None)), f"rollout of {episode.identity} record_qpos {record_qpos}")
 
 
 class BatchEvaluator:

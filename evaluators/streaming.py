@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from evaluators.episode import Episode, check_start_key, episode_keys
+from evaluators.programs import cached_jit
 from evaluators.rollout import Evaluation
 
 
@@ -92,8 +93,13 @@ def make_chunk(episode: Episode, chunk_steps: int, queue_size: int):
     policy, episode_length, task = episode.policy, episode.length, episode.task
     num_feet = len(task.foot_geoms)
 
-    @functools.partial(jax.jit, static_argnums=0)  # one program: op by op, MJX's reset is ~1,000 compiles
+    identity = f"streaming chunk of {episode.identity} chunk_steps {chunk_steps} queue_size {queue_size}"
+
     def init(num_slots: int) -> tuple[Slots, Queue]:
+        # one program: op by op, MJX's reset is ~1,000 compiles
+        return cached_jit(functools.partial(empty, num_slots), f"{identity} init {num_slots}")()
+
+    def empty(num_slots: int) -> tuple[Slots, Queue]:
         keys = jnp.zeros((num_slots, 2), jnp.uint32)
         data, obs, action_key = jax.vmap(episode.start, in_axes=(0, None))(keys, None)
         slots = Slots(data, obs, jnp.zeros((num_slots, policy.genotype_size), jnp.float32), action_key,
@@ -150,7 +156,6 @@ def make_chunk(episode: Episode, chunk_steps: int, queue_size: int):
             contact_steps=slot.contact_steps + (step.contact & valid))
         return slot, row
 
-    @functools.partial(jax.jit, donate_argnums=(0, 1))
     def chunk(slots: Slots, queue: Queue, start_key: jax.Array | None):
         # the fixed start: one reset a chunk, and a refill is then a select; with random starts a reset of
         # every slot. Either runs only at the steps where a slot is free and an episode is queued.
@@ -179,7 +184,7 @@ def make_chunk(episode: Episode, chunk_steps: int, queue_size: int):
         rows = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), rows)  # [C, N, ...] -> [N, C, ...]
         return slots, queue, result._replace(head=queue.head), rows
 
-    return init, enqueue, chunk
+    return init, enqueue, cached_jit(chunk, identity, donate_argnums=(0, 1))
 
 
 class Finished(NamedTuple):

@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import functools
+import hashlib
 import importlib.util
 import io
 import logging
@@ -96,8 +97,11 @@ class Task:
     def __init__(self, spec: TaskSpec, solver: SolverSettings = SolverSettings()):
         self.spec = spec
         self.solver = solver
+        path = model_path(spec.model_file)
         with _compiler_warnings_logged():
-            self.mj_model = mujoco.MjModel.from_xml_path(model_path(spec.model_file))
+            self.mj_model = mujoco.MjModel.from_xml_path(path)
+        with open(path, "rb") as f:  # what fixes this task's programs (evaluators.programs)
+            self.identity = f"{spec!r} {solver!r} model sha256 {hashlib.sha256(f.read()).hexdigest()}"
         solver.apply(self.mj_model)
         self.model = mjx.put_model(self.mj_model)
         self.dt = float(self.mj_model.opt.timestep) * spec.frame_skip

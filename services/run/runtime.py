@@ -17,17 +17,20 @@ import sys
 
 LOOPBACK_ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
 CACHE_ENV = "GACQD_JAX_CACHE"
+PROGRAMS_ENV = "GACQD_TRACED_PROGRAMS"  # evaluators.programs reads it; spelled here too, as importing it imports JAX
 DEFAULT_CACHE_DIR = os.path.join(os.path.expanduser("~"), ".cache", "gacqd", "jax")
 
 
 def compilation_cache_env(path: str | None = None) -> dict[str, str]:
     """JAX's cache settings as environment variables: programs that took >= 0.5 s to compile are kept in
-    `path` (default: $GACQD_JAX_CACHE, else ~/.cache/gacqd/jax). Keeping every program makes a warm start
-    faster and a cold one slower (tests/test_learner.py warm 51 -> 37 s, test_tasks.py cold 195 -> 223 s on a
-    2-core CPU): 0.5 s keeps the programs that matter without writing the many small ones."""
+    `path` (default: $GACQD_JAX_CACHE, else ~/.cache/gacqd/jax), and the traced episode programs in its
+    `traced/` folder (`evaluators.programs`: a process skips the seconds of tracing an MJX rollout).
+    Keeping every compiled program makes a warm start faster and a cold one slower (tests/test_learner.py warm
+    51 -> 37 s, test_tasks.py cold 195 -> 223 s on a 2-core CPU): 0.5 s keeps the programs that matter without
+    writing the many small ones."""
     path = os.path.abspath(path or os.environ.get(CACHE_ENV) or DEFAULT_CACHE_DIR)
     return {"JAX_COMPILATION_CACHE_DIR": path, "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.5",
-            "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
+            "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0", PROGRAMS_ENV: os.path.join(path, "traced")}
 
 
 def use_compilation_cache(path: str | None = None) -> str:
@@ -47,7 +50,7 @@ def use_compilation_cache(path: str | None = None) -> str:
 def _job_runtime_env() -> dict:
     """What every actor of this driver's job inherits: the compilation cache settings, when set."""
     return {"env_vars": {k: v for k, v in os.environ.items() if k.startswith(("JAX_COMPILATION_CACHE",
-                                                                               "JAX_PERSISTENT_CACHE"))}}
+                                                                               "JAX_PERSISTENT_CACHE", PROGRAMS_ENV))}}
 
 
 def start_local_ray(num_cpus: int | None = None, num_gpus: int | None = None, log_to_driver: bool = True) -> None:

@@ -1,0 +1,100 @@
+"""Traced programs kept on disk (evaluators/programs.py): loaded instead of traced, with the traced bits."""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import pickle
+
+import jax
+import jax.monitoring
+import jax.numpy as jnp
+import numpy as np
+
+from evaluators import programs
+from evaluators.rollout import EvaluatorConfig, build_episode, build_evaluator, policy_keys
+from evaluators.streaming import StreamingEvaluator
+
+CONFIG = EvaluatorConfig("ant_uni", episode_length=10, start_key=(0, 1))
+
+
+@contextlib.contextmanager
+def traced_functions():
+    """The names of the functions JAX traces inside the block (a list filled as they are traced)."""
+    names = []
+
+    def listen(event, duration, **kwargs):
+        if event == "/jax/core/compile/jaxpr_trace_duration":
+            names.append(kwargs.get("fun_name"))
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        yield names
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+
+
+def episodes(genotypes, keys):
+    """A rollout's and a streaming evaluator's results, built afresh (nothing kept in memory between calls)."""
+    evaluator = build_evaluator(CONFIG)
+    evaluation, transitions = jax.device_get(evaluator(genotypes, keys))
+    streamed = StreamingEvaluator(evaluator.episode, 2, 4, CONFIG.start_key).evaluate(genotypes, keys).evaluation
+    return evaluation, transitions.obs, streamed
+
+
+def test_an_episode_traced_once_is_loaded_after_and_gives_the_traced_bits(monkeypatch, tmp_path):
+    episode = build_episode(CONFIG)
+    genotypes = np.asarray(episode.policy.init_genotypes(jax.random.PRNGKey(0), 3))
+    keys = policy_keys(jax.random.PRNGKey(1), 3)
+    monkeypatch.delenv(programs.PROGRAMS_ENV, raising=False)
+    plain = episodes(genotypes, keys)  # jax.jit as it is
+
+    monkeypatch.setenv(programs.PROGRAMS_ENV, str(tmp_path))
+    with traced_functions() as first:
+        exported = episodes(genotypes, keys)
+    files = sorted(os.listdir(tmp_path))
+    assert len(files) == 3 and first.count("flat") == 3  # the rollout, the slots' start and the chunk
+    with traced_functions() as second:
+        loaded = episodes(genotypes, keys)
+    assert "flat" not in second and sorted(os.listdir(tmp_path)) == files  # none traced again, none written
+    for got, want, traced in zip(jax.tree.leaves(loaded), jax.tree.leaves(exported), jax.tree.leaves(plain)):
+        np.testing.assert_array_equal(got, want)  # the same program, traced or loaded
+        np.testing.assert_allclose(got, traced, rtol=1e-6, atol=1e-5)  # jax.jit's, compiled as another module
+
+
+def test_the_key_of_an_mjx_state_is_the_same_for_equal_states_of_other_objects():
+    """MJX's node data print as addresses: two equal states (one unpickled from the other) key the same."""
+    slots = StreamingEvaluator(build_episode(CONFIG), 2, 4)._slots
+    tree = jax.tree.structure(slots)
+    again = pickle.loads(pickle.dumps(tree))
+    assert again == tree and repr(again) != repr(tree)
+    assert programs._tree_key(again) == programs._tree_key(tree)
+    assert programs._tree_key(jax.tree.structure(slots._replace(t=None))) != programs._tree_key(tree)
+
+
+def test_an_unreadable_program_is_traced_again_and_rewritten(monkeypatch, tmp_path, caplog):
+    def double(pair, scale):
+        return {"sum": (pair[0] + pair[1]) * scale}
+
+    monkeypatch.delenv(programs.PROGRAMS_ENV, raising=False)
+    assert isinstance(programs.cached_jit(double, "double"), type(jax.jit(double)))  # no folder: jax.jit
+    monkeypatch.setenv(programs.PROGRAMS_ENV, str(tmp_path))
+    args = ((jnp.arange(3.0), jnp.ones(3)), jnp.float32(2.0))
+    assert programs.cached_jit(double, "double")(*args)["sum"].tolist() == [2.0, 4.0, 6.0]
+    (path,) = tmp_path.iterdir()
+    path.write_bytes(path.read_bytes()[:100])  # torn
+    with caplog.at_level(logging.WARNING, logger=programs.__name__):
+        assert programs.cached_jit(double, "double")(*args)["sum"].tolist() == [2.0, 4.0, 6.0]
+    assert "unreadable" in caplog.text and programs._read(path) is not None  # rewritten whole
+    assert programs.cached_jit(double, "half of double")(*args)  # another identity: another file
+    assert len(list(tmp_path.iterdir())) == 2
+
+
+def test_a_loaded_program_donates_every_leaf_of_the_donated_arguments(monkeypatch, tmp_path):
+    monkeypatch.setenv(programs.PROGRAMS_ENV, str(tmp_path))
+    step = programs.cached_jit(lambda state, x: (state[0] + x, state[1] * x), "step", donate_argnums=(0,))
+    state, x = (jnp.zeros(4), jnp.ones(4)), jnp.full(4, 2.0)
+    new = step(state, x)
+    assert [a.is_deleted() for a in state] == [True, True] and not x.is_deleted()
+    assert [a.tolist() for a in new] == [[2.0] * 4, [2.0] * 4]
