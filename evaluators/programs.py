@@ -12,7 +12,8 @@ compiled as another module, so XLA may round otherwise (seen: a streamed fitness
 
 The folder is trusted as the compilation cache is (it holds programs, and each file's output structure is
 pickled). Without the variable, or without `flatbuffers` (what jax's serialization needs), `cached_jit` is
-`jax.jit`; a file that cannot be read is traced again and rewritten.
+`jax.jit`, as it is for a program that cannot be exported; a file that cannot be read is traced again and
+rewritten.
 """
 
 from __future__ import annotations
@@ -101,7 +102,12 @@ class _CachedProgram:
         path = self._folder / f"{key[:40]}.jaxexport"
         loaded = _read(path)
         if loaded is None:
-            loaded = self._trace(in_tree, avals)
+            try:
+                loaded = self._trace(in_tree, avals)
+            except Exception as err:  # noqa: BLE001 -- e.g. a custom call that jax.export does not serialize
+                _log.warning("%s not exported (%s: %s): traced in every process", self._identity[:80],
+                             type(err).__name__, err)
+                return jax.jit(self._fn, donate_argnums=self._donate), None
             _write(path, *loaded)
         exported, out_tree = loaded
         # the donated arguments' leaves, in the flat argument list

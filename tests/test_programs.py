@@ -98,3 +98,12 @@ def test_a_loaded_program_donates_every_leaf_of_the_donated_arguments(monkeypatc
     new = step(state, x)
     assert [a.is_deleted() for a in state] == [True, True] and not x.is_deleted()
     assert [a.tolist() for a in new] == [[2.0] * 4, [2.0] * 4]
+
+
+def test_a_program_that_cannot_be_exported_runs_as_jax_jit_would(monkeypatch, tmp_path, caplog):
+    monkeypatch.setenv(programs.PROGRAMS_ENV, str(tmp_path))
+    on_host = programs.cached_jit(lambda x: jax.pure_callback(np.sin, jax.ShapeDtypeStruct(x.shape, x.dtype), x),
+                                  "a host callback")  # jax.export refuses host callbacks
+    with caplog.at_level(logging.WARNING, logger=programs.__name__):
+        np.testing.assert_allclose(on_host(jnp.ones(2, jnp.float32)), np.sin([1.0, 1.0]), rtol=1e-6)
+    assert "not exported" in caplog.text and not list(tmp_path.iterdir())
