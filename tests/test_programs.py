@@ -35,20 +35,22 @@ def traced_functions():
         jax.monitoring.unregister_event_duration_listener(listen)
 
 
-def episodes(genotypes, keys):
-    """A rollout's and a streaming evaluator's results, built afresh (nothing kept in memory between calls)."""
+def episodes(genotypes, keys, streamed: bool = True):
+    """A rollout's (and a streaming evaluator's) results, built afresh (nothing kept in memory between calls)."""
     evaluator = build_evaluator(CONFIG)
     evaluation, transitions = jax.device_get(evaluator(genotypes, keys))
-    streamed = StreamingEvaluator(evaluator.episode, 2, 4, CONFIG.start_key).evaluate(genotypes, keys).evaluation
-    return evaluation, transitions.obs, streamed
+    if not streamed:
+        return evaluation, transitions.obs
+    stream = StreamingEvaluator(evaluator.episode, 4, 5, CONFIG.start_key)
+    return evaluation, transitions.obs, stream.evaluate(genotypes, keys).evaluation
 
 
 def test_an_episode_traced_once_is_loaded_after_and_gives_the_traced_bits(monkeypatch, tmp_path):
     episode = build_episode(CONFIG)
-    genotypes = np.asarray(episode.policy.init_genotypes(jax.random.PRNGKey(0), 3))
-    keys = policy_keys(jax.random.PRNGKey(1), 3)
+    genotypes = np.asarray(episode.policy.init_genotypes(jax.random.PRNGKey(0), 8))  # test_run.py's B and T
+    keys = policy_keys(jax.random.PRNGKey(1), 8)
     monkeypatch.delenv(programs.PROGRAMS_ENV, raising=False)
-    plain = episodes(genotypes, keys)  # jax.jit as it is
+    plain = episodes(genotypes, keys, streamed=False)  # jax.jit as it is
 
     monkeypatch.setenv(programs.PROGRAMS_ENV, str(tmp_path))
     with traced_functions() as first:
@@ -58,9 +60,10 @@ def test_an_episode_traced_once_is_loaded_after_and_gives_the_traced_bits(monkey
     with traced_functions() as second:
         loaded = episodes(genotypes, keys)
     assert "flat" not in second and sorted(os.listdir(tmp_path)) == files  # none traced again, none written
-    for got, want, traced in zip(jax.tree.leaves(loaded), jax.tree.leaves(exported), jax.tree.leaves(plain)):
+    for got, want in zip(jax.tree.leaves(loaded), jax.tree.leaves(exported)):
         np.testing.assert_array_equal(got, want)  # the same program, traced or loaded
-        np.testing.assert_allclose(got, traced, rtol=1e-6, atol=1e-5)  # jax.jit's, compiled as another module
+    for got, want in zip(jax.tree.leaves(loaded[:2]), jax.tree.leaves(plain)):
+        np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-5)  # jax.jit's, compiled as another module
 
 
 def test_the_key_of_an_mjx_state_is_the_same_for_equal_states_of_other_objects():

@@ -221,7 +221,7 @@ def open_archive_store(config: RunConfig, directory: str, check: bool = True):
     definition, action sampling and start key."""
     from archive_store.store import ArchiveStore
     from archive_store.tessellation import parse_tessellation
-    from evaluators.tasks import make_task
+    from evaluators.task_specs import TASKS
     from services.archive.server import create_store
 
     if ArchiveStore.exists(directory):
@@ -232,7 +232,7 @@ def open_archive_store(config: RunConfig, directory: str, check: bool = True):
             raise ValueError(f"the archive in {directory} {problem}")
         return store
     a = config.archive
-    dims = make_task(config.task.name).descriptor_size
+    dims = len(TASKS[config.task.name].feet)  # the descriptor's size, without loading the model
     tessellation = parse_tessellation(a.grid or None, None if a.grid else a.cvt_cells, dims, seed=a.cvt_seed)
     return create_store(directory, config.task.name, tessellation, config.task.episode_length,
                         config.policy_spec.to_dict(), config.stochastic_evaluation, start_key(config))
