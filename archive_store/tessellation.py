@@ -2,8 +2,19 @@
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
+import importlib.metadata
+import json
+import logging
+import os
+import tempfile
+
 import numpy as np
 from scipy.spatial import cKDTree
+
+CVT_CACHE_ENV = "GACQD_CVT_CACHE"  # a folder: each CVT's centroids, computed once (`gacqd` sets it beside JAX's cache)
+_log = logging.getLogger(__name__)
 
 
 class Tessellation:
@@ -76,7 +87,9 @@ class Grid(Tessellation):
 class CVT(Tessellation):
     """Centroids of a k-means over uniform samples of the descriptor space, as QDax computes them
     (scikit-learn's `KMeans`: k-means++ seeding, up to 300 Lloyd iterations; 50,000 samples, or 25 per
-    cell if that is more), deterministic for a seed, computed once and stored with the archive.
+    cell if that is more), deterministic for a seed, computed once and stored with the archive. Where
+    $GACQD_CVT_CACHE names a folder, the centroids are also kept there, so another archive of the same cells,
+    bounds and seed does not compute them again (1,024 cells in 4 dimensions: 4.5 s on a 2-core CPU).
 
     `quality` records how well the centroids cover the space: `mean_distance` (the mean Euclidean distance
     of the samples to their nearest centroid), `samples` and `iterations` (Lloyd iterations run).
@@ -86,20 +99,18 @@ class CVT(Tessellation):
 
     def __init__(self, num_cells: int, descriptor_size: int, low=0.0, high=1.0, seed: int = 0,
                  samples: int | None = None, iterations: int = 300):
-        from sklearn.cluster import KMeans
-
         if num_cells < 1:
             raise ValueError(f"num_cells must be >= 1, got {num_cells}")
         low, high = _bounds(low, high, descriptor_size)
-        points = np.random.default_rng(seed).uniform(low, high, (samples or max(50_000, 25 * num_cells),
-                                                                 descriptor_size))
-        if num_cells > len(points):
-            raise ValueError(f"a CVT of {num_cells} cells needs at least as many samples, got {len(points)}")
-        kmeans = KMeans(num_cells, init="k-means++", n_init=1, max_iter=iterations, random_state=seed).fit(points)
-        centroids = kmeans.cluster_centers_.astype(np.float32)
-        distances = cKDTree(centroids).query(points)[0]
-        quality = {"mean_distance": float(np.mean(distances)), "samples": len(points),
-                   "iterations": int(kmeans.n_iter_)}
+        samples = samples or max(50_000, 25 * num_cells)
+        if num_cells > samples:
+            raise ValueError(f"a CVT of {num_cells} cells needs at least as many samples, got {samples}")
+        folder = os.environ.get(CVT_CACHE_ENV)
+        path = _cache_path(folder, num_cells, low, high, seed, samples, iterations) if folder else None
+        found = _read_centroids(path) if path else None
+        centroids, quality = found or _kmeans(num_cells, low, high, seed, samples, iterations)
+        if path and not found:
+            _write_centroids(path, centroids, quality)
         self._init(centroids, low, high, seed, quality)
 
     @classmethod
@@ -122,6 +133,52 @@ class CVT(Tessellation):
         if self.quality is not None:
             d["quality"] = self.quality
         return d
+
+
+def _kmeans(num_cells: int, low: np.ndarray, high: np.ndarray, seed: int, samples: int,
+            iterations: int) -> tuple[np.ndarray, dict]:
+    from sklearn.cluster import KMeans
+
+    points = np.random.default_rng(seed).uniform(low, high, (samples, len(low)))
+    kmeans = KMeans(num_cells, init="k-means++", n_init=1, max_iter=iterations, random_state=seed).fit(points)
+    centroids = kmeans.cluster_centers_.astype(np.float32)
+    distances = cKDTree(centroids).query(points)[0]
+    return centroids, {"mean_distance": float(np.mean(distances)), "samples": samples,
+                       "iterations": int(kmeans.n_iter_)}
+
+
+def _cache_path(folder: str, *args) -> str:
+    """The cache file of a CVT: named by its arguments and the versions that compute it."""
+    versions = [importlib.metadata.version(name) for name in ("numpy", "scikit-learn")]
+    text = repr([[a.tolist() if isinstance(a, np.ndarray) else a for a in args], versions])
+    return os.path.join(folder, f"{hashlib.sha256(text.encode()).hexdigest()[:32]}.npz")
+
+
+def _read_centroids(path: str) -> tuple[np.ndarray, dict] | None:
+    try:
+        with np.load(path) as f:
+            return f["centroids"], json.loads(str(f["quality"]))
+    except FileNotFoundError:
+        return None
+    except Exception as err:  # noqa: BLE001 -- a torn or foreign file is computed again and rewritten
+        _log.warning("CVT cache file %s unreadable (%s: %s): computing it again", path, type(err).__name__, err)
+        return None
+
+
+def _write_centroids(path: str, centroids: np.ndarray, quality: dict) -> None:
+    """Atomically (temp file, rename); a failure costs only the cache."""
+    temp = None
+    try:
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        fd, temp = tempfile.mkstemp(dir=os.path.dirname(path), prefix=".cvt.", suffix=".npz")
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, centroids=centroids, quality=json.dumps(quality))
+        os.replace(temp, path)
+    except OSError as err:
+        _log.warning("CVT centroids not kept in %s (%s)", os.path.dirname(path), err)
+        if temp is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(temp)
 
 
 def parse_tessellation(grid: str | None, cvt: int | None, descriptor_size: int, low=0.0, high=1.0,

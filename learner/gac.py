@@ -64,11 +64,12 @@ class Learner:
         self.algorithm: ActorCritic = make_actor_critic(config.actor_critic, obs_size, action_size)
         self.policy = self.algorithm.policy
         self.replay = FIFOReplay(config.replay_capacity)
+        self.init = jax.jit(self._init)  # one program (eagerly, each initializer's operation compiles alone)
         self.add = jax.jit(self._add, donate_argnums=0)
         self.train = jax.jit(self.update, static_argnames=("critic_steps", "actor_steps"), donate_argnums=0)
         self.vary = jax.jit(self._vary, static_argnames="pg_steps")
 
-    def init(self, key: jax.Array) -> LearnerState:
+    def _init(self, key: jax.Array) -> LearnerState:
         k_ac, k_state = jax.random.split(key)
         replay = self.replay.init(self.policy.obs_size, self.policy.action_size)
         return LearnerState(self.algorithm.init(k_ac), replay, k_state)

@@ -105,8 +105,10 @@ class PolicyNetwork:
         """Flat float32 genotype -> parameter PyTree."""
         return self._unravel(genotype)
 
+    @functools.partial(jax.jit, static_argnums=(0, 2))
     def init_genotypes(self, key: jax.Array, n: int) -> jax.Array:
-        """`n` random policies as a [n, genotype_size] float32 array."""
+        """`n` random policies as a [n, genotype_size] float32 array (one program: eagerly, Flax's initializers
+        would compile each of their operations alone)."""
         return jax.vmap(lambda k: ravel_pytree(self.init(k))[0])(jax.random.split(key, n))
 
     def act(self, params, obs: jax.Array, key: jax.Array | None = None) -> jax.Array:

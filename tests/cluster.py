@@ -85,7 +85,10 @@ class NamespaceCluster:
         env = {**os.environ, "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": self.token, "PYTHONUNBUFFERED": "1",
                # a killed node is marked dead after 4 refused health checks 1 s apart, not Ray's 5 x 3 s (the
                # tests wait for it); a live raylet still has Ray's 10 s to answer each check
-               "RAY_health_check_period_ms": "1000", "RAY_health_check_failure_threshold": "4"}
+               "RAY_health_check_period_ms": "1000", "RAY_health_check_failure_threshold": "4",
+               # no generic workers started ahead (the project's actors run in processes of their own environment),
+               # as `start_local_ray` does
+               "RAY_prestart_worker_first_driver": "0", "RAY_enable_worker_prestart": "0"}
         # what keeps a local Ray on loopback refuses multi-node clusters; inside a namespace Ray binds its address
         env.pop("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", None)
         return env

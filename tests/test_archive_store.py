@@ -10,6 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from archive_store import tessellation
 from archive_store.archive import Archive, Status
 from archive_store.journal import Journal, read_records
 from archive_store.store import ArchiveStore, RequestIdReused
@@ -92,7 +93,8 @@ def test_grid_cells_by_arithmetic_and_cvt_cells_by_brute_force():
     np.testing.assert_array_equal(cells[:500], d2.argmin(1))
 
 
-def test_cvt_is_a_converged_kmeans_deterministic_for_a_seed_with_its_quality_recorded():
+def test_cvt_is_a_converged_kmeans_deterministic_for_a_seed_with_its_quality_recorded(monkeypatch):
+    monkeypatch.delenv(tessellation.CVT_CACHE_ENV, raising=False)  # each computed, none loaded
     cvt = CVT(128, 2, seed=1, samples=20_000)
     again, other = CVT(128, 2, seed=1, samples=20_000), CVT(128, 2, seed=2, samples=20_000)
     np.testing.assert_array_equal(again.centroids, cvt.centroids)  # seeded: computed once, reproducible
@@ -110,6 +112,30 @@ def test_cvt_is_a_converged_kmeans_deterministic_for_a_seed_with_its_quality_rec
     assert cvt.quality["mean_distance"] < 0.034
     restored = CVT.from_centroids(cvt.centroids, 0.0, 1.0, seed=1, quality=cvt.quality)
     assert restored.to_dict()["quality"] == cvt.quality
+
+
+def test_a_cvt_is_computed_once_per_cache_folder_and_a_torn_file_again(monkeypatch, tmp_path, caplog):
+    monkeypatch.setenv(tessellation.CVT_CACHE_ENV, str(tmp_path))
+    computed = []
+    kmeans = tessellation._kmeans
+    monkeypatch.setattr(tessellation, "_kmeans", lambda *args: computed.append(args) or kmeans(*args))
+    first = CVT(32, 4, seed=3)
+    (path,) = tmp_path.iterdir()
+    again = CVT(32, 4, seed=3)  # loaded: the same centroids and quality
+    assert len(computed) == 1
+    np.testing.assert_array_equal(again.centroids, first.centroids)
+    assert again.quality == first.quality and again.to_dict()["seed"] == 3
+    others = CVT(32, 4, seed=4), CVT(32, 4, seed=3, high=2.0), CVT(32, 3, seed=3), CVT(32, 4, seed=3, samples=900)
+    for other in others:
+        assert not np.array_equal(other.centroids[:, :3], first.centroids[:, :3])  # each its own file
+    assert len(computed) == 5 and len(list(tmp_path.iterdir())) == 5
+    path.write_bytes(path.read_bytes()[:50])  # torn
+    with caplog.at_level("WARNING", logger=tessellation.__name__):
+        torn = CVT(32, 4, seed=3)
+    assert "unreadable" in caplog.text and len(computed) == 6
+    np.testing.assert_array_equal(torn.centroids, first.centroids)
+    np.testing.assert_array_equal(CVT(32, 4, seed=3).centroids, first.centroids)  # rewritten whole
+    assert len(computed) == 6
 
 
 def test_parse_tessellation_messages():

@@ -79,13 +79,13 @@ def test_the_task_table_is_whole_in_a_pipe_and_quiet(tmp_path):
     assert os.listdir(tmp_path) == []  # no MUJOCO_LOG.TXT in the working folder
 
 
-def test_sigterm_to_the_process_group_checkpoints_and_a_finished_run_takes_a_larger_budget(tmp_path):
+def test_sigterm_to_the_process_group_checkpoints_and_resume_takes_a_larger_budget(tmp_path):
     """SIGTERM to the run's whole process group (as `timeout`, Slurm or a container stop send it): the driver
     checkpoints through Ray's processes, which run in sessions of their own, and says which generation it
-    saved; the resumed run finishes it. Resuming the finished run answers at once, before any service starts;
-    `--generations` extends it."""
+    saved; the resumed run, its budget extended by `--generations`, finishes it. Resuming the finished run
+    answers at once, before any service starts."""
     run_dir = str(tmp_path / "run")
-    proc = subprocess.Popen(gacqd("run", "--preset", "pga-me-td3", "--generations", "6", "--run-dir", run_dir,
+    proc = subprocess.Popen(gacqd("run", "--preset", "pga-me-td3", "--generations", "5", "--run-dir", run_dir,
                                   "--quiet", *SETTINGS), env=ENV, start_new_session=True, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
     run = RunDirectory(run_dir)
@@ -98,22 +98,19 @@ def test_sigterm_to_the_process_group_checkpoints_and_a_finished_run_takes_a_lar
             kill_tree(proc)
     checkpoint = run.load_checkpoint()[0]
     saved = checkpoint["generation"]
-    assert proc.returncode == 130 and 2 <= saved < 6 and "learner" in checkpoint, out
+    assert proc.returncode == 130 and 2 <= saved < 5 and "learner" in checkpoint, out
     assert f"interrupted: checkpoint of generation {saved} written ({saved * B} evaluations)" in out
     assert "each generation: 8 evaluations of up to 10 steps; the learner's train() of G = 3 loops: 6 critic" in out
 
-    resumed = _run("resume", run_dir, "--quiet", timeout=600)
+    resumed = _run("resume", run_dir, "--generations", "6", "--quiet", timeout=600)
     assert resumed.returncode == 0, resumed.stdout + resumed.stderr
-    assert [r["generation"] for r in run.rows()] == list(range(6))
+    assert [r["generation"] for r in run.rows()] == list(range(6)) and run.open()[0].budget.generations == 6
     assert "done, the generation budget (6) reached: 6 generations, 48 evaluations" in resumed.stdout
 
     start = time.monotonic()
     finished = _run("resume", run_dir)
     _one_line_error(finished, "resume", r"has finished: the generation budget \(6\) is reached.*--generations N")
     assert time.monotonic() - start < 15  # no Ray, no compilation
-    longer = _run("resume", run_dir, "--generations", "7", "--quiet", timeout=600)
-    assert longer.returncode == 0, longer.stdout + longer.stderr
-    assert len(run.rows()) == 7 and run.open()[0].budget.generations == 7
 
 
 def test_the_progress_line_counts_generations_of_the_budget():

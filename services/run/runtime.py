@@ -18,19 +18,22 @@ import sys
 LOOPBACK_ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
 CACHE_ENV = "GACQD_JAX_CACHE"
 PROGRAMS_ENV = "GACQD_TRACED_PROGRAMS"  # evaluators.programs reads it; spelled here too, as importing it imports JAX
+CVT_CACHE_ENV = "GACQD_CVT_CACHE"  # archive_store.tessellation reads it (spelled here: this module imports nothing)
 DEFAULT_CACHE_DIR = os.path.join(os.path.expanduser("~"), ".cache", "gacqd", "jax")
 
 
 def compilation_cache_env(path: str | None = None) -> dict[str, str]:
     """JAX's cache settings as environment variables: programs that took >= 0.5 s to compile are kept in
-    `path` (default: $GACQD_JAX_CACHE, else ~/.cache/gacqd/jax), and the traced episode programs in its
-    `traced/` folder (`evaluators.programs`: a process skips the seconds of tracing an MJX rollout).
+    `path` (default: $GACQD_JAX_CACHE, else ~/.cache/gacqd/jax), the traced episode programs in its
+    `traced/` folder (`evaluators.programs`: a process skips the seconds of tracing an MJX rollout) and the CVT
+    centroids in its `cvt/` folder (`archive_store.tessellation`: a new archive skips the k-means).
     Keeping every compiled program makes a warm start faster and a cold one slower (tests/test_learner.py warm
     51 -> 37 s, test_tasks.py cold 195 -> 223 s on a 2-core CPU): 0.5 s keeps the programs that matter without
     writing the many small ones."""
     path = os.path.abspath(path or os.environ.get(CACHE_ENV) or DEFAULT_CACHE_DIR)
     return {"JAX_COMPILATION_CACHE_DIR": path, "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.5",
-            "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0", PROGRAMS_ENV: os.path.join(path, "traced")}
+            "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0", PROGRAMS_ENV: os.path.join(path, "traced"),
+            CVT_CACHE_ENV: os.path.join(path, "cvt")}
 
 
 def use_compilation_cache(path: str | None = None) -> str:
@@ -53,6 +56,11 @@ def _job_runtime_env() -> dict:
                                                                                "JAX_PERSISTENT_CACHE", PROGRAMS_ENV))}}
 
 
+# Ray starts a generic worker process per CPU ahead of any task; this project's actors each run in a process of their
+# own environment (`runtime_env`), so those would only idle (each ~0.5 s of CPU to start, and its memory).
+NO_IDLE_WORKERS = {"prestart_worker_first_driver": False, "enable_worker_prestart": False}
+
+
 def start_local_ray(num_cpus: int | None = None, num_gpus: int | None = None, log_to_driver: bool = True) -> None:
     """Start an embedded single-node Ray whose processes listen on loopback only, without a dashboard.
 
@@ -70,7 +78,7 @@ def start_local_ray(num_cpus: int | None = None, num_gpus: int | None = None, lo
     with _daemons_in_their_own_session():
         ray.init(address="local", num_cpus=num_cpus, num_gpus=num_gpus, include_dashboard=False,
                  log_to_driver=log_to_driver, configure_logging=True, logging_level="warning",
-                 runtime_env=_job_runtime_env())
+                 runtime_env=_job_runtime_env(), _system_config=NO_IDLE_WORKERS)
 
 
 @contextlib.contextmanager
