@@ -1,14 +1,15 @@
 """Traced programs kept on disk, so that a process need not trace again what another process traced.
 
 Tracing an MJX episode is slow Python (an ant rollout: ~4 s on a CPU, in every process that builds one: each
-evaluator worker, each run, each test), and JAX's persistent compilation cache keeps only what comes after
-it. `cached_jit` keeps the traced program too: the first process exports it (`jax.export`: StableHLO) to the
-folder named by $GACQD_TRACED_PROGRAMS, and a later one loads it, calls it, and has its compile served by the
-compilation cache. A program's file is named by a hash of all that fixes it: the caller's `identity` (task,
-policy, episode length, ...), the arguments' structure, shapes and dtypes, this project's JAX sources
-(`evaluators/`, `learner/`), the versions of jax, jaxlib, mujoco and mujoco-mjx, the backend and the JAX
-settings that change a trace. A loaded program gives the bits of the one traced; beside `jax.jit`'s it is
-compiled as another module, so XLA may round otherwise (seen: a streamed fitness differing in its last bit).
+evaluator worker, each run, each test), as is tracing the learner's update (~1 s), and JAX's persistent
+compilation cache keeps only what comes after it. `cached_jit` keeps the traced program too: the first process
+exports it (`jax.export`: StableHLO) to the folder named by $GACQD_TRACED_PROGRAMS, and a later one loads it,
+calls it, and has its compile served by the compilation cache. A program's file is named by a hash of all that
+fixes it: the caller's `identity` (task, policy, episode length, ...), the arguments' structure, shapes and
+dtypes, this project's JAX sources (`evaluators/`, `learner/`), the versions of jax, jaxlib, mujoco and
+mujoco-mjx, the backend and the JAX settings that change a trace. A loaded program gives the bits of the one
+traced; beside `jax.jit`'s it is compiled as another module, so XLA may round otherwise (seen: a streamed fitness
+differing in its last bit).
 
 The folder is trusted as the compilation cache is (it holds programs, and each file's output structure is
 pickled). Without the variable, or without `flatbuffers` (what jax's serialization needs), `cached_jit` is
@@ -84,13 +85,23 @@ class _CachedProgram:
         self._programs: dict = {}
 
     def __call__(self, *args):
+        program, out_tree, leaves = self._for(args)
+        return program(*args) if out_tree is None else jax.tree.unflatten(out_tree, program(*leaves))
+
+    def lower(self, *args):
+        """As `jax.jit(fn).lower(*args)` (arrays or `jax.ShapeDtypeStruct`s): `.compile()` compiles it, or loads it
+        from the compilation cache, without running it."""
+        program, out_tree, leaves = self._for(args)
+        return program.lower(*args) if out_tree is None else program.lower(*leaves)
+
+    def _for(self, args: tuple) -> tuple[Callable, object, list]:
         leaves, in_tree = jax.tree.flatten(args)
-        avals = tuple(jax.ShapeDtypeStruct(jnp.shape(x), jnp.result_type(x)) for x in leaves)
+        avals = tuple(jax.ShapeDtypeStruct(x.shape, x.dtype) if isinstance(x, jax.ShapeDtypeStruct)
+                      else jax.ShapeDtypeStruct(jnp.shape(x), jnp.result_type(x)) for x in leaves)
         signature = (in_tree, avals)
         if signature not in self._programs:
             self._programs[signature] = self._program(args, in_tree, avals)
-        program, out_tree = self._programs[signature]
-        return program(*args) if out_tree is None else jax.tree.unflatten(out_tree, program(*leaves))
+        return (*self._programs[signature], leaves)
 
     def _program(self, args: tuple, in_tree, avals: tuple) -> tuple[Callable, object]:
         try:

@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, NamedTuple
 
 import jax
@@ -16,6 +17,7 @@ import jax.numpy as jnp
 import optax
 from jax.flatten_util import ravel_pytree
 
+from evaluators.programs import cached_jit
 from learner.algorithm import ActorCritic, ActorCriticConfig
 from learner.replay import Batch, FIFOReplay, ReplayState
 from learner.sac import make_sac
@@ -64,10 +66,37 @@ class Learner:
         self.algorithm: ActorCritic = make_actor_critic(config.actor_critic, obs_size, action_size)
         self.policy = self.algorithm.policy
         self.replay = FIFOReplay(config.replay_capacity)
-        self.init = jax.jit(self._init)  # one program (eagerly, each initializer's operation compiles alone)
-        self.add = jax.jit(self._add, donate_argnums=0)
-        self.train = jax.jit(self.update, static_argnames=("critic_steps", "actor_steps"), donate_argnums=0)
-        self.vary = jax.jit(self._vary, static_argnames="pg_steps")
+        # each call one program, its trace kept on disk (`cached_jit`: a learner process of a config traced before
+        # loads it); train() and vary() one per value of their static step counts
+        self._identity = f"learner {config!r} obs {obs_size} actions {action_size}"
+        self.init = cached_jit(self._init, f"{self._identity} init")
+        self.add = cached_jit(self._add, f"{self._identity} add", donate_argnums=(0,))
+        self._programs: dict[tuple, Any] = {}
+
+    def train(self, state: LearnerState, num_loops: jax.Array | int | None = None, critic_steps: int | None = None,
+              actor_steps: int | None = None) -> tuple[LearnerState, dict]:
+        """`update` compiled (the state donated); a `num_loops` given is a run-time value."""
+        return self._program("train", critic_steps=critic_steps, actor_steps=actor_steps)(state, num_loops)
+
+    def vary(self, state: LearnerState, parents: jax.Array, key: jax.Array, pg_steps: int | None = None) -> jax.Array:
+        """`_vary` compiled: offspring genotypes [P, G] of the parents [P, G]."""
+        return self._program("vary", pg_steps=pg_steps)(state, parents, key)
+
+    def compile(self, state: LearnerState, *num_parents: int) -> None:
+        """Compile train() and vary() of each number of parents without running them (or load them from the
+        caches)."""
+        self._program("train", critic_steps=None, actor_steps=None).lower(state, None).compile()
+        for n in sorted(set(num_parents) - {0}):
+            parents = jax.ShapeDtypeStruct((n, self.policy.genotype_size), jnp.float32)
+            self._program("vary", pg_steps=None).lower(state, parents, jax.ShapeDtypeStruct((2,), jnp.uint32)).compile()
+
+    def _program(self, name: str, **static):
+        key = (name, *sorted(static.items()))
+        if key not in self._programs:
+            fn = functools.partial(self.update if name == "train" else self._vary, **static)
+            self._programs[key] = cached_jit(fn, f"{self._identity} {name} {static}",
+                                             donate_argnums=(0,) if name == "train" else ())
+        return self._programs[key]
 
     def _init(self, key: jax.Array) -> LearnerState:
         k_ac, k_state = jax.random.split(key)

@@ -61,10 +61,7 @@ class LearnerService:
         """Compile `train()` and `vary()` of each number of parents (or load them from the persistent cache)
         without running them, so the first generation starts at full speed; returns the seconds taken."""
         start = time.perf_counter()
-        self.learner.train.lower(self._state, None).compile()
-        for n in sorted(set(num_parents) - {0}):
-            parents = jax.ShapeDtypeStruct((n, self.learner.policy.genotype_size), np.float32)
-            self.learner.vary.lower(self._state, parents, jax.ShapeDtypeStruct((2,), np.uint32)).compile()
+        self.learner.compile(self._state, *num_parents)
         return time.perf_counter() - start
 
     def vary(self, parents: np.ndarray, key: np.ndarray) -> np.ndarray:

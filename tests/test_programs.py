@@ -15,6 +15,9 @@ import numpy as np
 from evaluators import programs
 from evaluators.rollout import EvaluatorConfig, build_episode, build_evaluator, policy_keys
 from evaluators.streaming import StreamingEvaluator
+from learner.algorithm import ActorCriticConfig
+from learner.gac import Learner, LearnerConfig
+from learner.replay import Batch
 
 CONFIG = EvaluatorConfig("ant_uni", episode_length=10, start_key=(0, 1))
 
@@ -110,3 +113,38 @@ def test_a_program_that_cannot_be_exported_runs_as_jax_jit_would(monkeypatch, tm
     with caplog.at_level(logging.WARNING, logger=programs.__name__):
         np.testing.assert_allclose(on_host(jnp.ones(2, jnp.float32)), np.sin([1.0, 1.0]), rtol=1e-6)
     assert "not exported" in caplog.text and not list(tmp_path.iterdir())
+
+
+def test_a_learner_built_again_loads_its_programs_and_trains_to_the_same_bits(monkeypatch, tmp_path):
+    """The learner's init, add, train (one per static step count) and vary, traced by the first Learner of a config
+    and loaded by the next (as a restarted learner process does); jax.jit's update agrees within rounding."""
+    monkeypatch.setenv(programs.PROGRAMS_ENV, str(tmp_path))
+    config = LearnerConfig(ActorCriticConfig("sac", critic_hidden=(8, 8), policy_hidden=(5,)), num_loops=2,
+                           pg_steps=2, batch_size=8, replay_capacity=64)
+    rng = np.random.default_rng(0)
+    batch = Batch(*(rng.normal(size=shape).astype(np.float32) for shape in ((32, 3), (32, 2), (32,), (32, 3), (32,))))
+
+    def trained():
+        learner = Learner(config, 3, 2)
+        state = learner.add(learner.init(jax.random.PRNGKey(0)), batch, np.ones(32, bool))
+        learner.compile(state, 4)
+        state, metrics = learner.train(state)
+        state, _ = learner.train(state, 3, critic_steps=1, actor_steps=0)  # another program; G at run time
+        offspring = learner.vary(state, np.asarray(learner.policy.init_genotypes(jax.random.PRNGKey(1), 4)),
+                                 jax.random.PRNGKey(2))
+        return state, metrics, offspring
+
+    with traced_functions() as first:
+        traced = trained()
+    assert first.count("flat") == 5 and len(os.listdir(tmp_path)) == 5  # init, add, 2 x train, vary
+    with traced_functions() as second:
+        loaded = trained()
+    assert "flat" not in second and len(os.listdir(tmp_path)) == 5
+    for got, want in zip(jax.tree.leaves(loaded), jax.tree.leaves(traced)):
+        np.testing.assert_array_equal(got, want)
+    monkeypatch.delenv(programs.PROGRAMS_ENV)
+    plain = Learner(config, 3, 2)
+    state = plain.add(plain.init(jax.random.PRNGKey(0)), batch, np.ones(32, bool))
+    _, metrics = jax.jit(plain.update)(state)
+    for name, value in metrics.items():
+        np.testing.assert_allclose(traced[1][name], value, rtol=1e-5, atol=1e-6)
