@@ -11,9 +11,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from evaluators.episode import Episode, check_start_key
-from evaluators.programs import cached_jit
 from evaluators.tasks import TASKS, SolverSettings, Task, make_task
 from learner.networks import PolicyNetwork, PolicySpec
+from learner.programs import cached_jit
 
 
 class Evaluation(NamedTuple):

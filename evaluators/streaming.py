@@ -26,8 +26,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from evaluators.episode import Episode, check_start_key, episode_keys
-from evaluators.programs import cached_jit
 from evaluators.rollout import Evaluation
+from learner.programs import cached_jit
 
 
 class Slots(NamedTuple):

@@ -17,8 +17,8 @@ import jax.numpy as jnp
 import optax
 from jax.flatten_util import ravel_pytree
 
-from evaluators.programs import cached_jit
 from learner.algorithm import ActorCritic, ActorCriticConfig
+from learner.programs import cached_jit
 from learner.replay import Batch, FIFOReplay, ReplayState
 from learner.sac import make_sac
 from learner.td3 import make_td3

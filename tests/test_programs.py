@@ -1,4 +1,4 @@
-"""Traced programs kept on disk (evaluators/programs.py): loaded instead of traced, with the traced bits."""
+"""Traced programs kept on disk (learner/programs.py): loaded instead of traced, with the traced bits."""
 
 from __future__ import annotations
 
@@ -12,9 +12,9 @@ import jax.monitoring
 import jax.numpy as jnp
 import numpy as np
 
-from evaluators import programs
 from evaluators.rollout import EvaluatorConfig, build_episode, build_evaluator, policy_keys
 from evaluators.streaming import StreamingEvaluator
+from learner import programs
 from learner.algorithm import ActorCriticConfig
 from learner.gac import Learner, LearnerConfig
 from learner.replay import Batch

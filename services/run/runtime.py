@@ -17,7 +17,7 @@ import sys
 
 LOOPBACK_ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
 CACHE_ENV = "GACQD_JAX_CACHE"
-PROGRAMS_ENV = "GACQD_TRACED_PROGRAMS"  # evaluators.programs reads it; spelled here too, as importing it imports JAX
+PROGRAMS_ENV = "GACQD_TRACED_PROGRAMS"  # learner.programs reads it; spelled here too, as importing it imports JAX
 CVT_CACHE_ENV = "GACQD_CVT_CACHE"  # archive_store.tessellation reads it (spelled here: this module imports nothing)
 DEFAULT_CACHE_DIR = os.path.join(os.path.expanduser("~"), ".cache", "gacqd", "jax")
 
@@ -25,7 +25,7 @@ DEFAULT_CACHE_DIR = os.path.join(os.path.expanduser("~"), ".cache", "gacqd", "ja
 def compilation_cache_env(path: str | None = None) -> dict[str, str]:
     """JAX's cache settings as environment variables: programs that took >= 0.5 s to compile are kept in
     `path` (default: $GACQD_JAX_CACHE, else ~/.cache/gacqd/jax), the traced episode programs in its
-    `traced/` folder (`evaluators.programs`: a process skips the seconds of tracing an MJX rollout) and the CVT
+    `traced/` folder (`learner.programs`: a process skips the seconds of tracing an MJX rollout) and the CVT
     centroids in its `cvt/` folder (`archive_store.tessellation`: a new archive skips the k-means).
     Keeping every compiled program makes a warm start faster and a cold one slower (tests/test_learner.py warm
     51 -> 37 s, test_tasks.py cold 195 -> 223 s on a 2-core CPU): 0.5 s keeps the programs that matter without
