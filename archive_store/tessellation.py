@@ -2,16 +2,17 @@
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import importlib.metadata
+import io
 import json
 import logging
 import os
-import tempfile
 
 import numpy as np
 from scipy.spatial import cKDTree
+
+from archive_store.journal import atomic_write
 
 CVT_CACHE_ENV = "GACQD_CVT_CACHE"  # a folder: each CVT's centroids, computed once (`gacqd` sets it beside JAX's cache)
 _log = logging.getLogger(__name__)
@@ -107,7 +108,7 @@ class CVT(Tessellation):
             raise ValueError(f"a CVT of {num_cells} cells needs at least as many samples, got {samples}")
         folder = os.environ.get(CVT_CACHE_ENV)
         path = _cache_path(folder, num_cells, low, high, seed, samples, iterations) if folder else None
-        found = _read_centroids(path) if path else None
+        found = _read_centroids(path, (num_cells, descriptor_size)) if path else None
         centroids, quality = found or _kmeans(num_cells, low, high, seed, samples, iterations)
         if path and not found:
             _write_centroids(path, centroids, quality)
@@ -154,10 +155,13 @@ def _cache_path(folder: str, *args) -> str:
     return os.path.join(folder, f"{hashlib.sha256(text.encode()).hexdigest()[:32]}.npz")
 
 
-def _read_centroids(path: str) -> tuple[np.ndarray, dict] | None:
+def _read_centroids(path: str, shape: tuple[int, int]) -> tuple[np.ndarray, dict] | None:
     try:
         with np.load(path) as f:
-            return f["centroids"], json.loads(str(f["quality"]))
+            centroids, quality = f["centroids"], json.loads(str(f["quality"]))
+        if centroids.shape != shape or centroids.dtype != np.float32:
+            raise ValueError(f"centroids {centroids.dtype} {list(centroids.shape)}, expected float32 {list(shape)}")
+        return centroids, quality
     except FileNotFoundError:
         return None
     except Exception as err:  # noqa: BLE001 -- a torn or foreign file is computed again and rewritten
@@ -166,19 +170,14 @@ def _read_centroids(path: str) -> tuple[np.ndarray, dict] | None:
 
 
 def _write_centroids(path: str, centroids: np.ndarray, quality: dict) -> None:
-    """Atomically (temp file, rename); a failure costs only the cache."""
-    temp = None
+    """Atomically (`atomic_write`); a failure costs only the cache."""
+    buffer = io.BytesIO()
+    np.savez(buffer, centroids=centroids, quality=json.dumps(quality))
     try:
         os.makedirs(os.path.dirname(path), exist_ok=True)
-        fd, temp = tempfile.mkstemp(dir=os.path.dirname(path), prefix=".cvt.", suffix=".npz")
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, centroids=centroids, quality=json.dumps(quality))
-        os.replace(temp, path)
+        atomic_write(path, buffer.getvalue())
     except OSError as err:
         _log.warning("CVT centroids not kept in %s (%s)", os.path.dirname(path), err)
-        if temp is not None:
-            with contextlib.suppress(OSError):
-                os.unlink(temp)
 
 
 def parse_tessellation(grid: str | None, cvt: int | None, descriptor_size: int, low=0.0, high=1.0,

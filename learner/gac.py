@@ -69,9 +69,9 @@ class Learner:
         # each call one program, its trace kept on disk (`cached_jit`: a learner process of a config traced before
         # loads it); train() and vary() one per value of their static step counts
         self._identity = f"learner {config!r} obs {obs_size} actions {action_size}"
-        self.init = cached_jit(self._init, f"{self._identity} init")
+        self.init = cached_jit(self.initial_state, f"{self._identity} init")
         self.add = cached_jit(self._add, f"{self._identity} add", donate_argnums=(0,))
-        self._programs: dict[tuple, Any] = {}
+        self._compiled: dict[tuple, Any] = {}
 
     def train(self, state: LearnerState, num_loops: jax.Array | int | None = None, critic_steps: int | None = None,
               actor_steps: int | None = None) -> tuple[LearnerState, dict]:
@@ -91,14 +91,16 @@ class Learner:
             self._program("vary", pg_steps=None).lower(state, parents, jax.ShapeDtypeStruct((2,), jnp.uint32)).compile()
 
     def _program(self, name: str, **static):
-        key = (name, *sorted(static.items()))
-        if key not in self._programs:
-            fn = functools.partial(self.update if name == "train" else self._vary, **static)
-            self._programs[key] = cached_jit(fn, f"{self._identity} {name} {static}",
-                                             donate_argnums=(0,) if name == "train" else ())
-        return self._programs[key]
+        """The compiled `train` (state donated) or `vary` for these values of its static arguments."""
+        key = (name, *static.items())
+        if key not in self._compiled:
+            fn, donate = (self.update, (0,)) if name == "train" else (self._vary, ())
+            self._compiled[key] = cached_jit(functools.partial(fn, **static), f"{self._identity} {name} {static}",
+                                             donate_argnums=donate)
+        return self._compiled[key]
 
-    def _init(self, key: jax.Array) -> LearnerState:
+    def initial_state(self, key: jax.Array) -> LearnerState:
+        """The pure function that `init` compiles (the single-policy trainer calls it inside its own program)."""
         k_ac, k_state = jax.random.split(key)
         replay = self.replay.init(self.policy.obs_size, self.policy.action_size)
         return LearnerState(self.algorithm.init(k_ac), replay, k_state)

@@ -85,16 +85,16 @@ class _CachedProgram:
         self._programs: dict = {}
 
     def __call__(self, *args):
-        program, out_tree, leaves = self._for(args)
+        program, out_tree, leaves = self._compiled_for(args)
         return program(*args) if out_tree is None else jax.tree.unflatten(out_tree, program(*leaves))
 
     def lower(self, *args):
         """As `jax.jit(fn).lower(*args)` (arrays or `jax.ShapeDtypeStruct`s): `.compile()` compiles it, or loads it
         from the compilation cache, without running it."""
-        program, out_tree, leaves = self._for(args)
+        program, out_tree, leaves = self._compiled_for(args)
         return program.lower(*args) if out_tree is None else program.lower(*leaves)
 
-    def _for(self, args: tuple) -> tuple[Callable, object, list]:
+    def _compiled_for(self, args: tuple) -> tuple[Callable, object, list]:
         leaves, in_tree = jax.tree.flatten(args)
         avals = tuple(jax.ShapeDtypeStruct(x.shape, x.dtype) if isinstance(x, jax.ShapeDtypeStruct)
                       else jax.ShapeDtypeStruct(jnp.shape(x), jnp.result_type(x)) for x in leaves)

@@ -78,7 +78,7 @@ class SinglePolicyTrainer:
         k_learner, k_env = jax.random.split(key)
         env = jax.vmap(self.env.reset)(jax.random.split(k_env, self.num_envs))
         n = self.num_envs
-        return TrainerState(self.learner.init(k_learner), env, jnp.zeros(n, jnp.int32), jnp.zeros(n),
+        return TrainerState(self.learner.initial_state(k_learner), env, jnp.zeros(n, jnp.int32), jnp.zeros(n),
                             jnp.zeros((), jnp.int32))
 
     def _explore(self, ac, obs, key, step):

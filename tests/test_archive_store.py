@@ -136,6 +136,9 @@ def test_a_cvt_is_computed_once_per_cache_folder_and_a_torn_file_again(monkeypat
     np.testing.assert_array_equal(torn.centroids, first.centroids)
     np.testing.assert_array_equal(CVT(32, 4, seed=3).centroids, first.centroids)  # rewritten whole
     assert len(computed) == 6
+    np.savez(path, centroids=first.centroids[:16], quality="{}")  # readable, but not these cells
+    np.testing.assert_array_equal(CVT(32, 4, seed=3).centroids, first.centroids)
+    assert len(computed) == 7 and "expected float32 [32, 4]" in caplog.text
 
 
 def test_parse_tessellation_messages():
