@@ -4,9 +4,11 @@
 
 Per algorithm (td3, sac, droq) and task (ant_uni, humanoid_uni observation and action sizes): critics
 [256, 256], policy [64, 64], transition batch 256, a 1e6-row replay buffer holding 200k random rows.
-`critic_steps_per_s`: critic updates alone (scan of 10 per loop). `vary_64x100_ms`: 64 parents x 100 PG
-steps, vmapped. `train_ms`: one `train()` call of G loops x (G_critic=2, G_actor=1). Times are medians
-of 3 after a warm-up (train at G=25,000: one run).
+Every timed call is the program a run compiles: G, G_critic and G_actor static (a learner of that config's
+`train()`, as `LearnerService.train` calls it), not a run-time loop count.
+`critic_steps_per_s`: critic updates alone (G loops of G_critic = 10, G_actor = 0). `vary_64x100_ms`: 64
+parents x 100 PG steps, vmapped. `train_ms`: one `train()` call of G loops x (G_critic=2, G_actor=1). Times
+are medians of 3 after a warm-up (train at G=25,000: one run).
 """
 
 from __future__ import annotations
@@ -33,33 +35,39 @@ SIZES = {"ant_uni": (27, 8), "humanoid_uni": (276, 17)}
 def bench(algorithm: str, task: str, unroll: int, rows: int, repeats: int, loops: int = 500,
           critic_only: bool = False) -> dict:
     obs_size, action_size = SIZES[task]
-    learner = Learner(LearnerConfig(ActorCriticConfig(algorithm), unroll=unroll), obs_size,
-                      action_size)
-    holder = {"state": learner.init(jax.random.PRNGKey(0))}
+
+    def learner(num_loops: int, critic_steps: int = 2, actor_steps: int = 1) -> Learner:
+        return Learner(LearnerConfig(ActorCriticConfig(algorithm), num_loops=num_loops, critic_steps=critic_steps,
+                                     actor_steps=actor_steps, unroll=unroll), obs_size, action_size)
+
+    base = learner(150)
+    holder = {"state": base.init(jax.random.PRNGKey(0))}
     rng = np.random.default_rng(0)
     batch = Batch(rng.normal(size=(rows, obs_size)).astype(np.float32),
                   rng.uniform(-1, 1, (rows, action_size)).astype(np.float32), rng.normal(size=rows).astype(np.float32),
                   rng.normal(size=(rows, obs_size)).astype(np.float32), np.zeros(rows, np.float32))
-    holder["state"] = learner.add(holder["state"], batch, np.ones(rows, bool))
+    holder["state"] = base.add(holder["state"], batch, np.ones(rows, bool))
 
-    def train(loops, critic_steps=2, actor_steps=1):
-        holder["state"], metrics = learner.train(holder["state"], loops, critic_steps=critic_steps,
-                                                 actor_steps=actor_steps)
+    def train(program: Learner):  # the static-G program a run of this config compiles
+        holder["state"], metrics = program.train(holder["state"])
         jax.block_until_ready(metrics)
 
-    critic_s = median_seconds(lambda: train(loops, critic_steps=10, actor_steps=0), repeats)
+    critic = learner(loops, critic_steps=10, actor_steps=0)
+    critic_s = median_seconds(lambda: train(critic), repeats)
     common = {"algorithm": algorithm, "task": task, "card": card_name(), "critic_steps_per_s": loops * 10 / critic_s,
-              "unroll": unroll, "presample": True, "batch_size": 256, "prng": jax.config.jax_default_prng_impl,
+              "unroll": unroll, "presample": True, "static_G": True, "batch_size": 256,
+              "prng": jax.config.jax_default_prng_impl,
               "xla_flags": os.environ.get("XLA_FLAGS", ""), "critic_hidden": [256, 256], "replay_rows": rows,
               "versions": versions(), "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     if critic_only:
         return common
-    parents = learner.policy.init_genotypes(jax.random.PRNGKey(1), 64)
-    vary = lambda: jax.block_until_ready(learner.vary(holder["state"], parents, jax.random.PRNGKey(2)))  # noqa: E731
+    parents = base.policy.init_genotypes(jax.random.PRNGKey(1), 64)
+    vary = lambda: jax.block_until_ready(base.vary(holder["state"], parents, jax.random.PRNGKey(2)))  # noqa: E731
     vary_s = median_seconds(vary, repeats)
     train_ms = {}
     for g in (150, 2500, 25000):
-        train_ms[str(g)] = 1e3 * median_seconds(lambda g=g: train(g), 1 if g >= 25000 else repeats)
+        program = learner(g)
+        train_ms[str(g)] = 1e3 * median_seconds(lambda p=program: train(p), 1 if g >= 25000 else repeats)
     return {**common, "vary_64x100_ms": 1e3 * vary_s, "train_ms": train_ms}
 
 

@@ -70,7 +70,7 @@ class Learner:
         # loads it); train() and vary() one per value of their static step counts
         self._identity = f"learner {config!r} obs {obs_size} actions {action_size}"
         self.init = cached_jit(self.initial_state, f"{self._identity} init")
-        self.add = cached_jit(self._add, f"{self._identity} add", donate_argnums=(0,))
+        self.add = cached_jit(self.add_transitions, f"{self._identity} add", donate_argnums=(0,))
         self._compiled: dict[tuple, Any] = {}
 
     def train(self, state: LearnerState, num_loops: jax.Array | int | None = None, critic_steps: int | None = None,
@@ -79,7 +79,7 @@ class Learner:
         return self._program("train", critic_steps=critic_steps, actor_steps=actor_steps)(state, num_loops)
 
     def vary(self, state: LearnerState, parents: jax.Array, key: jax.Array, pg_steps: int | None = None) -> jax.Array:
-        """`_vary` compiled: offspring genotypes [P, G] of the parents [P, G]."""
+        """`pg_offspring` compiled: offspring genotypes [P, G] of the parents [P, G]."""
         return self._program("vary", pg_steps=pg_steps)(state, parents, key)
 
     def compile(self, state: LearnerState, *num_parents: int) -> None:
@@ -94,7 +94,7 @@ class Learner:
         """The compiled `train` (state donated) or `vary` for these values of its static arguments."""
         key = (name, *static.items())
         if key not in self._compiled:
-            fn, donate = (self.update, (0,)) if name == "train" else (self._vary, ())
+            fn, donate = (self.update, (0,)) if name == "train" else (self.pg_offspring, ())
             self._compiled[key] = cached_jit(functools.partial(fn, **static), f"{self._identity} {name} {static}",
                                              donate_argnums=donate)
         return self._compiled[key]
@@ -105,7 +105,8 @@ class Learner:
         replay = self.replay.init(self.policy.obs_size, self.policy.action_size)
         return LearnerState(self.algorithm.init(k_ac), replay, k_state)
 
-    def _add(self, state: LearnerState, batch: Batch, valid: jax.Array) -> LearnerState:
+    def add_transitions(self, state: LearnerState, batch: Batch, valid: jax.Array) -> LearnerState:
+        """The rows of `batch` where `valid` into the replay (the pure function `add` compiles)."""
         return state._replace(replay=self.replay.add(state.replay, batch, valid))
 
     def _sample(self, replay: ReplayState, key: jax.Array) -> Batch:
@@ -148,8 +149,10 @@ class Learner:
         metrics = jax.tree.map(lambda t: t / jnp.maximum(num_loops, 1), totals)
         return state._replace(ac=ac, key=key), metrics
 
-    def _vary(self, state: LearnerState, parents: jax.Array, key: jax.Array, pg_steps: int | None = None) -> jax.Array:
-        """Offspring genotypes [P, G]: `pg_steps` Adam steps (lr pg_lr) on the actor loss from each parent.
+    def pg_offspring(self, state: LearnerState, parents: jax.Array, key: jax.Array,
+                     pg_steps: int | None = None) -> jax.Array:
+        """The PG emitter (the pure function `vary` compiles): offspring genotypes [P, G], `pg_steps` Adam steps
+        (lr pg_lr) on the actor loss from each parent.
 
         Each step draws one batch of transitions that every offspring's step uses (as QDax's PGA-ME)."""
         steps = self.config.pg_steps if pg_steps is None else pg_steps

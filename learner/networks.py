@@ -145,7 +145,8 @@ class CriticMLP(nn.Module):
 class TwinCritic(nn.Module):
     """`num_critics` critics fused into one batched network (a leading critic axis on every parameter).
 
-    Returns [num_critics, ...] Q-values; one fused network runs faster than separate ones on a GPU.
+    Returns [num_critics, ...] Q-values; one fused network runs faster than separate ones on a GPU. The first
+    critic alone is `TwinCritic(..., num_critics=1)` applied to `first_critic(params)`.
     """
 
     hidden_sizes: tuple[int, ...] = (256, 256)
@@ -158,3 +159,9 @@ class TwinCritic(nn.Module):
         ensemble = nn.vmap(CriticMLP, variable_axes={"params": 0}, split_rngs={"params": True, "dropout": True},
                            in_axes=None, out_axes=0, axis_size=self.num_critics)
         return ensemble(self.hidden_sizes, self.dropout_rate, self.layer_norm)(obs, action, deterministic)
+
+
+def first_critic(params):
+    """The parameters of critic 0 of a `TwinCritic`, as those of a `TwinCritic` of one critic (what TD3's actor
+    loss reads: Q_1 alone, without computing the others)."""
+    return jax.tree.map(lambda p: p[:1], params)

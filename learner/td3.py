@@ -4,7 +4,7 @@ Critic (clipped double Q with target policy smoothing):
     a' = clip(pi_targ(s') + clip(eps, -c, c), -1, 1),  eps ~ N(0, sigma^2)
     y  = r + gamma * (1 - done) * min_i Q_targ_i(s', a')
     L_critic = sum_i mean_batch (Q_i(s, a) - y)^2
-Actor (and PG variation):  L_actor = -mean_batch Q_1(s, pi(s))
+Actor (and PG variation):  L_actor = -mean_batch Q_1(s, pi(s))   (the first critic alone is computed)
 Targets (as QDax's PGA-ME): the critics' theta_targ <- tau * theta + (1 - tau) * theta_targ after every critic
 update, the actor's after every actor update.
 """
@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import optax
 
 from learner.algorithm import ActorCritic, ActorCriticConfig
-from learner.networks import PolicyNetwork, TwinCritic
+from learner.networks import PolicyNetwork, TwinCritic, first_critic
 from learner.replay import Batch
 
 
@@ -36,6 +36,7 @@ class TD3State:
 def make_td3(config: ActorCriticConfig, obs_size: int, action_size: int) -> ActorCritic:
     policy = PolicyNetwork(config.policy_spec, obs_size, action_size)
     critic = TwinCritic(config.critic_hidden)
+    q1 = TwinCritic(config.critic_hidden, num_critics=1)  # critic 0 alone, for the actor's loss
     actor_tx, critic_tx = optax.adam(config.actor_lr), optax.adam(config.critic_lr)
 
     def init(key: jax.Array) -> TD3State:
@@ -64,7 +65,7 @@ def make_td3(config: ActorCriticConfig, obs_size: int, action_size: int) -> Acto
             "critic_loss": loss}
 
     def pg_loss(actor_params, state: TD3State, batch: Batch, key: jax.Array | None = None) -> jax.Array:
-        return -jnp.mean(critic.apply(state.critic, batch.obs, policy.act(actor_params, batch.obs))[0])
+        return -jnp.mean(q1.apply(first_critic(state.critic), batch.obs, policy.act(actor_params, batch.obs))[0])
 
     def update_actor(state: TD3State, batch: Batch, key: jax.Array) -> tuple[TD3State, dict]:
         loss, grads = jax.value_and_grad(pg_loss)(state.actor, state, batch)

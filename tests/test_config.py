@@ -149,7 +149,7 @@ def test_every_key_can_be_set_to_another_value_alone():
 
 
 def test_pipeline_values_are_checked_by_name():
-    with pytest.raises(cfg.ConfigError, match=r"pipeline must be one of \['sync', 'async'\]"):
+    with pytest.raises(cfg.ConfigError, match=r"pipeline must be one of \['sync', 'tick', 'async'\]"):
         cfg.override(cfg.RunConfig(), "pipeline", '"streaming"')
     with pytest.raises(cfg.ConfigError, match="pipeline must be 'sync' for single-policy runs"):
         cfg.resolve("td3", ["pipeline=async"])
@@ -157,6 +157,10 @@ def test_pipeline_values_are_checked_by_name():
         cfg.override(cfg.RunConfig(), "evaluation.placement", "strict_spread")
     with pytest.raises(cfg.ConfigError, match="slots must be >= 1"):
         cfg.override(cfg.RunConfig(), "evaluation.slots", "0")
+    with pytest.raises(cfg.ConfigError, match=r"evaluation.slots must be >= batch_size \(128\) with pipeline 'tick'"):
+        cfg.resolve("pga-me-td3", ["pipeline=tick", "evaluation.slots=64"])
+    with pytest.raises(cfg.ConfigError, match="slots_per_evaluation must be >= 0"):
+        cfg.override(cfg.RunConfig(), "evaluation.slots_per_evaluation", "-1")
 
 
 def test_string_keys_take_a_bare_value():
@@ -175,9 +179,10 @@ def test_durations():
 
 
 def test_batch_split_and_placement():
-    assert batch_split(cfg.load_preset("pga-me-td3")) == {"ga": 64, "pg": 63, "actor": 1}  # QDax's PGA-ME split
-    assert batch_split(cfg.load_preset("map-elites")) == {"ga": 128, "pg": 0, "actor": 0}
-    assert batch_split(cfg.resolve("pga-me-td3", ["variation.p_pg=1"])) == {"ga": 0, "pg": 127, "actor": 1}
+    assert batch_split(cfg.load_preset("pga-me-td3")) == (64, 63, 1)  # QDax's PGA-ME split: ga, pg, actor
+    assert batch_split(cfg.load_preset("map-elites")) == (128, 0, 0)
+    assert batch_split(cfg.resolve("pga-me-td3", ["variation.p_pg=1"])) == (0, 127, 1)
+    assert batch_split(cfg.load_preset("pga-me-td3"), with_actor=False) == (64, 64, 0)
     assert placement(0, 4) == (0.0, 0.0)
     assert placement(1, 2) == (0.5, 0.25)  # one GPU shared: half the learner's, half the workers'
     assert placement(4, 3) == (1.0, 1.0)  # learner on GPU 0, a whole GPU per worker on the rest

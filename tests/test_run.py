@@ -85,7 +85,7 @@ def test_preset_runs_and_writes_sane_metrics(runs, preset, task):
         assert rows[-1]["learner_steps_per_s"] >= critic_updates / rows[-1]["time_train"]  # timed within train
     else:
         assert rows[0]["offspring_init"] == B
-        split = batch_split(config)
+        split = batch_split(config).as_dict()
         assert {o: rows[1].get(f"offspring_{o}", 0) for o in split} == split and sum(split.values()) == B
         steps = [r["env_steps"] for r in rows]  # alive steps: all of them where the task never ends early
         assert all(B <= n <= B * T for n in steps) and (steps == [B * T] * GENERATIONS or TASKS[task].terminates)

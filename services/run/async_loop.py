@@ -79,7 +79,7 @@ class AsyncLoop:
     """Runs a run's generations as blocks of B streamed evaluations (see the module docstring), over a
     streaming pool, the archive service and a learner (None for MAP-Elites)."""
 
-    streaming, trainer = True, False  # the services it needs (services.run.pipelines)
+    streaming, trainer, in_process = True, False, False  # the services it needs (services.run.pipelines)
 
     def __init__(self, state: RunState, pool, learner=None):
         self.state, self.pool, self.learner = state, pool, learner
@@ -121,7 +121,7 @@ class AsyncLoop:
     def compile(self) -> dict[str, float]:
         """The streaming chunk on every worker and, concurrently, the learner's train() and vary() of both
         batch shapes (with and without the greedy actor's slot)."""
-        splits = (batch_split(self.config)["pg"], batch_split(self.config, with_actor=False)["pg"])
+        splits = (batch_split(self.config).pg, batch_split(self.config, with_actor=False).pg)
         learner = self.learner.compile.remote(*splits) if self.learner else None
         seconds = {"rollout": self.pool.compile()}
         if learner is not None:

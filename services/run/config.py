@@ -65,6 +65,13 @@ class ArchiveConfig:
     cvt_cells: int = 1024  # a CVT of this many cells over the descriptor space ...
     grid: str = ""  # ... unless a grid is given, e.g. "32x32" (or "10" for 10 per dimension)
     cvt_seed: int = 0
+    # tick, with a remote archive (`--archive`, which other runs may write): read it back into the device mirror
+    # this often (0: never)
+    refresh_seconds: float = 60.0
+
+    def __post_init__(self) -> None:
+        if not self.refresh_seconds >= 0:
+            raise ValueError(f"refresh_seconds must be >= 0, got {self.refresh_seconds}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -87,19 +94,23 @@ class EvaluationConfig:
     stochastic: bool = True  # Gaussian-head (SAC, DroQ) policies sample actions, as in the paper
     gpus_per_worker: float = -1.0  # -1: placed automatically (see services.run.session.placement)
     placement: Literal["spread", "pack"] = "spread"  # evaluator workers over a cluster's nodes
-    # the async pipeline's streaming evaluators (evaluators.streaming):
-    slots: int = 1024  # N: episode slots per worker, advanced together
+    # the streaming pipelines' episode slots (async: evaluators.streaming; tick: evaluators.tick):
+    slots: int = 1024  # N: episode slots (async: per worker), advanced together
     chunk_steps: int = 25  # C: steps per compiled call; a freed slot takes the next queued episode at once
-    chunks_per_poll: int = 2  # chunks a worker runs per call, dispatched before the first one is read
-    # offspring in flight beyond one batch per elite of the archive (services.run.async_loop: fresh offspring)
+    chunks_per_poll: int = 2  # async: chunks a worker runs per call, dispatched before the first one is read
+    # async: offspring in flight beyond one batch per elite of the archive (services.run.async_loop)
     in_flight_per_elite: float = 1.0
+    # tick: the live slots are clamp(slots_per_evaluation x evaluations done, B, N) (evaluators.tick)
+    slots_per_evaluation: float = 0.05
+    report_elites: int = 32  # tick: genotypes of added elites a tick hands the host at most (the rest: the next)
 
     def __post_init__(self) -> None:
-        for name in ("num_workers", "slots", "chunk_steps", "chunks_per_poll"):
+        for name in ("num_workers", "slots", "chunk_steps", "chunks_per_poll", "report_elites"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if not self.in_flight_per_elite >= 0:
-            raise ValueError(f"in_flight_per_elite must be >= 0, got {self.in_flight_per_elite}")
+        for name in ("in_flight_per_elite", "slots_per_evaluation"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -141,7 +152,9 @@ class RunConfig:
     mode: Literal["gac", "single-policy"] = "gac"
     seed: int = 0
     batch_size: int = 128  # B: offspring per generation (single-policy: parallel environments)
-    pipeline: Literal["sync", "async"] = "sync"  # async: streaming evaluators beside a training learner
+    # sync: the paper's order; tick: the device-resident streaming tick, one process on one device; async:
+    # streaming evaluator processes beside a training learner process
+    pipeline: Literal["sync", "tick", "async"] = "sync"
     task: TaskConfig = TaskConfig()
     archive: ArchiveConfig = ArchiveConfig()
     variation: VariationConfig = VariationConfig()
@@ -159,7 +172,11 @@ class RunConfig:
         if self.mode == "single-policy":
             self.single_policy.loops_per_env_step(self.batch_size)  # the update ratio fits B environments
             if self.pipeline != "sync":
-                raise ValueError("pipeline must be 'sync' for single-policy runs (async is for the GAC loop)")
+                raise ValueError(f"pipeline must be 'sync' for single-policy runs ({self.pipeline} is for the GAC "
+                                 "loop)")
+        if self.pipeline == "tick" and self.evaluation.slots < self.batch_size:
+            raise ValueError(f"evaluation.slots must be >= batch_size ({self.batch_size}) with pipeline 'tick', "
+                             f"got {self.evaluation.slots}")
 
     @property
     def needs_learner(self) -> bool:
@@ -341,8 +358,16 @@ def unused_keys(config: RunConfig) -> frozenset[str]:
         unused.add("single_policy")
         if not config.needs_learner:
             unused.add("learner")
+    streaming = {"evaluation.slots", "evaluation.chunk_steps"}
+    only = {"async": {"evaluation.chunks_per_poll", "evaluation.in_flight_per_elite"},
+            "tick": {"evaluation.slots_per_evaluation", "evaluation.report_elites"}}
+    unused |= {key for pipeline, keys in only.items() if pipeline != config.pipeline for key in keys}
     if config.pipeline == "sync":
-        unused |= {"evaluation.slots", "evaluation.chunk_steps", "evaluation.chunks_per_poll"}
+        unused |= streaming
+    if config.pipeline == "tick":  # one process on one device
+        unused |= {"evaluation.num_workers", "evaluation.gpus_per_worker", "evaluation.placement"}
+    else:
+        unused.add("archive.refresh_seconds")
     if config.policy_spec.head != "gaussian":
         unused.add("evaluation.stochastic")
     return frozenset(unused)

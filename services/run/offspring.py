@@ -1,9 +1,10 @@
 """What both GAC loops do with a batch of offspring: make it (select, vary) and insert it with its origins.
 
     make      batch 0: B random policies; after it, 2 n_ga + n_pg parents selected from the archive (uniform
-              over filled cells), GA iso+line here, PG variation of n_pg parents and the greedy actor on the
-              learner (its calls run after those sent before them); all GA until the learner's replay holds
-              a training batch (`RunState.replay_ready`)
+              over filled cells), then the emitters (`learner.emitters`): GA iso+line here (JAX, on the
+              driver's CPU), PG variation of n_pg parents and the greedy actor on the learner (its calls run
+              after those sent before them); all GA until the learner's replay holds a training batch
+              (`RunState.replay_ready`)
     insert    the whole batch in one request (request id RUN:GENERATION), an origin per row (init, ga, pg,
               actor), so each addition counts for the operator that made it
 """
@@ -13,11 +14,14 @@ from __future__ import annotations
 import logging
 from typing import Any
 
+import jax
 import numpy as np
 import ray
 
 from archive_store.archive import ORIGINS, Status
 from archive_store.store import RequestIdReused
+from learner import emitters
+from learner.emitters import Split
 from learner.networks import PolicyNetwork
 from services.run import metrics as M
 from services.run.config import RunConfig
@@ -26,26 +30,13 @@ from services.run.state import RunState
 log = logging.getLogger("gacqd.run")
 
 
-def batch_split(config: RunConfig, with_actor: bool = True) -> dict[str, int]:
-    """Offspring per origin for one generation (after the first): the actor takes one of the PG slots
-    (`with_actor=False`: a batch made from a learner state whose actor is in an earlier batch already)."""
-    b = config.batch_size
-    n_ga = int(round((1.0 - config.variation.p_pg) * b))
-    n_actor = 1 if config.variation.actor_injection and b - n_ga > 0 and with_actor else 0
-    return {"ga": n_ga, "pg": b - n_ga - n_actor, "actor": n_actor}
+def batch_split(config: RunConfig, with_actor: bool = True) -> Split:
+    """The emitters' split of one of `config`'s generations (after the first): `learner.emitters.batch_split`."""
+    v = config.variation
+    return emitters.batch_split(config.batch_size, v.p_pg, v.actor_injection, with_actor)
 
 
-def ga_only(batch_size: int) -> dict[str, int]:
-    """The split of a batch made before the learner can vary: every offspring GA."""
-    return {"ga": batch_size, "pg": 0, "actor": 0}
-
-
-def ga_iso_line(x: np.ndarray, y: np.ndarray, iso_sigma: float, line_sigma: float,
-                rng: np.random.Generator) -> np.ndarray:
-    """Iso+line variation (Vassiliades & Mouret 2018): x + iso_sigma * N(0, I) + line_sigma * N(0, 1) * (y - x)."""
-    iso = rng.standard_normal(x.shape, np.float32) * iso_sigma
-    line = rng.standard_normal((len(x), 1), np.float32) * line_sigma
-    return (x + iso + line * (y - x)).astype(np.float32)
+_iso_line = jax.jit(emitters.iso_line)  # the GA emitter, on the driver's CPU
 
 
 class Offspring:
@@ -76,20 +67,19 @@ def make_offspring(state: RunState, policy: PolicyNetwork, learner, index: int, 
                          {"init": np.full((c.batch_size, 2), -1, np.int64)})
     # before the learner's replay holds a training batch (a fresh run's first generations, a resumed run or a
     # restarted learner without a replay checkpoint), PG variation would follow critics of zero rows
-    split = batch_split(c, with_actor) if learner is None or state.replay_ready else ga_only(c.batch_size)
-    n_ga, n_pg = split["ga"], split["pg"]
-    n_parents = 2 * n_ga + n_pg
-    rng = state.rng(index)
-    selected = state.archive.select(n_parents, seed=int(rng.integers(2**62))) if n_parents else None
+    split = batch_split(c, with_actor) if learner is None or state.replay_ready else emitters.ga_only(c.batch_size)
+    n_ga, n_pg = split.ga, split.pg
+    seed = int(state.rng(index).integers(2**62))
+    selected = state.archive.select(split.parents, seed=seed) if split.parents else None
     groups, parent_ids = {}, {}
     if n_ga:
         x, y = selected["genotypes"][:n_ga], selected["genotypes"][n_ga:2 * n_ga]
-        groups["ga"] = ga_iso_line(x, y, c.variation.iso_sigma, c.variation.line_sigma, rng)
+        groups["ga"] = np.asarray(_iso_line(k_init, x, y, c.variation.iso_sigma, c.variation.line_sigma))
         parent_ids["ga"] = np.stack([selected["ids"][:n_ga], selected["ids"][n_ga:2 * n_ga]], axis=1)
     if n_pg:
         groups["pg"] = learner.vary.remote(selected["genotypes"][2 * n_ga:], np.asarray(k_vary))
         parent_ids["pg"] = np.stack([selected["ids"][2 * n_ga:], np.full(n_pg, -1)], axis=1)
-    if split["actor"]:
+    if split.actor:
         groups["actor"] = learner.actor.remote()
         parent_ids["actor"] = np.full((1, 2), -1, np.int64)
     return Offspring(groups, parent_ids)

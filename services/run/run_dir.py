@@ -7,6 +7,8 @@
     archive.address      while the run runs: HOST:PORT of its embedded archive service (`gacqd view` follows it)
     checkpoints/         checkpoint.msgpack (counters, the last row, the learner's networks and optimizers) and
                          replay_buffer-G.msgpack (the learner's replay buffer at generation G, every `replay_every`)
+    ledger/              pipeline tick: every tick's report, journaled before the archive sees it
+                         (`services.run.tick_loop.Ledger`); the files a checkpoint covers are removed
     tensorboard/         the metrics rows as TensorBoard scalars (`tensorboard --logdir RUN_DIR`)
     plots/               curves and the archive picture, written when the run ends
 """
@@ -49,6 +51,7 @@ class RunDirectory:
         self.metrics_csv = os.path.join(self.path, "metrics.csv")
         self.archive_address = os.path.join(self.path, ARCHIVE_ADDRESS)
         self.tensorboard = os.path.join(self.path, "tensorboard")
+        self.ledger = os.path.join(self.path, "ledger")
         self._created = False  # `create` wrote here ...
         self._made_root: str | None = None  # ... in this new folder (None: in the path's own, empty, folder)
 

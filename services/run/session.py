@@ -92,7 +92,7 @@ def generation_cost(config: RunConfig) -> str:
     if config.needs_learner:
         from services.run.offspring import batch_split
 
-        pg = batch_split(config)["pg"]
+        pg = batch_split(config).pg
         words += (f"; the learner's train() of G = {c.num_loops:,} loops: {c.num_loops * c.critic_steps:,} critic and "
                   f"{c.num_loops * c.actor_steps:,} actor steps of {c.batch_size} transitions, and PG variation: "
                   f"{pg} offspring x {c.pg_steps} steps")
@@ -100,14 +100,43 @@ def generation_cost(config: RunConfig) -> str:
 
 
 class Services:
-    """The processes one run uses, started (or joined) together and stopped together."""
+    """The processes one run uses, started (or joined) together and stopped together: the archive service
+    (embedded or remote) and, for the loops that use them, Ray's evaluator pool and learner."""
 
     def __init__(self, config: RunConfig, run: RunDirectory, loop: type[Loop], address: str | None = None,
                  archive: str | None = None, token: str | None = None, tls: bool | str | None = None):
+        self.server = self.archive = self.pool = self.learner = self.address_file = None
+        self.started_ray = False
+        try:
+            self._open_archive(config, run, archive, token, tls)
+            if not loop.in_process:
+                self._start_ray(config, loop, address)
+        except BaseException:
+            self.close()
+            raise
+
+    def _open_archive(self, config: RunConfig, run: RunDirectory, archive: str | None, token: str | None,
+                      tls: bool | str | None) -> None:
+        from services.archive.client import ArchiveClient
+
+        if archive:
+            self.archive = ArchiveClient(archive, token=token, tls=tls)
+        else:
+            self.server = self._embedded_archive(config, run)
+            self.archive = ArchiveClient(self.server.address)
+            self.address_file = run.archive_address  # for `gacqd view RUN_DIR` while the run runs
+            with open(self.address_file, "w") as f:
+                f.write(self.server.address)
+        problem = archive_mismatch(self.archive.info(), config)
+        if problem:
+            raise ValueError(f"the archive at {self.archive.address} {problem}")
+        if archive:  # once it answered: a restarted service is waited for, its requests retried under their ids
+            self.archive.reconnect_s = ARCHIVE_RECONNECT_S
+
+    def _start_ray(self, config: RunConfig, loop: type[Loop], address: str | None) -> None:
         import ray
 
         from evaluators.rollout import EvaluatorConfig, build_evaluator
-        from services.archive.client import ArchiveClient
         from services.run.runtime import connect_ray, start_local_ray
 
         self.started_ray = not ray.is_initialized()
@@ -115,58 +144,39 @@ class Services:
             connect_ray(address, log_to_driver=False)
         else:
             start_local_ray(log_to_driver=False)
-        self.server = self.archive = self.pool = self.learner = self.address_file = None
-        try:
-            if archive:
-                self.archive = ArchiveClient(archive, token=token, tls=tls)
-            else:
-                self.server = self._embedded_archive(config, run)
-                self.archive = ArchiveClient(self.server.address)
-                self.address_file = run.archive_address  # for `gacqd view RUN_DIR` while the run runs
-                with open(self.address_file, "w") as f:
-                    f.write(self.server.address)
-            problem = archive_mismatch(self.archive.info(), config)
-            if problem:
-                raise ValueError(f"the archive at {self.archive.address} {problem}")
-            if archive:  # once it answered: a restarted service is waited for, its requests retried under their ids
-                self.archive.reconnect_s = ARCHIVE_RECONNECT_S
-            cluster_gpus = ray.cluster_resources().get("GPU", 0.0)
-            e = config.evaluation
-            learner_gpus, worker_gpus = placement(cluster_gpus, e.num_workers)
-            if e.gpus_per_worker >= 0:
-                worker_gpus = e.gpus_per_worker
-            evaluator = EvaluatorConfig(config.task.name, config.task.episode_length, config.policy_spec,
-                                        stochastic=config.stochastic_evaluation, start_key=start_key(config))
-            local = build_evaluator(evaluator)  # one model load in the driver, shared with the pool
-            # The learner first: placed by Ray's default (the driver's node where it fits, a GPU node when it
-            # asks for a GPU), so the evaluators spread over the nodes left
-            if loop.trainer:
-                self.learner = self._single_policy_trainer(config, learner_gpus)
-            elif config.needs_learner:
-                from learner.service import start_learner
+        cluster_gpus = ray.cluster_resources().get("GPU", 0.0)
+        e = config.evaluation
+        learner_gpus, worker_gpus = placement(cluster_gpus, e.num_workers)
+        if e.gpus_per_worker >= 0:
+            worker_gpus = e.gpus_per_worker
+        evaluator = EvaluatorConfig(config.task.name, config.task.episode_length, config.policy_spec,
+                                    stochastic=config.stochastic_evaluation, start_key=start_key(config))
+        local = build_evaluator(evaluator)  # one model load in the driver, shared with the pool
+        # The learner first: placed by Ray's default (the driver's node where it fits, a GPU node when it
+        # asks for a GPU), so the evaluators spread over the nodes left
+        if loop.trainer:
+            self.learner = self._single_policy_trainer(config, learner_gpus)
+        elif config.needs_learner:
+            from learner.service import start_learner
 
-                self.learner = start_learner(config.learner, local.policy.obs_size, local.policy.action_size,
-                                             config.seed, learner_gpus)
-            if loop.streaming:
-                from evaluators.stream_pool import StreamingPool
+            self.learner = start_learner(config.learner, local.policy.obs_size, local.policy.action_size,
+                                         config.seed, learner_gpus)
+        if loop.streaming:
+            from evaluators.stream_pool import StreamingPool
 
-                self.pool = StreamingPool(evaluator, e.num_workers, e.slots, e.chunk_steps, worker_gpus,
-                                          placement=e.placement, local=local)
-            else:
-                from evaluators.pool import EvaluatorPool
+            self.pool = StreamingPool(evaluator, e.num_workers, e.slots, e.chunk_steps, worker_gpus,
+                                      placement=e.placement, local=local)
+        else:
+            from evaluators.pool import EvaluatorPool
 
-                self.pool = EvaluatorPool(evaluator, e.num_workers, worker_gpus, placement=e.placement, local=local)
-            log.info("placement: learner %.2f GPU, %d evaluator workers x %.2f GPU (cluster: %.1f GPUs, %d nodes)",
-                     learner_gpus, e.num_workers, worker_gpus, cluster_gpus,
-                     sum(node["Alive"] for node in ray.nodes()))
-            for w, (pid, node) in enumerate(self.pool.placement()):
-                log.info("evaluator worker %d: pid %d on node %s", w, pid, node)
-            if self.learner is not None:
-                pid, node = ray.get(self.learner.where.remote())
-                log.info("learner: pid %d on node %s", pid, node)
-        except BaseException:
-            self.close()
-            raise
+            self.pool = EvaluatorPool(evaluator, e.num_workers, worker_gpus, placement=e.placement, local=local)
+        log.info("placement: learner %.2f GPU, %d evaluator workers x %.2f GPU (cluster: %.1f GPUs, %d nodes)",
+                 learner_gpus, e.num_workers, worker_gpus, cluster_gpus, sum(node["Alive"] for node in ray.nodes()))
+        for w, (pid, node) in enumerate(self.pool.placement()):
+            log.info("evaluator worker %d: pid %d on node %s", w, pid, node)
+        if self.learner is not None:
+            pid, node = ray.get(self.learner.where.remote())
+            log.info("learner: pid %d on node %s", pid, node)
 
     @staticmethod
     def _embedded_archive(config: RunConfig, run: RunDirectory):
@@ -188,11 +198,11 @@ class Services:
         return actor.remote(config)
 
     def close(self) -> None:
-        import ray
-
         if self.pool is not None:
             self.pool.shutdown()
         if self.learner is not None:
+            import ray
+
             ray.kill(self.learner)
         if self.archive is not None:
             self.archive.close()
@@ -201,6 +211,8 @@ class Services:
         if self.server is not None:
             self.server.stop()
         if self.started_ray:
+            import ray
+
             ray.shutdown()
 
 
@@ -274,11 +286,15 @@ def execute(config: RunConfig, run_dir: str, resume: bool = False, address: str 
     to start (its services, its compilation) leaves no run directory behind."""
     import jax
 
-    # The driver's own JAX work (keys, random genotypes) is tiny: keep it off the GPUs the actors share.
-    jax.config.update("jax_platforms", "cpu")
+    loop_cls = loop_class(config)
+    if loop_cls.in_process and address:
+        raise ValueError(f"pipeline {config.pipeline!r} runs in this process on its one device and uses no Ray "
+                         "cluster: leave out --address, or choose pipeline=sync or async to spread a run over one")
+    if not loop_cls.in_process:
+        # The driver's own JAX work (keys, random genotypes) is tiny: keep it off the GPUs the actors share.
+        jax.config.update("jax_platforms", "cpu")
     run = RunDirectory(run_dir)
     info = run.open()[1] if resume else run.create(config)
-    loop_cls = loop_class(config)
     started = False
     try:
         services = Services(config, run, loop_cls, address, archive, token, tls)
@@ -286,6 +302,7 @@ def execute(config: RunConfig, run_dir: str, resume: bool = False, address: str 
         try:
             progress = Progress(config, quiet)
             state = RunState(config, run, info, services.archive, services.learner)
+            state.archive_shared = bool(archive)
             if resume:
                 start = state.restore()
                 log.info("resuming %s at generation %d (%d evaluations)", run.path, start, state.evaluations)

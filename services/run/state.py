@@ -65,6 +65,11 @@ class RunState:
         self.replay_rows = 0
         self.loop_state: dict = {}  # what a loop keeps in the checkpoint beside the counters (`checkpoint_extra`)
         self.checkpoint_extra: Callable[[], dict] = dict
+        # a loop whose learner lives in its own process (not a Ray actor) gives its part of a checkpoint: with
+        # the replay buffer or not, a function returning what `LearnerService.state` returns
+        self.learner_part: Callable[[bool], Callable[[], dict]] | None = None
+        self.restored: tuple[dict | None, dict | None] = (None, None)  # the checkpoint `restore` read
+        self.archive_shared = False  # a remote archive service (`--archive`), which other runs may write too
         self._last_checkpoint = time.monotonic()
         self._base_key = jax.random.PRNGKey(config.seed)
 
@@ -98,14 +103,15 @@ class RunState:
     # ---- a generation's row -----------------------------------------------------------------------
 
     def close_generation(self, columns: dict, seconds: float, phases: dict[str, float], busy_phase: str = "evaluate",
-                         checkpoint: bool = True) -> dict:
-        """Count generation `generation` (B evaluations) done after `seconds` of wall-clock and write its metrics
-        row: the loop's `columns`, the phases' seconds, the counters, the archive's metrics and the env steps'
-        rate (over `busy_phase`). With `checkpoint`, a checkpoint follows every `checkpoint.every` generations
-        (its seconds are the row's `time_checkpoint`); a loop that checkpoints on its own passes False."""
+                         checkpoint: bool = True, evaluations: int | None = None) -> dict:
+        """Count generation `generation` (B evaluations, or `evaluations`) done after `seconds` of wall-clock and
+        write its metrics row: the loop's `columns`, the phases' seconds, the counters, the archive's metrics
+        and the env steps' rate (over `busy_phase`). With `checkpoint`, a checkpoint follows every
+        `checkpoint.every` generations (its seconds are the row's `time_checkpoint`); a loop that checkpoints
+        on its own passes False."""
         g = self.generation
         self.generation += 1
-        self.evaluations += self.config.batch_size
+        self.evaluations += self.config.batch_size if evaluations is None else int(evaluations)
         self.elapsed += seconds
         archive = self.archive.metrics()
         row = {**columns, M.GENERATION: g, M.EVALUATIONS: self.evaluations,
@@ -137,22 +143,25 @@ class RunState:
         """Counters and the learner's networks and optimizers (+ the replay buffer every `replay_every`)."""
         self.write_checkpoint(*self.start_checkpoint())
 
-    def start_checkpoint(self) -> tuple[dict, ray.ObjectRef | None]:
+    def start_checkpoint(self) -> tuple[dict, ray.ObjectRef | Callable[[], dict] | None]:
         """A checkpoint of now, the learner's part still on its way: the counters and an object ref to the
-        learner's `state()` (it runs after the learner calls sent before it). `write_checkpoint` saves it."""
+        learner's `state()` (it runs after the learner calls sent before it), or the loop's `learner_part`.
+        `write_checkpoint` saves it."""
         self._last_checkpoint = time.monotonic()
         checkpoint = {"generation": self.generation, "evaluations": self.evaluations, "elapsed": self.elapsed,
                       "run_id": self.run_id, "time": time.time(), "row": self.last_row, "loop": self.checkpoint_extra()}
-        if self.learner is None:
-            return checkpoint, None
         c = self.config.checkpoint
         with_buffer = c.replay_every > 0 and self.generation % c.replay_every == 0
+        if self.learner_part is not None:
+            return checkpoint, self.learner_part(with_buffer)
+        if self.learner is None:
+            return checkpoint, None
         return checkpoint, self.learner.state.remote(include_replay=with_buffer)
 
-    def write_checkpoint(self, checkpoint: dict, learner_state: ray.ObjectRef | None) -> None:
+    def write_checkpoint(self, checkpoint: dict, learner_state: ray.ObjectRef | Callable[[], dict] | None) -> None:
         replay_buffer = None
         if learner_state is not None:
-            saved = ray.get(learner_state)
+            saved = ray.get(learner_state) if isinstance(learner_state, ray.ObjectRef) else learner_state()
             checkpoint["learner"] = {**saved, "state": jax.tree.leaves(saved["state"]._replace(replay=None))}
             replay_buffer = saved["state"].replay  # None unless asked for: it has a file of its own
         if checkpoint["generation"] % self.config.checkpoint.archive_snapshot_every == 0:
@@ -163,7 +172,7 @@ class RunState:
         """Continue from the last checkpoint (if any); returns the generation it resumes at. The metrics files
         are made to agree with it: rows past it are dropped (those generations run again), and the row of its
         last generation, if the run stopped before writing it, is written from the checkpoint's copy."""
-        checkpoint, replay_buffer = self.run.load_checkpoint()
+        checkpoint, replay_buffer = self.restored = self.run.load_checkpoint()
         rows = [r for r in self.run.rows() if checkpoint and r[M.GENERATION] < checkpoint["generation"]]
         if checkpoint and checkpoint.get("row") and (not rows or rows[-1][M.GENERATION] < checkpoint["generation"] - 1):
             rows.append(checkpoint["row"])
@@ -182,16 +191,9 @@ class RunState:
         if self.learner is None or "learner" not in checkpoint:
             return
         template = ray.get(self.learner.state.remote(include_replay=False))
-        treedef = jax.tree.structure(template["state"])
-        leaves = checkpoint["learner"]["state"]
-        if treedef.num_leaves != len(leaves):
-            raise ValueError(f"the checkpoint's learner state has {len(leaves)} arrays, this config's "
-                             f"{treedef.num_leaves}: the config changed since the checkpoint")
-        state = jax.tree.unflatten(treedef, leaves)
+        state = saved_learner_state(checkpoint, replay_buffer, template["state"])
         if replay_buffer is not None:
-            state = state._replace(replay=jax.tree.unflatten(REPLAY_TREE, replay_buffer["leaves"]))
             self.replay_rows = int(state.replay.size)
-            log.info("replay buffer restored from generation %d", replay_buffer["generation"])
         ray.get(self.learner.restore.remote({**checkpoint["learner"], "state": state}))
 
     def learner_lost(self, err: Exception) -> LearnerRestart:
@@ -220,6 +222,21 @@ class RunState:
                     "of generation %d with %s: %d critic steps lost", self.generation, type(err).__name__, at, kept,
                     lost)
         return LearnerRestart(at, lost)
+
+
+def saved_learner_state(checkpoint: dict, replay_buffer: dict | None, template):
+    """The learner state (host arrays) a checkpoint holds, in the structure of `template` (a `LearnerState`),
+    with the saved replay buffer, or `replay=None` without one (the learner keeps its own)."""
+    treedef = jax.tree.structure(template._replace(replay=None))
+    leaves = checkpoint["learner"]["state"]
+    if treedef.num_leaves != len(leaves):
+        raise ValueError(f"the checkpoint's learner state has {len(leaves)} arrays, this config's "
+                         f"{treedef.num_leaves}: the config changed since the checkpoint")
+    state = jax.tree.unflatten(treedef, leaves)
+    if replay_buffer is None:
+        return state
+    log.info("replay buffer restored from generation %d", replay_buffer["generation"])
+    return state._replace(replay=jax.tree.unflatten(REPLAY_TREE, replay_buffer["leaves"]))
 
 
 def budget_reached(config: RunConfig, generations: int, evaluations: int, elapsed: float) -> str | None:

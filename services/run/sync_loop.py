@@ -41,7 +41,7 @@ class Phases:
 class SyncLoop:
     """Generations over an evaluator pool, the archive service and a learner (None for MAP-Elites)."""
 
-    streaming, trainer = False, False  # the services it needs (services.run.pipelines)
+    streaming, trainer, in_process = False, False, False  # the services it needs (services.run.pipelines)
 
     def __init__(self, state: RunState, pool, learner=None):
         self.state, self.pool, self.learner = state, pool, learner
@@ -56,7 +56,7 @@ class SyncLoop:
     def compile(self) -> dict[str, float]:
         """Compile a generation's programs (or load them from the persistent cache) before the first one: the
         rollout on every worker and, concurrently, the learner's updates. Seconds per part."""
-        learner = self.learner.compile.remote(batch_split(self.state.config)["pg"]) if self.learner else None
+        learner = self.learner.compile.remote(batch_split(self.state.config).pg) if self.learner else None
         seconds = {"rollout": max(self.pool.warmup(self.state.config.batch_size))}
         if learner is not None:
             seconds["learner"] = ray.get(learner)

@@ -1,0 +1,478 @@
+"""The streaming tick: one jitted program, its state donated, that runs a stretch of the GAC loop on the device.
+
+The state (`TickState`) holds everything a generation used to move between processes: N episode slots, a
+ring of R offspring (made, queued, running, finished, inserted), the archive's device mirror
+(`archive_store.mirror`), the learner's state with its replay, and the loop's counters. A tick:
+
+    make     while at most L offspring are in flight (made, not yet finished), the ring has room and the budget
+             allows: a batch of B from the emitters (`learner.emitters`: GA on pairs drawn uniformly from the
+             mirror's filled cells, PG variation and the greedy actor from the learner as it is), into free
+             ring entries, queued in making order (so a batch waits for the L live slots as they free). L is
+             clamp(floor(rho x evaluations done), B, N): a young archive is selected from fresh, and slots
+             open as the run grows, so the offspring in flight stay about a fraction rho of the run
+    advance  C env steps of the live slots: at each step a free slot takes the next queued offspring by its
+             ring index (the slot reads its genotype from the ring: nothing is copied) from the run's start
+             state, then every busy slot steps `Episode.step`; an episode that falls or reaches T leaves its
+             fitness, descriptor and length in its ring entry and frees its slot
+    insert   the episodes finished (oldest first, up to a capacity; the rest the next tick) into the mirror
+             in one batch, by the archive's own rule (a scatter-max by cell), ids in finishing order
+    learn    their valid steps into the replay; then critic and actor loops in proportion to the evaluations
+             finished (G loops per B evaluations, so G keeps its meaning), in blocks of `loop_block`
+    report   the inserted offspring, oldest first: kilobytes of ids, origins, fitness, descriptors, lengths,
+             cells, staleness, and the genotypes of those the mirror took (up to `report_elites` a tick; the
+             rest the next), then their ring entries are free
+
+The host dispatches tick k + 1 before it reads tick k's report (`services.run.tick_loop`), so the device never
+waits for it. Staleness: an offspring made when the mirror held E_sel evaluations and inserted when it held
+E_ins is E_ins - E_sel evaluations stale. Summed over the offspring, that is the sum over ticks of (those
+inserted in the tick) x (those made before it and inserted after it), and the latter are at most the L + B in
+flight after the tick's making: the mean staleness of a run's offspring is at most the mean of L + B over its
+insertions (Little's law), so at most B + max(B, rho x the run's evaluations).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.flatten_util import ravel_pytree
+
+from archive_store import mirror as mirrors
+from archive_store.archive import Status
+from archive_store.mirror import DeviceCells, Mirror
+from evaluators.episode import Episode, check_start_key, episode_keys
+from learner.emitters import ACTOR, INIT, Emitters
+from learner.gac import Learner, LearnerState
+from learner.replay import Batch
+
+FREE, QUEUED, RUNNING, DONE, INSERTED = 0, 1, 2, 3, 4  # a ring entry's status
+_NONE = np.iinfo(np.int32).min  # top_k's key of an entry that is not a candidate
+
+
+class Slots(NamedTuple):
+    """N episode slots (leading axis N everywhere); a slot's genotype is its ring entry's."""
+
+    data: Any  # mjx.Data
+    obs: jax.Array  # [N, O] the observation the next action is taken on
+    entry: jax.Array  # [N] int32: the ring entry of the slot's episode
+    action_key: jax.Array  # [N, 2] uint32
+    t: jax.Array  # [N] int32: steps taken in the episode
+    busy: jax.Array  # [N] bool: an episode is running in the slot
+    fitness: jax.Array  # [N] float32: the rewards so far, summed
+    contact_steps: jax.Array  # [N, F] int32: per foot, the steps so far taken from a state in contact
+
+
+class Ring(NamedTuple):
+    """R offspring, each from its making until its report ([R] leading axes)."""
+
+    genotypes: jax.Array  # [R, G] float32
+    key: jax.Array  # [R, 2] uint32: the evaluation key (the actions of a stochastic policy)
+    origin: jax.Array  # [R] int32 (archive_store.archive.ORIGINS)
+    parents: jax.Array  # [R, 2] int32: the parents' elite ids (-1: none)
+    number: jax.Array  # [R] int32: the offspring's number in the run (made in this order)
+    status: jax.Array  # [R] int32: FREE, QUEUED, RUNNING, DONE or INSERTED
+    made_at: jax.Array  # [R] int32: the evaluations in the mirror when it was made
+    loops_at: jax.Array  # [R] int32: the learner's loops when it was made
+    fitness: jax.Array  # [R] float32
+    descriptors: jax.Array  # [R, F] float32
+    length: jax.Array  # [R] int32
+    finish: jax.Array  # [R] int32: its place in the order episodes finished
+    tick: jax.Array  # [R] int32: the tick it was inserted in
+    generation: jax.Array  # [R] int32: the generations (B evaluations) in the mirror when it was inserted
+    inserted: jax.Array  # [R] int32: the mirror's status for it (archive_store.archive.Status)
+    cell: jax.Array  # [R] int32
+    elite_id: jax.Array  # [R] int32 (-1: not added)
+    staleness: jax.Array  # [R] int32: evaluations inserted between its making and its own insertion
+    learner_staleness: jax.Array  # [R] int32: learner loops run between its making and its insertion
+
+
+class Counters(NamedTuple):
+    """The loop's counts (int32 scalars)."""
+
+    tick: jax.Array  # ticks run
+    made: jax.Array  # offspring made (the next one's number)
+    finished: jax.Array  # episodes finished: the evaluations done
+    inserted: jax.Array  # of them, inserted into the mirror
+    reported: jax.Array  # of them, reported (their ring entries freed)
+    loops: jax.Array  # learner loops run
+    credit: jax.Array  # G x evaluations - B x loops: what the learner owes, in 1/B loops
+    actor_loops: jax.Array  # the learner's loops when its actor was last made an offspring (-1: never)
+    head: jax.Array  # queued offspring taken by slots (the queue's read position)
+    tail: jax.Array  # offspring queued (its write position)
+    make_limit: jax.Array  # no offspring is made past this many (the evaluation budget)
+
+
+class TickState(NamedTuple):
+    slots: Slots
+    ring: Ring
+    queue: jax.Array  # [R] int32: ring entries in making order, read from head to tail (mod R)
+    mirror: Mirror
+    learner: LearnerState | None
+    counters: Counters
+    key: jax.Array  # [2] uint32: the making's randomness, split every tick
+    eval_key: jax.Array  # [2] uint32: offspring n's evaluation key is fold_in(eval_key, n)
+
+
+class Report(NamedTuple):
+    """The inserted offspring a tick reports, oldest first ([K] rows, `present` where one is)."""
+
+    present: jax.Array  # [K] bool
+    number: jax.Array  # [K] int32
+    origin: jax.Array  # [K] int32
+    parents: jax.Array  # [K, 2] int32
+    key: jax.Array  # [K, 2] uint32
+    fitness: jax.Array  # [K] float32
+    descriptors: jax.Array  # [K, F] float32
+    length: jax.Array  # [K] int32
+    tick: jax.Array  # [K] int32: the tick it was inserted in
+    generation: jax.Array  # [K] int32: generations (B evaluations) in the mirror when it was inserted
+    status: jax.Array  # [K] int32: archive_store.archive.Status
+    cell: jax.Array  # [K] int32
+    elite_id: jax.Array  # [K] int32
+    staleness: jax.Array  # [K] int32 (evaluations)
+    learner_staleness: jax.Array  # [K] int32 (learner loops)
+    genotypes: jax.Array  # [A, G] float32: of the added rows, in order
+    genotype_row: jax.Array  # [A] int32: the row each genotype is of (-1: none)
+
+
+class TickResult(NamedTuple):
+    """What the host reads of a tick: its report, the counts after it and the mirror's and learner's state."""
+
+    report: Report
+    counters: Counters
+    live_slots: jax.Array  # [] int32: L as of this tick
+    slots: jax.Array  # [] int32: the slots this program steps
+    env_steps: jax.Array  # [] int32: steps of episodes in this tick (each a row of the replay)
+    replay_size: jax.Array  # [] int32
+    archive: mirrors.Metrics
+    learner: dict  # mean losses of the tick's loops (zeros where it ran none)
+    loops_run: jax.Array  # [] int32
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class TickSpec:
+    """What fixes the tick's programs (all static)."""
+
+    episode: Episode
+    emitters: Emitters
+    cells: DeviceCells
+    qd_offset: float
+    max_slots: int  # N
+    chunk_steps: int = 25  # C
+    slots_per_evaluation: float = 0.05  # rho
+    report_elites: int = 32  # A
+    loop_block: int = 10  # learner loops per while-loop iteration (a GPU reads the loop's predicate per iteration)
+    start_key: tuple[int, int] | None = None  # the run's one start state; None: each from its own key
+
+    def __post_init__(self) -> None:
+        b = self.emitters.batch_size
+        if self.max_slots < b:
+            raise ValueError(f"slots must be >= the batch size ({b}), got {self.max_slots}")
+        for name in ("chunk_steps", "report_elites", "loop_block"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not self.slots_per_evaluation >= 0:
+            raise ValueError(f"slots_per_evaluation must be >= 0, got {self.slots_per_evaluation}")
+        if self.start_key is not None:
+            object.__setattr__(self, "start_key", tuple(int(k) for k in check_start_key(self.start_key)))
+
+    @property
+    def batch_size(self) -> int:
+        return self.emitters.batch_size
+
+    @property
+    def learner(self) -> Learner | None:
+        return self.emitters.learner
+
+    @property
+    def ring_size(self) -> int:
+        """R: the slots' offspring, as many waiting to be reported, and two batches being made."""
+        return 2 * self.max_slots + 2 * self.batch_size
+
+    @property
+    def sizes(self) -> tuple[int, ...]:
+        """The live-slot counts a program is compiled for: B, 4B, 16B, ... below N, then N."""
+        sizes, n = [], self.batch_size
+        while n < self.max_slots:
+            sizes.append(n)
+            n *= 4
+        return (*sizes, self.max_slots)
+
+    def program_size(self, live_slots: int) -> int:
+        """The smallest compiled slot count that steps `live_slots` slots."""
+        return next(n for n in self.sizes if n >= live_slots)
+
+
+class Tick:
+    """The tick's jitted programs for one spec: `init`, `tick(n)` per slot count n of `spec.sizes`, `flush`."""
+
+    def __init__(self, spec: TickSpec):
+        self.spec = spec
+        self.episode, self.learner = spec.episode, spec.learner
+        self.init = jax.jit(self._init)
+        self._ticks = {n: jax.jit(functools.partial(self._tick, n), donate_argnums=0) for n in spec.sizes}
+        self.flush = jax.jit(self._flush, donate_argnums=0)
+        self.refresh = jax.jit(lambda state, other: state._replace(mirror=mirrors.merge(state.mirror, other)),
+                               donate_argnums=0)
+
+    def tick(self, live_slots: int):
+        """The program stepping `spec.program_size(live_slots)` slots: `tick(state) -> (state, TickResult)`."""
+        return self._ticks[self.spec.program_size(live_slots)]
+
+    def programs(self) -> dict[int, Any]:
+        return dict(self._ticks)
+
+    # ---- the state --------------------------------------------------------------------------------
+
+    def _init(self, key: jax.Array, eval_key: jax.Array, mirror: Mirror, learner: LearnerState | None,
+              make_limit: jax.Array, made: jax.Array, evaluations: jax.Array) -> TickState:
+        """Empty slots and ring over `mirror` and the learner's state, the run's `evaluations` done, the next
+        offspring numbered `made`, none numbered `make_limit` or more."""
+        spec, episode = self.spec, self.episode
+        n, r, g = spec.max_slots, spec.ring_size, episode.policy.genotype_size
+        feet = len(episode.task.foot_geoms)
+        data, obs, action_key = jax.vmap(episode.start, in_axes=(0, None))(jnp.zeros((n, 2), jnp.uint32), None)
+        zeros = lambda shape, dtype=jnp.int32: jnp.zeros(shape, dtype)  # noqa: E731
+        slots = Slots(data, obs, jnp.full((n,), -1, jnp.int32), action_key, zeros(n), zeros(n, bool),
+                      zeros(n, jnp.float32), zeros((n, feet)))
+        none = jnp.full((r,), -1, jnp.int32)
+        ring = Ring(**{name: zeros(r) for name in Ring._fields})._replace(
+            genotypes=zeros((r, g), jnp.float32), key=zeros((r, 2), jnp.uint32), parents=jnp.stack([none, none], 1),
+            number=none, fitness=zeros(r, jnp.float32), descriptors=zeros((r, feet), jnp.float32), elite_id=none)
+        z, done = jnp.zeros((), jnp.int32), evaluations.astype(jnp.int32)
+        counters = Counters(tick=z, made=made.astype(jnp.int32), finished=done, inserted=done, reported=done, loops=z,
+                            credit=z, actor_loops=jnp.full((), -1, jnp.int32), head=z, tail=z,
+                            make_limit=make_limit.astype(jnp.int32))
+        return TickState(slots, ring, zeros(r), mirror, learner, counters, key, eval_key)
+
+    def _live_slots(self, c: Counters, n: int) -> jax.Array:
+        spec = self.spec
+        live = jnp.floor(spec.slots_per_evaluation * c.finished.astype(jnp.float32)).astype(jnp.int32)
+        return jnp.clip(live, spec.batch_size, min(n, spec.max_slots))
+
+    # ---- make ------------------------------------------------------------------------------------
+
+    def _make(self, state: TickState, live: jax.Array) -> TickState:
+        """Batches of B offspring while the live slots, the ring and the budget allow."""
+        b, r = self.spec.batch_size, self.spec.ring_size
+
+        def may_make(s: TickState) -> jax.Array:
+            c = s.counters  # the first batch of random policies alone: the next are made from its elites
+            return ((c.made + b <= c.make_limit) & (c.made - c.finished <= live) & (r - (c.made - c.reported) >= b)
+                    & (jnp.any(s.mirror.filled) | (c.made == c.finished)))
+
+        return jax.lax.while_loop(may_make, self._make_batch, state)
+
+    def _make_batch(self, state: TickState) -> TickState:
+        spec, b, r = self.spec, self.spec.batch_size, self.spec.ring_size
+        policy, learner = self.episode.policy, self.learner
+        key, k_select, k_ask, k_init = jax.random.split(state.key, 4)
+        c, m = state.counters, state.mirror
+        ready = jnp.asarray(True) if learner is None else state.learner.replay.size >= learner.config.batch_size
+        new_actor = c.loops > c.actor_loops
+
+        def random_batch(_):
+            genotypes = jax.vmap(lambda k: ravel_pytree(policy.init(k))[0])(jax.random.split(k_init, b))
+            return genotypes, jnp.full((b,), INIT, jnp.int32), jnp.full((b, 2), -1, jnp.int32)
+
+        def emitted(_):
+            cells = mirrors.select(m, k_select, spec.emitters.num_parents)
+            offspring = spec.emitters.ask(k_ask, m.genotypes[cells], m.ids[cells], state.learner, ready, new_actor)
+            return offspring.genotypes, offspring.origins, offspring.parents
+
+        genotypes, origins, parents = jax.lax.cond(jnp.any(m.filled), emitted, random_batch, None)
+        entries = jnp.nonzero(state.ring.status == FREE, size=b, fill_value=r)[0]  # `may_make` left b free
+        numbers = c.made + jnp.arange(b, dtype=jnp.int32)
+        keys = jax.vmap(lambda i: jax.random.fold_in(state.eval_key, i))(numbers)
+        put = lambda field, values: field.at[entries].set(values.astype(field.dtype), mode="drop")  # noqa: E731
+        ring = state.ring
+        ring = ring._replace(genotypes=put(ring.genotypes, genotypes), key=put(ring.key, keys),
+                             origin=put(ring.origin, origins), parents=put(ring.parents, parents),
+                             number=put(ring.number, numbers), status=put(ring.status, jnp.full((b,), QUEUED)),
+                             made_at=put(ring.made_at, jnp.full((b,), c.inserted)),
+                             loops_at=put(ring.loops_at, jnp.full((b,), c.loops)))
+        queue = state.queue.at[(c.tail + jnp.arange(b)) % r].set(entries)
+        injected = jnp.any(origins == ACTOR)  # the greedy actor is one of them
+        counters = c._replace(made=c.made + b, tail=c.tail + b,
+                              actor_loops=jnp.where(injected, c.loops, c.actor_loops))
+        return state._replace(ring=ring, queue=queue, counters=counters, key=key)
+
+    # ---- advance ---------------------------------------------------------------------------------
+
+    def _starts(self, keys: jax.Array, fixed) -> tuple[Any, jax.Array, jax.Array]:
+        """(data, obs, action key) of episodes starting with `keys` [n, 2]."""
+        episode, start_key = self.episode, self.spec.start_key
+        if start_key is None:
+            return jax.vmap(episode.start, in_axes=(0, None))(keys, None)
+        action_key = jax.vmap(lambda k: episode_keys(k, jnp.asarray(start_key, jnp.uint32))[1])(keys)
+        data, obs = jax.tree.map(lambda x: jnp.broadcast_to(x, (len(keys),) + x.shape), fixed)
+        return data, obs, action_key
+
+    def _advance(self, state: TickState, n: int, live: jax.Array):
+        """C env steps of slots [0, n) (those below `live` take offspring); the steps' rows."""
+        spec, episode, r = self.spec, self.episode, self.spec.ring_size
+        policy, length = episode.policy, episode.length
+        fixed = None
+        if spec.start_key is not None:  # the run's one start state, reset once a tick
+            fixed = episode.start(jnp.zeros(2, jnp.uint32), jnp.asarray(spec.start_key, jnp.uint32))[:2]
+        index = jnp.arange(n)
+
+        def refill(slots: Slots, ring: Ring, c: Counters):
+            free = ~slots.busy & (index < live)
+            rank = jnp.cumsum(free, dtype=jnp.int32) - 1
+            take = free & (rank < c.tail - c.head)
+            entry = jnp.where(take, state.queue[(c.head + rank) % r], slots.entry)
+
+            def started(_):
+                data, obs, action_key = self._starts(ring.key[jnp.maximum(entry, 0)], fixed)
+                return _where(take, (data, obs, action_key), (slots.data, slots.obs, slots.action_key))
+
+            if spec.start_key is None:  # a reset per slot: only at the steps where one starts
+                data, obs, action_key = jax.lax.cond(jnp.any(take), started, lambda _: (
+                    slots.data, slots.obs, slots.action_key), None)
+            else:  # a select of the one start state
+                data, obs, action_key = started(None)
+            slots = Slots(data, obs, entry, action_key, jnp.where(take, 0, slots.t), slots.busy | take,
+                          jnp.where(take, 0.0, slots.fitness), jnp.where(take[:, None], 0, slots.contact_steps))
+            ring = ring._replace(status=ring.status.at[jnp.where(take, entry, r)].set(RUNNING, mode="drop"))
+            return slots, ring, c._replace(head=c.head + jnp.sum(take, dtype=jnp.int32))
+
+        def env_step(carry, _):
+            slots, ring, c = carry
+            slots, ring, c = refill(slots, ring, c)
+            params = jax.vmap(policy.unravel)(ring.genotypes[jnp.maximum(slots.entry, 0)])
+            step = jax.vmap(episode.step)(params, slots.data, slots.obs, slots.action_key, slots.t)
+            out, valid = step.out, slots.busy
+            zero = lambda x: jnp.where(valid.reshape(valid.shape + (1,) * (x.ndim - 1)), x, 0)  # noqa: E731
+            row = (Batch(zero(slots.obs), zero(step.action), zero(out.reward), zero(out.obs),
+                         (out.terminated & valid).astype(jnp.float32)), valid)
+            t = slots.t + valid
+            fitness = slots.fitness + jnp.where(valid, out.reward, 0.0)
+            contact_steps = slots.contact_steps + (step.contact & valid[:, None])
+            ended = valid & (out.terminated | (t == length))
+            at = jnp.where(ended, slots.entry, r)
+            finish = c.finished + jnp.cumsum(ended, dtype=jnp.int32) - 1
+            descriptors = contact_steps.astype(jnp.float32) / jnp.maximum(t, 1)[:, None]
+            ring = ring._replace(fitness=ring.fitness.at[at].set(fitness, mode="drop"),
+                                 descriptors=ring.descriptors.at[at].set(descriptors, mode="drop"),
+                                 length=ring.length.at[at].set(t, mode="drop"),
+                                 finish=ring.finish.at[at].set(finish, mode="drop"),
+                                 status=ring.status.at[at].set(DONE, mode="drop"))
+            slots = Slots(step.data, out.obs, slots.entry, slots.action_key, t, slots.busy & ~ended, fitness,
+                          contact_steps)
+            return (slots, ring, c._replace(finished=c.finished + jnp.sum(ended, dtype=jnp.int32))), row
+
+        live_slots = jax.tree.map(lambda x: x[:n], state.slots)
+        (slots, ring, counters), rows = jax.lax.scan(env_step, (live_slots, state.ring, state.counters), None,
+                                                     length=spec.chunk_steps)
+        slots = jax.tree.map(lambda whole, part: whole.at[:n].set(part), state.slots, slots)
+        rows = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), rows)  # [C x n] rows
+        return state._replace(slots=slots, ring=ring, counters=counters), rows
+
+    # ---- insert, learn, report ---------------------------------------------------------------------
+
+    def _insert(self, state: TickState, capacity: int) -> TickState:
+        """The finished episodes, oldest first (up to `capacity`), into the mirror in one batch."""
+        spec, ring, c = self.spec, state.ring, state.counters
+        order, present = _oldest(ring.status == DONE, ring.finish, capacity)
+        candidates = mirrors.Candidates(ring.genotypes[order], ring.fitness[order], ring.descriptors[order], present,
+                                        ring.origin[order], ring.parents[order], ring.key[order])
+        mirror, inserted = mirrors.insert(state.mirror, spec.cells, candidates, c.inserted // spec.batch_size)
+        at = jnp.where(present, order, spec.ring_size)
+        put = lambda field, values: field.at[at].set(values.astype(field.dtype), mode="drop")  # noqa: E731
+        ring = ring._replace(status=put(ring.status, jnp.full(capacity, INSERTED)),
+                             tick=put(ring.tick, jnp.full(capacity, c.tick)),
+                             generation=put(ring.generation, jnp.full(capacity, c.inserted // spec.batch_size)),
+                             inserted=put(ring.inserted, inserted.status),
+                             cell=put(ring.cell, inserted.cells), elite_id=put(ring.elite_id, inserted.ids),
+                             staleness=put(ring.staleness, c.inserted - ring.made_at[order]),
+                             learner_staleness=put(ring.learner_staleness, c.loops - ring.loops_at[order]))
+        counters = c._replace(inserted=c.inserted + jnp.sum(present, dtype=jnp.int32))
+        return state._replace(ring=ring, mirror=mirror, counters=counters)
+
+    def _learn(self, state: TickState, rows, finished: jax.Array) -> tuple[TickState, dict, jax.Array]:
+        """The tick's rows into the replay, then G / B loops per evaluation finished, in whole blocks."""
+        learner, spec = self.learner, self.spec
+        batch, valid = rows
+        learner_state = learner.add_transitions(state.learner, batch, valid)
+        c = state.counters
+        per_block = spec.batch_size * spec.loop_block
+        credit = c.credit + learner.config.num_loops * finished
+        blocks = credit // per_block
+        shapes = jax.eval_shape(lambda s: learner.update(s, num_loops=spec.loop_block)[1], learner_state)
+        zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+
+        def block(i, carry):
+            s, totals = carry
+            s, metrics = learner.update(s, num_loops=spec.loop_block)
+            return s, jax.tree.map(jnp.add, totals, metrics)
+
+        learner_state, totals = jax.lax.fori_loop(0, blocks, block, (learner_state, zeros))
+        means = jax.tree.map(lambda t: t / jnp.maximum(blocks, 1).astype(t.dtype), totals)
+        loops = blocks * spec.loop_block
+        counters = c._replace(loops=c.loops + loops, credit=credit - blocks * per_block)
+        return state._replace(learner=learner_state, counters=counters), means, loops
+
+    def _report(self, state: TickState, capacity: int) -> tuple[TickState, Report]:
+        """The inserted offspring, oldest first, as far as `capacity` rows and `report_elites` genotypes go."""
+        spec, ring, c = self.spec, state.ring, state.counters
+        order, present = _oldest(ring.status == INSERTED, ring.finish, capacity)
+        added = present & (ring.inserted[order] <= Status.IMPROVED)
+        take = present & (jnp.cumsum(added) <= spec.report_elites)  # a prefix: oldest first
+        with_genotype = jnp.nonzero(added & take, size=spec.report_elites, fill_value=capacity)[0]
+        genotype_row = jnp.where(with_genotype < capacity, with_genotype, -1).astype(jnp.int32)
+        genotypes = ring.genotypes[order[jnp.minimum(with_genotype, capacity - 1)]]
+        genotypes = jnp.where((genotype_row >= 0)[:, None], genotypes, 0.0)
+        pick = lambda field: field[order]  # noqa: E731
+        report = Report(take, pick(ring.number), pick(ring.origin), pick(ring.parents), pick(ring.key),
+                        pick(ring.fitness), pick(ring.descriptors), pick(ring.length), pick(ring.tick),
+                        pick(ring.generation), pick(ring.inserted), pick(ring.cell),
+                        pick(ring.elite_id), pick(ring.staleness), pick(ring.learner_staleness), genotypes,
+                        genotype_row)
+        status = ring.status.at[jnp.where(take, order, spec.ring_size)].set(FREE, mode="drop")
+        counters = c._replace(reported=c.reported + jnp.sum(take, dtype=jnp.int32))
+        return state._replace(ring=ring._replace(status=status), counters=counters), report
+
+    # ---- the programs ------------------------------------------------------------------------------
+
+    def _tick(self, n: int, state: TickState) -> tuple[TickState, TickResult]:
+        spec = self.spec
+        live = self._live_slots(state.counters, n)
+        state = self._make(state, live)
+        before = state.counters.finished
+        state, rows = self._advance(state, n, live)
+        state = self._insert(state, 2 * n)
+        finished = state.counters.finished - before
+        if self.learner is not None:
+            state, losses, loops = self._learn(state, rows, finished)
+            replay_size = state.learner.replay.size
+        else:
+            losses, loops, replay_size = {}, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32)
+        state, report = self._report(state, 2 * n)
+        state = state._replace(counters=state.counters._replace(tick=state.counters.tick + 1))
+        valid = rows[1]
+        env_steps = jnp.sum(valid, dtype=jnp.int32)
+        result = TickResult(report, state.counters, live, jnp.asarray(n, jnp.int32), env_steps, replay_size,
+                            mirrors.metrics(state.mirror, spec.qd_offset), losses, loops)
+        return state, result
+
+    def _flush(self, state: TickState) -> tuple[TickState, Report]:
+        """Insert what has finished and report what is inserted (no step, no making): the end of a run."""
+        capacity = self.spec.ring_size
+        state = self._insert(state, capacity)
+        return self._report(state, capacity)
+
+
+def _oldest(candidate: jax.Array, finish: jax.Array, k: int) -> tuple[jax.Array, jax.Array]:
+    """The (up to) `k` candidate entries that finished first, in that order, and which of the k are ones."""
+    keys, order = jax.lax.top_k(jnp.where(candidate, -finish, _NONE), k)
+    return order.astype(jnp.int32), keys != _NONE
+
+
+def _where(mask: jax.Array, new, old):
+    """`new` where `mask` ([N]) else `old`, leaf by leaf, for leaves of leading axis N."""
+    return jax.tree.map(lambda a, b: jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b), new, old)
