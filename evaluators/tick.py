@@ -91,10 +91,11 @@ class Ring(NamedTuple):
 
 
 class Counters(NamedTuple):
-    """The loop's counts (int32 scalars)."""
+    """The loop's counts (int32 scalars); made, finished, inserted and reported count from the run's evaluations
+    done when the session started (the offspring numbers go on from the run's next: `TickState.numbers`)."""
 
     tick: jax.Array  # ticks run
-    made: jax.Array  # offspring made (the next one's number)
+    made: jax.Array  # offspring made
     finished: jax.Array  # episodes finished: the evaluations done
     inserted: jax.Array  # of them, inserted into the mirror
     reported: jax.Array  # of them, reported (their ring entries freed)
@@ -115,6 +116,7 @@ class TickState(NamedTuple):
     counters: Counters
     key: jax.Array  # [2] uint32: the making's randomness, split every tick
     eval_key: jax.Array  # [2] uint32: offspring n's evaluation key is fold_in(eval_key, n)
+    numbers: jax.Array  # [] int32: the offspring number of the `made`-th offspring is made + numbers
 
 
 class Report(NamedTuple):
@@ -144,6 +146,7 @@ class TickResult(NamedTuple):
 
     report: Report
     counters: Counters
+    next_number: jax.Array  # [] int32: the next offspring's number
     live_slots: jax.Array  # [] int32: L as of this tick
     slots: jax.Array  # [] int32: the slots this program steps
     env_steps: jax.Array  # [] int32: steps of episodes in this tick (each a row of the replay)
@@ -231,7 +234,7 @@ class Tick:
     def _init(self, key: jax.Array, eval_key: jax.Array, mirror: Mirror, learner: LearnerState | None,
               make_limit: jax.Array, made: jax.Array, evaluations: jax.Array) -> TickState:
         """Empty slots and ring over `mirror` and the learner's state, the run's `evaluations` done, the next
-        offspring numbered `made`, none numbered `make_limit` or more."""
+        offspring numbered `made`, at most `make_limit` of them made."""
         spec, episode = self.spec, self.episode
         n, r, g = spec.max_slots, spec.ring_size, episode.policy.genotype_size
         feet = len(episode.task.foot_geoms)
@@ -244,15 +247,16 @@ class Tick:
             genotypes=zeros((r, g), jnp.float32), key=zeros((r, 2), jnp.uint32), parents=jnp.stack([none, none], 1),
             number=none, fitness=zeros(r, jnp.float32), descriptors=zeros((r, feet), jnp.float32), elite_id=none)
         z, done = jnp.zeros((), jnp.int32), evaluations.astype(jnp.int32)
-        counters = Counters(tick=z, made=made.astype(jnp.int32), finished=done, inserted=done, reported=done, loops=z,
-                            credit=z, actor_loops=jnp.full((), -1, jnp.int32), head=z, tail=z,
-                            make_limit=make_limit.astype(jnp.int32))
-        return TickState(slots, ring, zeros(r), mirror, learner, counters, key, eval_key)
+        counters = Counters(tick=z, made=done, finished=done, inserted=done, reported=done, loops=z, credit=z,
+                            actor_loops=jnp.full((), -1, jnp.int32), head=z, tail=z, make_limit=done + make_limit)
+        return TickState(slots, ring, zeros(r), mirror, learner, counters, key, eval_key, made.astype(jnp.int32) - done)
 
-    def _live_slots(self, c: Counters, n: int) -> jax.Array:
+    def _live_slots(self, c: Counters) -> jax.Array:
+        """L = clamp(floor(rho x evaluations done), B, N); a program of n < L slots steps n of them (the host
+        picks the program by the L of the tick it read last)."""
         spec = self.spec
         live = jnp.floor(spec.slots_per_evaluation * c.finished.astype(jnp.float32)).astype(jnp.int32)
-        return jnp.clip(live, spec.batch_size, min(n, spec.max_slots))
+        return jnp.clip(live, spec.batch_size, spec.max_slots)
 
     # ---- make ------------------------------------------------------------------------------------
 
@@ -262,7 +266,7 @@ class Tick:
 
         def may_make(s: TickState) -> jax.Array:
             c = s.counters  # the first batch of random policies alone: the next are made from its elites
-            return ((c.made + b <= c.make_limit) & (c.made - c.finished <= live) & (r - (c.made - c.reported) >= b)
+            return ((c.made < c.make_limit) & (c.made - c.finished <= live) & (r - (c.made - c.reported) >= b)
                     & (jnp.any(s.mirror.filled) | (c.made == c.finished)))
 
         return jax.lax.while_loop(may_make, self._make_batch, state)
@@ -285,8 +289,11 @@ class Tick:
             return offspring.genotypes, offspring.origins, offspring.parents
 
         genotypes, origins, parents = jax.lax.cond(jnp.any(m.filled), emitted, random_batch, None)
+        count = jnp.minimum(b, c.make_limit - c.made)  # the budget's last batch may queue fewer
+        use = jnp.arange(b) < count
         entries = jnp.nonzero(state.ring.status == FREE, size=b, fill_value=r)[0]  # `may_make` left b free
-        numbers = c.made + jnp.arange(b, dtype=jnp.int32)
+        entries = jnp.where(use, entries, r)  # past the end: not written
+        numbers = c.made + state.numbers + jnp.arange(b, dtype=jnp.int32)
         keys = jax.vmap(lambda i: jax.random.fold_in(state.eval_key, i))(numbers)
         put = lambda field, values: field.at[entries].set(values.astype(field.dtype), mode="drop")  # noqa: E731
         ring = state.ring
@@ -295,9 +302,9 @@ class Tick:
                              number=put(ring.number, numbers), status=put(ring.status, jnp.full((b,), QUEUED)),
                              made_at=put(ring.made_at, jnp.full((b,), c.inserted)),
                              loops_at=put(ring.loops_at, jnp.full((b,), c.loops)))
-        queue = state.queue.at[(c.tail + jnp.arange(b)) % r].set(entries)
-        injected = jnp.any(origins == ACTOR)  # the greedy actor is one of them
-        counters = c._replace(made=c.made + b, tail=c.tail + b,
+        queue = state.queue.at[jnp.where(use, (c.tail + jnp.arange(b)) % r, r)].set(entries, mode="drop")
+        injected = jnp.any(use & (origins == ACTOR))  # the greedy actor is one of them
+        counters = c._replace(made=c.made + count, tail=c.tail + count,
                               actor_loops=jnp.where(injected, c.loops, c.actor_loops))
         return state._replace(ring=ring, queue=queue, counters=counters, key=key)
 
@@ -441,7 +448,7 @@ class Tick:
 
     def _tick(self, n: int, state: TickState) -> tuple[TickState, TickResult]:
         spec = self.spec
-        live = self._live_slots(state.counters, n)
+        live = self._live_slots(state.counters)
         state = self._make(state, live)
         before = state.counters.finished
         state, rows = self._advance(state, n, live)
@@ -456,7 +463,8 @@ class Tick:
         state = state._replace(counters=state.counters._replace(tick=state.counters.tick + 1))
         valid = rows[1]
         env_steps = jnp.sum(valid, dtype=jnp.int32)
-        result = TickResult(report, state.counters, live, jnp.asarray(n, jnp.int32), env_steps, replay_size,
+        c = state.counters
+        result = TickResult(report, c, c.made + state.numbers, live, jnp.asarray(n, jnp.int32), env_steps, replay_size,
                             mirrors.metrics(state.mirror, spec.qd_offset), losses, loops)
         return state, result
 

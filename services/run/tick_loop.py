@@ -138,6 +138,10 @@ class TickLoop:
         self.made = saved.get("made", 0)
         self.generation = Generation(saved.get("generation"))
         self.ledger_seq = saved.get("ledger_seq", 0)
+        # the run's wall-clock (over its sessions, compiles left out) at the last generation closed and at the last
+        # report taken: the rows of a report that closes several generations share its time out between them
+        self.closed_at = state.elapsed
+        self.taken_at = saved.get("taken_at", state.elapsed)
         state.checkpoint_extra = self._checkpoint_extra
         state.learner_part = self._learner_part if self.learner is not None else None
         self.compiled: dict = {}
@@ -147,7 +151,7 @@ class TickLoop:
         self.ticks = 0
         self.mismatches = 0
         self.times = {"evaluate": 0.0, "insert": 0.0, "checkpoint": 0.0}
-        self.generation_start = time.perf_counter()
+        self.session_start, self.session_offset = time.perf_counter(), self.taken_at
         self.writer = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="checkpoint")
         self.writes: list[concurrent.futures.Future] = []
         self._copy = jax.jit(lambda tree: jax.tree.map(jnp.copy, tree))
@@ -156,6 +160,7 @@ class TickLoop:
         self.replaying = True
         self._replay_ledger()
         self.replaying = False
+        self.session_offset = self.taken_at
 
     @staticmethod
     def describe(config) -> str:
@@ -194,9 +199,9 @@ class TickLoop:
         seed = jax.random.PRNGKey(c.seed)
         key = jax.random.fold_in(jax.random.fold_in(seed, MAKE_STREAM), self.session)
         done = self.state.evaluations + self.generation.count
-        limit = self.made + self._evaluations_left(done)
+        left = min(self._evaluations_left(done), 2**31 - 1 - max(done, self.made))
         return self.programs.init(key, jax.random.fold_in(seed, EVAL_STREAM), mirror, learner_state,
-                                  jnp.asarray(min(limit, 2**31 - 1), jnp.int32), jnp.asarray(self.made, jnp.int32),
+                                  jnp.asarray(left, jnp.int32), jnp.asarray(self.made, jnp.int32),
                                   jnp.asarray(done, jnp.int32))
 
     def _evaluations_left(self, done: int) -> int:
@@ -223,7 +228,7 @@ class TickLoop:
     def run(self) -> str:
         """Ticks until a budget is reached; returns what stopped the run. Ctrl-C (SIGTERM) takes the report
         already on its way before it stops, so the checkpoint that follows has it."""
-        self.generation_start = time.perf_counter()
+        self.session_start = time.perf_counter()
         pending, reason, finished = None, None, False
         try:
             with jax.transfer_guard("disallow"):
@@ -249,10 +254,13 @@ class TickLoop:
             self.ledger.close()
         return reason or self.state.done() or "the budget"
 
+    def _clock(self) -> float:
+        """The run's wall-clock seconds now (its earlier sessions' included, compiles left out)."""
+        return self.session_offset + time.perf_counter() - self.session_start
+
     def _time_up(self) -> str | None:
         b = self.config.budget
-        elapsed = self.state.elapsed + time.perf_counter() - self.generation_start
-        return f"the time limit ({b.time_limit})" if elapsed >= b.seconds else None
+        return f"the time limit ({b.time_limit})" if self._clock() >= b.seconds else None
 
     def _read(self, result) -> bool:
         """Read a tick's result (the blocking read) and take its report; whether the run has finished."""
@@ -262,7 +270,7 @@ class TickLoop:
         self.times["evaluate"] += time.perf_counter() - start
         c = result.counters
         self.live_slots = int(result.live_slots)
-        self.made = int(c.made)
+        self.made = int(result.next_number)
         tick = {"ticks": 1, "fetched_bytes": sum(x.nbytes for x in jax.tree.leaves(result)),
                 "slot_steps": int(result.slots) * self.spec.chunk_steps, "env_steps": int(result.env_steps),
                 "loops": int(result.loops_run), "live_slots": self.live_slots,
@@ -285,7 +293,7 @@ class TickLoop:
         record = {"made": self.made, "rows": {f: np.asarray(getattr(report, f))[rows] for f in fields},
                   "genotypes": report.genotypes[report.genotype_row >= 0],
                   "genotype_rows": np.searchsorted(rows, report.genotype_row[report.genotype_row >= 0]),
-                  "tick": tick, "time": time.perf_counter() - self.generation_start}
+                  "tick": tick, "at": self._clock()}
         if not len(rows) and not tick:
             return
         if len(rows):
@@ -309,6 +317,7 @@ class TickLoop:
         for name, value in record["tick"].items():
             g.tick[name] = max(g.tick.get(name, 0), value) if name == "live_slots" else g.tick.get(name, 0) + value
         B, loops_per_generation = self.config.batch_size, max(self.config.learner.num_loops, 1)
+        before, at = self.taken_at, float(record["at"])
         for i in range(len(added)):
             g = self.generation  # a new one after each close
             origin = ORIGINS[int(rows["origin"][i])]
@@ -321,7 +330,8 @@ class TickLoop:
             if origin in ("pg", "actor"):
                 g.learner_staleness.append(int(rows["learner_staleness"][i]))
             if g.count == B:
-                self._close_generation(B, loops_per_generation)
+                self._close_generation(B, loops_per_generation, before + (i + 1) / len(added) * (at - before))
+        self.taken_at = at
 
     def _insert(self, rows: dict, genotypes: np.ndarray, part: np.ndarray) -> None:
         """One tick's added elites into the archive service (a resend of a landed one is answered as before)."""
@@ -337,10 +347,9 @@ class TickLoop:
                         "CVT cell at float32's rounding): the mirror is read back from the archive at the next start "
                         "or refresh", int(np.sum(~agree)), len(part))
 
-    def _close_generation(self, count: int, loops_per_generation: int) -> None:
+    def _close_generation(self, count: int, loops_per_generation: int, at: float) -> None:
         g, c = self.generation, self.config
-        now = time.perf_counter()
-        seconds, self.generation_start = now - self.generation_start, now
+        seconds, self.closed_at = at - self.closed_at, at
         columns = {M.offspring(o): n for o, n in g.offspring.items()}
         columns.update({M.added(o): n for o, n in g.added.items()})
         staleness = np.asarray(g.staleness, np.float64) / c.batch_size  # in generations, as async's
@@ -354,7 +363,7 @@ class TickLoop:
             M.STALENESS_ARCHIVE: np.bincount(staleness.astype(np.int64)).tolist() if len(staleness) else [],
             M.STALENESS_LEARNER: np.bincount(learner.astype(np.int64)).tolist() if len(learner) else [],
             M.SLOT_OCCUPANCY: tick["env_steps"] / tick["slot_steps"] if tick.get("slot_steps") else None,
-            M.LIVE_SLOTS: tick.get("live_slots"), M.TICKS: tick.get("ticks", 0),
+            M.LIVE_SLOTS: tick.get("live_slots", self.live_slots), M.TICKS: tick.get("ticks", 0),
             M.BYTES_TO_HOST: tick.get("fetched_bytes", 0)})
         if self.learner is not None and tick.get("loops"):
             columns[M.CRITIC_LOSS] = tick.get("loss_critic_loss", 0.0) / tick["ticks"]
@@ -388,7 +397,7 @@ class TickLoop:
 
     def _checkpoint_extra(self) -> dict:
         return {"session": self.session, "made": self.made, "ledger_seq": self.ledger_seq,
-                "generation": self.generation.state()}
+                "generation": self.generation.state(), "taken_at": self.taken_at}
 
     def _learner_part(self, with_buffer: bool):
         """A copy of the learner's state on the device, now (before the next tick donates it), read by the
