@@ -1,87 +1,144 @@
-"""The streaming chunk beside the fixed rollout: seconds per slot-step at B = N, on this machine.
+"""The streaming chunk and the streaming tick beside the fixed rollout: seconds per slot-step at B = N.
 
-    python -m benchmarks.chunk_vs_rollout --task ant_uni --sizes 32 128 --chunk 25 --episode-length 1000 \
-        --repeats 5 --out benchmarks/results/chunk_vs_rollout_cpu.json
+    python -m benchmarks.chunk_vs_rollout --task ant_uni --sizes 32 --chunk 25 --episode-length 250 \
+        --rounds 30 --out benchmarks/results/chunk_vs_rollout_cpu.json
 
-For each N: the fixed [N, T] rollout (every slot steps T times, fallen or not) and a streaming evaluator of
-N slots kept fed (its queue never runs dry), each timed as the median of `--repeats` calls after a warm-up.
-Episodes start from one fixed start state, as a run's do by default (`--start random`: each from its own
-key's; a streaming refill then resets every slot at the steps where one was freed). Two kinds of policies:
-`calm` (zero genotypes: few episodes end inside the timed chunks) and `random` (an early generation's: they
-fall within tens of steps, so slots are refilled inside most chunks). `ratio` is the chunk's seconds per
-slot-step over the rollout's (1.0: a slot-step of the stream costs what a step of the fixed rollout costs);
-with calm policies both do nearly the same physics, so it is the streaming machinery's own cost. With random
-ones the rollout steps mostly fallen robots, the chunk mostly fresh ones (the physics of the two differs),
-and `ratio_per_episode_step` compares the seconds per step of an episode (the slot-steps that were not
-idle: `rollout_valid_share`, `chunk_valid_share`).
+For each N, in one process and alternating round by round: the fixed [N, T] rollout (every slot steps T times,
+fallen or not), the async pipeline's streaming evaluator of N slots (`evaluators.streaming`, kept fed), and the
+tick pipeline's tick of N slots (`evaluators.tick`: its making, insertion into the mirror, replay and report
+included; the learner's loops off, G = 0, so that what is timed is the evaluating), each for T steps a round.
+Each round's ratio is that round's seconds per slot-step over the rollout's of the same round, so a machine
+that slows for a while (this one's neighbours) slows both; the records hold each round's seconds and the
+ratios' median. Episodes start from one fixed start state, as a run's do by default. Two kinds of policies:
+`calm` (zero genotypes: from this start state an ant stands for all of T = 250 steps, so few episodes end and
+the ratio is the streaming machinery's own cost) and `random` (an early generation's: they fall within tens of
+steps, so slots are refilled inside most chunks, and `ratio_per_episode_step` compares the seconds per step
+of an episode, the slot-steps that were not idle).
 """
 
 from __future__ import annotations
 
 import argparse
+import statistics
 import sys
+import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.common import card_name, median_seconds, versions, write_records
+from benchmarks.common import card_name, versions, write_records
 
 
-def measure(task: str, n: int, chunk: int, episode_length: int, repeats: int, kind: str, start: str) -> dict:
+def _tick(evaluator, genotypes: np.ndarray, n: int, chunk: int, start_key):
+    """A tick of N slots whose offspring are copies of `genotypes` (a mirror of them, GA without noise), the
+    learner only storing transitions (G = 0): `(advance(), valid_share())`."""
+    from archive_store import mirror as mirrors
+    from archive_store.tessellation import Grid
+    from evaluators.tick import Tick, TickSpec
+    from learner.emitters import Emitters, Split
+    from learner.gac import Learner, LearnerConfig
+
+    policy, episode = evaluator.policy, evaluator.episode
+    learner = Learner(LearnerConfig(num_loops=0), policy.obs_size, policy.action_size)
+    grid = Grid([len(genotypes)] + [1] * (evaluator.task.descriptor_size - 1))
+    spec = TickSpec(episode, Emitters(Split(n, 0, 0), 0.0, 0.0, learner), mirrors.DeviceCells.of(grid), 0.0, n, chunk,
+                    0.0, start_key=start_key)
+    tick = Tick(spec)
+    k = len(genotypes)
+    rows = {"cells": np.arange(k), "genotypes": genotypes, "fitness": np.ones(k, np.float32),
+            "descriptors": np.zeros((k, grid.descriptor_size), np.float32), "ids": np.arange(k),
+            "origin": np.ones(k, np.int64), "generation": np.zeros(k, np.int64), "parents": np.full((k, 2), -1),
+            "eval_key": np.zeros((k, 2), np.int64)}
+    mirror = mirrors.from_rows(rows, grid.num_cells, policy.genotype_size, grid.descriptor_size)
+    state = tick.init(jax.random.PRNGKey(0), jax.random.PRNGKey(1), mirror, learner.init(jax.random.PRNGKey(2)),
+                      jnp.asarray(2**30), jnp.asarray(0), jnp.asarray(0))
+    holder = {"state": state}
+    program = tick.tick(n)
+
+    def advance(steps: int):
+        for _ in range(steps // chunk):
+            holder["state"], result = program(holder["state"])
+        holder["last"] = result
+        jax.block_until_ready(result)
+
+    advance(chunk)  # compiles
+    return advance, lambda: float(jax.device_get(holder["last"].env_steps)) / (n * chunk)
+
+
+def measure(task: str, n: int, chunk: int, episode_length: int, rounds: int, kind: str) -> dict:
     from evaluators.rollout import EvaluatorConfig, build_evaluator, policy_keys
     from evaluators.streaming import StreamingEvaluator
 
-    # a run's fixed start state (the default: task.start = "fixed"), or each episode's own
-    start_key = tuple(np.asarray(jax.random.PRNGKey(2), np.uint32).tolist()) if start == "fixed" else None
+    start_key = tuple(np.asarray(jax.random.PRNGKey(2), np.uint32).tolist())  # a run's one start state
     evaluator = build_evaluator(EvaluatorConfig(task, episode_length=episode_length, start_key=start_key))
-    count = n * (repeats + 3) * 2  # more episodes than the timed chunks can finish (random ones: ~3 per slot)
-    genotypes = np.asarray(evaluator.policy.init_genotypes(jax.random.PRNGKey(0), count), np.float32)
+    count = n * (rounds + 3) * 2 * max(1, episode_length // 20)  # more episodes than the chunks can finish
+    genotypes = np.asarray(evaluator.policy.init_genotypes(jax.random.PRNGKey(0), n), np.float32)
     if kind == "calm":
         genotypes = np.zeros_like(genotypes)
-    keys = policy_keys(jax.random.PRNGKey(1), count)
-    rollout = median_seconds(lambda: jax.block_until_ready(evaluator(genotypes[:n], keys[:n])), repeats)
-    lengths = jax.device_get(evaluator(genotypes[:n], keys[:n])[0].episode_lengths)
+    keys = policy_keys(jax.random.PRNGKey(1), n)
+    jax.block_until_ready(evaluator(genotypes, keys))
+    lengths = jax.device_get(evaluator(genotypes, keys)[0].episode_lengths)
     stream = StreamingEvaluator(evaluator.episode, n, chunk, start_key=start_key)
     stream.compile()
-    stream.submit(np.arange(count), genotypes, keys)
-    valid = []  # the share of the chunk's slot-steps that were steps of an episode, per call
+    stream.submit(np.arange(count), np.resize(genotypes, (count, genotypes.shape[1])), policy_keys(
+        jax.random.PRNGKey(3), count))
+    chunk_valid = []
 
-    def advance():
-        rows = stream.advance()[1]
-        rows = rows[0] if isinstance(rows, list) else rows  # one chunk's rows (a list of them since 4297024)
-        valid.append(float(np.mean(jax.device_get(rows.valid))))
+    def streamed(steps: int):
+        for _ in range(steps // chunk):
+            rows = stream.advance()[1][0]
+        chunk_valid.append(float(np.mean(jax.device_get(rows.valid))))
 
-    chunk_seconds = median_seconds(advance, repeats)
-    per_rollout, per_chunk = rollout / (n * episode_length), chunk_seconds / (n * chunk)
-    rollout_valid, chunk_valid = float(np.sum(lengths)) / (n * episode_length), float(np.mean(valid))
+    advance_tick, tick_valid_share = _tick(evaluator, genotypes, n, chunk, start_key)
+    tick_valid = []
+    streamed(chunk)
+    seconds = {"rollout": [], "chunk": [], "tick": []}
+    for _ in range(rounds):
+        for name, run in (("rollout", lambda: jax.block_until_ready(evaluator(genotypes, keys))),
+                          ("chunk", lambda: streamed(episode_length)), ("tick", lambda: advance_tick(episode_length))):
+            start = time.perf_counter()
+            run()
+            seconds[name].append(time.perf_counter() - start)
+        tick_valid.append(tick_valid_share())
+    slot_steps = n * (episode_length // chunk) * chunk
+    per = {name: np.asarray(s) / (n * episode_length if name == "rollout" else slot_steps)
+           for name, s in seconds.items()}
+    ratio = {name: float(np.median(per[name] / per["rollout"])) for name in ("chunk", "tick")}
+    rollout_valid = float(np.sum(lengths)) / (n * episode_length)
+    shares = {"chunk": float(np.mean(chunk_valid)), "tick": float(np.mean(tick_valid))}
     return {"task": task, "slots": n, "chunk": chunk, "episode_length": episode_length, "policies": kind,
-            "start": start,
-            "rollout_seconds": rollout, "chunk_seconds": chunk_seconds, "rollout_slot_step_us": per_rollout * 1e6,
-            "chunk_slot_step_us": per_chunk * 1e6, "ratio": per_chunk / per_rollout,
-            "rollout_valid_share": rollout_valid, "chunk_valid_share": chunk_valid,
-            "ratio_per_episode_step": (per_chunk / chunk_valid) / (per_rollout / rollout_valid)}
+            "rounds": rounds, "seconds": seconds,
+            "rollout_slot_step_us": float(np.median(per["rollout"])) * 1e6,
+            "chunk_slot_step_us": float(np.median(per["chunk"])) * 1e6,
+            "tick_slot_step_us": float(np.median(per["tick"])) * 1e6,
+            "ratio": ratio["chunk"], "tick_ratio": ratio["tick"],
+            "rollout_valid_share": rollout_valid, "chunk_valid_share": shares["chunk"],
+            "tick_valid_share": shares["tick"],
+            "ratio_per_episode_step": ratio["chunk"] * rollout_valid / shares["chunk"],
+            "tick_ratio_per_episode_step": ratio["tick"] * rollout_valid / shares["tick"]}
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--task", default="ant_uni")
-    p.add_argument("--sizes", type=int, nargs="+", default=[32, 128])
+    p.add_argument("--sizes", type=int, nargs="+", default=[32])
     p.add_argument("--chunk", type=int, default=25)
-    p.add_argument("--episode-length", type=int, default=1000)
-    p.add_argument("--repeats", type=int, default=5)
-    p.add_argument("--start", default="fixed", choices=["fixed", "random"],
-                   help="every episode from the run's one start state (task.start's default) or from its own")
+    p.add_argument("--episode-length", type=int, default=250)
+    p.add_argument("--rounds", type=int, default=30)
+    p.add_argument("--policies", nargs="+", default=["calm", "random"], choices=["calm", "random"])
     p.add_argument("--label", default="")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
     records = []
     for n in args.sizes:
-        for kind in ("calm", "random"):
+        for kind in args.policies:
             record = {"label": args.label, "card": card_name(), **versions(),
-                      **measure(args.task, n, args.chunk, args.episode_length, args.repeats, kind, args.start)}
-            print(record, file=sys.stderr, flush=True)
+                      **measure(args.task, n, args.chunk, args.episode_length, args.rounds, kind)}
+            print({k: v for k, v in record.items() if k != "seconds"}, file=sys.stderr, flush=True)
             records.append(record)
             write_records(args.out, records)
+    print(statistics.median([r["tick_ratio"] for r in records]), file=sys.stderr)
     return 0
 
 

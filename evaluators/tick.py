@@ -49,15 +49,16 @@ from learner.emitters import ACTOR, INIT, Emitters
 from learner.gac import Learner, LearnerState
 from learner.replay import Batch
 
-FREE, QUEUED, RUNNING, DONE, INSERTED = 0, 1, 2, 3, 4  # a ring entry's status
+FREE, QUEUED, DONE, INSERTED = 0, 1, 2, 3  # a ring entry's status (QUEUED: made, waiting for a slot or running)
 _NONE = np.iinfo(np.int32).min  # top_k's key of an entry that is not a candidate
 
 
 class Slots(NamedTuple):
-    """N episode slots (leading axis N everywhere); a slot's genotype is its ring entry's."""
+    """N episode slots (leading axis N everywhere)."""
 
     data: Any  # mjx.Data
     obs: jax.Array  # [N, O] the observation the next action is taken on
+    params: Any  # the policy parameters of the slot's episode ([N, ...] leaves): its ring entry's genotype
     entry: jax.Array  # [N] int32: the ring entry of the slot's episode
     action_key: jax.Array  # [N, 2] uint32
     t: jax.Array  # [N] int32: steps taken in the episode
@@ -74,7 +75,7 @@ class Ring(NamedTuple):
     origin: jax.Array  # [R] int32 (archive_store.archive.ORIGINS)
     parents: jax.Array  # [R, 2] int32: the parents' elite ids (-1: none)
     number: jax.Array  # [R] int32: the offspring's number in the run (made in this order)
-    status: jax.Array  # [R] int32: FREE, QUEUED, RUNNING, DONE or INSERTED
+    status: jax.Array  # [R] int32: FREE, QUEUED, DONE or INSERTED
     made_at: jax.Array  # [R] int32: the evaluations in the mirror when it was made
     loops_at: jax.Array  # [R] int32: the learner's loops when it was made
     fitness: jax.Array  # [R] float32
@@ -170,6 +171,7 @@ class TickSpec:
     report_elites: int = 32  # A
     loop_block: int = 10  # learner loops per while-loop iteration (a GPU reads the loop's predicate per iteration)
     start_key: tuple[int, int] | None = None  # the run's one start state; None: each from its own key
+    refill_when_taken: bool | None = None  # a refill under a conditional (True) or a select (False); None: on a CPU
 
     def __post_init__(self) -> None:
         b = self.emitters.batch_size
@@ -240,7 +242,8 @@ class Tick:
         feet = len(episode.task.foot_geoms)
         data, obs, action_key = jax.vmap(episode.start, in_axes=(0, None))(jnp.zeros((n, 2), jnp.uint32), None)
         zeros = lambda shape, dtype=jnp.int32: jnp.zeros(shape, dtype)  # noqa: E731
-        slots = Slots(data, obs, jnp.full((n,), -1, jnp.int32), action_key, zeros(n), zeros(n, bool),
+        params = jax.vmap(episode.policy.unravel)(jnp.zeros((n, g), jnp.float32))
+        slots = Slots(data, obs, params, jnp.full((n,), -1, jnp.int32), action_key, zeros(n), zeros(n, bool),
                       zeros(n, jnp.float32), zeros((n, feet)))
         none = jnp.full((r,), -1, jnp.int32)
         ring = Ring(**{name: zeros(r) for name in Ring._fields})._replace(
@@ -264,12 +267,23 @@ class Tick:
         """Batches of B offspring while the live slots, the ring and the budget allow."""
         b, r = self.spec.batch_size, self.spec.ring_size
 
-        def may_make(s: TickState) -> jax.Array:
-            c = s.counters  # the first batch of random policies alone: the next are made from its elites
-            return ((c.made < c.make_limit) & (c.made - c.finished <= live) & (r - (c.made - c.reported) >= b)
-                    & (jnp.any(s.mirror.filled) | (c.made == c.finished)))
+        filled = jnp.any(state.mirror.filled)
 
-        return jax.lax.while_loop(may_make, self._make_batch, state)
+        def may_make(carry) -> jax.Array:
+            c = carry[2]  # the first batch of random policies alone: the next are made from its elites
+            return ((c.made < c.make_limit) & (c.made - c.finished <= live) & (r - (c.made - c.reported) >= b)
+                    & (filled | (c.made == c.finished)))
+
+        def make(carry):  # the loop carries what a batch changes (not the mirror, the learner or the slots)
+            ring, queue, counters, key = carry
+            s = self._make_batch(state._replace(ring=ring, queue=queue, counters=counters, key=key))
+            return s.ring, s.queue, s.counters, s.key
+
+        carry = (state.ring, state.queue, state.counters, state.key)
+        # (a CPU would spend milliseconds setting up the loop's buffers at every tick that makes nothing)
+        ring, queue, counters, key = jax.lax.cond(may_make(carry), lambda c: jax.lax.while_loop(may_make, make, c),
+                                                  lambda c: c, carry)
+        return state._replace(ring=ring, queue=queue, counters=counters, key=key)
 
     def _make_batch(self, state: TickState) -> TickState:
         spec, b, r = self.spec, self.spec.batch_size, self.spec.ring_size
@@ -320,64 +334,88 @@ class Tick:
         return data, obs, action_key
 
     def _advance(self, state: TickState, n: int, live: jax.Array):
-        """C env steps of slots [0, n) (those below `live` take offspring); the steps' rows."""
+        """C env steps of slots [0, n) (those below `live` take offspring); the steps' rows.
+
+        A step does only what a step must (an op costs microseconds on a CPU, however small): the policies, the
+        physics, the running sums, and a refill where a slot is free and an offspring queued; the episodes that
+        ended leave the scan as its rows and go to their ring entries once, after it."""
         spec, episode, r = self.spec, self.episode, self.spec.ring_size
         policy, length = episode.policy, episode.length
         fixed = None
         if spec.start_key is not None:  # the run's one start state, reset once a tick
             fixed = episode.start(jnp.zeros(2, jnp.uint32), jnp.asarray(spec.start_key, jnp.uint32))[:2]
         index = jnp.arange(n)
+        per_step = max(4, n // 8)  # refills a step: more slots than that free at once wait a step or a few
+        genotypes, keys = state.ring.genotypes, state.ring.key  # read-only while stepping
+        # A CPU refills under a conditional: a select of every leaf of the physics state at every step cost 10 % of a
+        # slot-step on a 2-core CPU; elsewhere a select, where a conditional would read its predicate on the host
+        under_cond = jax.default_backend() == "cpu" if spec.refill_when_taken is None else spec.refill_when_taken
 
-        def refill(slots: Slots, ring: Ring, c: Counters):
+        def refill(slots: Slots, c: Counters, most: int) -> tuple[Slots, Counters]:
+            """Up to `most` free live slots take the next queued offspring (in slot order), from the start state:
+            their parameters read from the ring by entry (`most` rows, not a copy of every slot's)."""
             free = ~slots.busy & (index < live)
-            rank = jnp.cumsum(free, dtype=jnp.int32) - 1
-            take = free & (rank < c.tail - c.head)
-            entry = jnp.where(take, state.queue[(c.head + rank) % r], slots.entry)
 
-            def started(_):
-                data, obs, action_key = self._starts(ring.key[jnp.maximum(entry, 0)], fixed)
-                return _where(take, (data, obs, action_key), (slots.data, slots.obs, slots.action_key))
+            def take_some(slots: Slots) -> Slots:
+                rank = jnp.cumsum(free, dtype=jnp.int32) - 1
+                take = free & (rank < jnp.minimum(c.tail - c.head, most))
+                entry = jnp.where(take, state.queue[(c.head + rank) % r], slots.entry)
+                which = jnp.nonzero(take, size=most, fill_value=n)[0]  # the slots that take one (n: none)
+                new = jax.vmap(policy.unravel)(genotypes[jnp.maximum(entry[jnp.minimum(which, n - 1)], 0)])
+                params = jax.tree.map(lambda p, q: p.at[which].set(q, mode="drop"), slots.params, new)
+                started = _where(take, self._starts(keys[jnp.maximum(entry, 0)], fixed),
+                                 (slots.data, slots.obs, slots.action_key))
+                return Slots(*started[:2], params, entry, started[2], jnp.where(take, 0, slots.t), slots.busy | take,
+                             jnp.where(take, 0.0, slots.fitness), jnp.where(take[:, None], 0, slots.contact_steps))
 
-            if spec.start_key is None:  # a reset per slot: only at the steps where one starts
-                data, obs, action_key = jax.lax.cond(jnp.any(take), started, lambda _: (
-                    slots.data, slots.obs, slots.action_key), None)
-            else:  # a select of the one start state
-                data, obs, action_key = started(None)
-            slots = Slots(data, obs, entry, action_key, jnp.where(take, 0, slots.t), slots.busy | take,
-                          jnp.where(take, 0.0, slots.fitness), jnp.where(take[:, None], 0, slots.contact_steps))
-            ring = ring._replace(status=ring.status.at[jnp.where(take, entry, r)].set(RUNNING, mode="drop"))
-            return slots, ring, c._replace(head=c.head + jnp.sum(take, dtype=jnp.int32))
+            waiting = c.tail - c.head
+            if spec.start_key is None or under_cond:  # only at the steps where some slot starts one
+                slots = jax.lax.cond(jnp.any(free) & (waiting > 0), take_some, lambda slots: slots, slots)
+            else:
+                slots = take_some(slots)
+            return slots, c._replace(head=c.head + jnp.sum(slots.busy & free, dtype=jnp.int32))
+
+        def finish(operand):
+            """The episodes that ended at a step into their ring entries, in slot order."""
+            results, c, (entry, episode_fitness, contact_steps, t, ended) = operand
+            at = jnp.where(ended, entry, r)
+            put = lambda field, values: field.at[at].set(values.astype(field.dtype), mode="drop")  # noqa: E731
+            status, fitness, descriptors, lengths, finished = results
+            order = c.finished + jnp.cumsum(ended, dtype=jnp.int32) - 1
+            results = (put(status, jnp.full((n,), DONE)), put(fitness, episode_fitness),
+                       put(descriptors, contact_steps.astype(jnp.float32) / jnp.maximum(t, 1)[:, None]),
+                       put(lengths, t), put(finished, order))
+            return results, c._replace(finished=c.finished + jnp.sum(ended, dtype=jnp.int32))
 
         def env_step(carry, _):
-            slots, ring, c = carry
-            slots, ring, c = refill(slots, ring, c)
-            params = jax.vmap(policy.unravel)(ring.genotypes[jnp.maximum(slots.entry, 0)])
-            step = jax.vmap(episode.step)(params, slots.data, slots.obs, slots.action_key, slots.t)
+            slots, results, c = carry
+            step = jax.vmap(episode.step)(slots.params, slots.data, slots.obs, slots.action_key, slots.t)
             out, valid = step.out, slots.busy
-            zero = lambda x: jnp.where(valid.reshape(valid.shape + (1,) * (x.ndim - 1)), x, 0)  # noqa: E731
-            row = (Batch(zero(slots.obs), zero(step.action), zero(out.reward), zero(out.obs),
-                         (out.terminated & valid).astype(jnp.float32)), valid)
             t = slots.t + valid
             fitness = slots.fitness + jnp.where(valid, out.reward, 0.0)
             contact_steps = slots.contact_steps + (step.contact & valid[:, None])
             ended = valid & (out.terminated | (t == length))
-            at = jnp.where(ended, slots.entry, r)
-            finish = c.finished + jnp.cumsum(ended, dtype=jnp.int32) - 1
-            descriptors = contact_steps.astype(jnp.float32) / jnp.maximum(t, 1)[:, None]
-            ring = ring._replace(fitness=ring.fitness.at[at].set(fitness, mode="drop"),
-                                 descriptors=ring.descriptors.at[at].set(descriptors, mode="drop"),
-                                 length=ring.length.at[at].set(t, mode="drop"),
-                                 finish=ring.finish.at[at].set(finish, mode="drop"),
-                                 status=ring.status.at[at].set(DONE, mode="drop"))
-            slots = Slots(step.data, out.obs, slots.entry, slots.action_key, t, slots.busy & ~ended, fitness,
+            # the replay takes the valid rows (those of busy slots) only: the others need no masking
+            row = (Batch(slots.obs, step.action, out.reward, out.obs, (out.terminated & valid).astype(jnp.float32)),
+                   valid)
+            slots = Slots(step.data, out.obs, slots.params, slots.entry, slots.action_key, t, valid, fitness,
                           contact_steps)
-            return (slots, ring, c._replace(finished=c.finished + jnp.sum(ended, dtype=jnp.int32))), row
+            results, c = jax.lax.cond(jnp.any(ended), finish, lambda operand: operand[:2],
+                                      (results, c, (slots.entry, fitness, contact_steps, t, ended)))
+            slots = slots._replace(busy=valid & ~ended)
+            slots, c = refill(slots, c, per_step)  # a slot freed now starts the next at once
+            return (slots, results, c), row
 
-        live_slots = jax.tree.map(lambda x: x[:n], state.slots)
-        (slots, ring, counters), rows = jax.lax.scan(env_step, (live_slots, state.ring, state.counters), None,
-                                                     length=spec.chunk_steps)
-        slots = jax.tree.map(lambda whole, part: whole.at[:n].set(part), state.slots, slots)
-        rows = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), rows)  # [C x n] rows
+        ring = state.ring
+        stepped = jax.tree.map(lambda x: x[:n], state.slots) if n < spec.max_slots else state.slots
+        stepped, counters = refill(stepped, state.counters, n)  # those free at the tick's start
+        results = (ring.status, ring.fitness, ring.descriptors, ring.length, ring.finish)
+        (stepped, results, counters), rows = jax.lax.scan(env_step, (stepped, results, counters), None,
+                                                          length=spec.chunk_steps)
+        slots = (jax.tree.map(lambda whole, part: whole.at[:n].set(part), state.slots, stepped)
+                 if n < spec.max_slots else stepped)
+        ring = ring._replace(**dict(zip(("status", "fitness", "descriptors", "length", "finish"), results)))
+        rows = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), rows)  # [C x n], step-major
         return state._replace(slots=slots, ring=ring, counters=counters), rows
 
     # ---- insert, learn, report ---------------------------------------------------------------------
@@ -413,12 +451,14 @@ class Tick:
         shapes = jax.eval_shape(lambda s: learner.update(s, num_loops=spec.loop_block)[1], learner_state)
         zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
 
-        def block(i, carry):
-            s, totals = carry
-            s, metrics = learner.update(s, num_loops=spec.loop_block)
-            return s, jax.tree.map(jnp.add, totals, metrics)
+        def block(i, carry):  # the loop carries the networks and the key, not the replay they sample from
+            ac, key, totals = carry
+            s, metrics = learner.update(learner_state._replace(ac=ac, key=key), num_loops=spec.loop_block)
+            return s.ac, s.key, jax.tree.map(jnp.add, totals, metrics)
 
-        learner_state, totals = jax.lax.fori_loop(0, blocks, block, (learner_state, zeros))
+        carry = (learner_state.ac, learner_state.key, zeros)
+        ac, key, totals = jax.lax.cond(blocks > 0, lambda c: jax.lax.fori_loop(0, blocks, block, c), lambda c: c, carry)
+        learner_state = learner_state._replace(ac=ac, key=key)
         means = jax.tree.map(lambda t: t / jnp.maximum(blocks, 1).astype(t.dtype), totals)
         loops = blocks * spec.loop_block
         counters = c._replace(loops=c.loops + loops, credit=credit - blocks * per_block)
@@ -444,6 +484,17 @@ class Tick:
         counters = c._replace(reported=c.reported + jnp.sum(take, dtype=jnp.int32))
         return state._replace(ring=ring._replace(status=status), counters=counters), report
 
+    def _no_report(self, capacity: int) -> Report:
+        """A report of nothing, of the shapes `_report(state, capacity)` gives."""
+        g, feet = self.episode.policy.genotype_size, len(self.episode.task.foot_geoms)
+        shapes = {"present": (capacity,), "parents": (capacity, 2), "key": (capacity, 2),
+                  "descriptors": (capacity, feet), "genotypes": (self.spec.report_elites, g),
+                  "genotype_row": (self.spec.report_elites,)}
+        dtypes = {"present": bool, "key": jnp.uint32, "fitness": jnp.float32, "descriptors": jnp.float32,
+                  "genotypes": jnp.float32}
+        report = Report(**{f: jnp.zeros(shapes.get(f, (capacity,)), dtypes.get(f, jnp.int32)) for f in Report._fields})
+        return report._replace(genotype_row=jnp.full((self.spec.report_elites,), -1, jnp.int32))
+
     # ---- the programs ------------------------------------------------------------------------------
 
     def _tick(self, n: int, state: TickState) -> tuple[TickState, TickResult]:
@@ -452,14 +503,15 @@ class Tick:
         state = self._make(state, live)
         before = state.counters.finished
         state, rows = self._advance(state, n, live)
-        state = self._insert(state, 2 * n)
+        state = jax.lax.cond(jnp.any(state.ring.status == DONE), lambda s: self._insert(s, 2 * n), lambda s: s, state)
         finished = state.counters.finished - before
         if self.learner is not None:
             state, losses, loops = self._learn(state, rows, finished)
             replay_size = state.learner.replay.size
         else:
             losses, loops, replay_size = {}, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32)
-        state, report = self._report(state, 2 * n)
+        state, report = jax.lax.cond(jnp.any(state.ring.status == INSERTED), lambda s: self._report(s, 2 * n),
+                                     lambda s: (s, self._no_report(2 * n)), state)
         state = state._replace(counters=state.counters._replace(tick=state.counters.tick + 1))
         valid = rows[1]
         env_steps = jnp.sum(valid, dtype=jnp.int32)
