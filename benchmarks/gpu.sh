@@ -23,6 +23,10 @@
 #                       end_to_end_TASK_gG.json
 #   time_to_quality     QD-score at wall-clock marks and equal evaluations (TASKS, CONFIGS, G, SEEDS, MARKS; runs
 #                       stop at the last mark or at EVALUATIONS): time_to_quality.json and .png
+#   tick                the one-process tick beside sync:128 and sync:1024 (ant_uni, then humanoid_uni; T = 1000,
+#                       G = 150, MARKS "30 60 120", TICK "tick:4096"), after TD3's learner benchmark (static G):
+#                       learner_tick.json, tick_TASK.json, tick_TASK_sync1024.json; runs that would end past
+#                       DEADLINE are left out (the tick and sync:128 of both tasks go first)
 #   runs                the PGA-ME presets on ant_uni, GENERATIONS each: runs.tar.gz
 #   reproduce           one call of a reproduction study (STUDY: baselines, main or g_sweep): reproduce/
 set -u
@@ -86,6 +90,23 @@ job_time_to_quality() {
     --G ${G:-150} --seeds ${SEEDS:-0} --marks $marks --deadline $(( $(left) - ${marks##* } - 90 )) \
     ${EVALUATIONS:+--evaluations "$EVALUATIONS"} --runs /tmp/ttq-runs --out "$OUT/time_to_quality.json" \
     --plot "$OUT/time_to_quality.png"
+}
+
+job_tick() {
+  local marks=${MARKS:-30 60 120} tick=${TICK:-tick:4096}
+  timeout 100 python3 -m benchmarks.learner --algorithms td3 --tasks ant_uni --repeats 2 --critic-loops 300 \
+    --out "$OUT/learner_tick.json" || echo "learner benchmark stopped (rc $?)"
+  ttq() {  # record file's label, task, configs...
+    local label=$1 task=$2; shift 2
+    # shellcheck disable=SC2086
+    python3 -m benchmarks.time_to_quality --tasks "$task" --configs "$@" --G 150 --seeds 0 --marks $marks \
+      --episode-length 1000 --batch-size 128 --reference 7680 --deadline $(( $(left) - ${marks##* } - 60 )) \
+      --runs "/tmp/tick-runs-$task" --out "$OUT/$label.json"
+  }
+  ttq tick_ant_uni ant_uni "$tick" sync:128
+  ttq tick_humanoid_uni humanoid_uni "$tick" sync:128
+  ttq tick_ant_uni_sync1024 ant_uni sync:1024
+  ttq tick_humanoid_uni_sync1024 humanoid_uni sync:1024
 }
 
 job_learner() {

@@ -4,8 +4,9 @@
         async:4096 --G 150 5000 --seeds 0 --marks 30 60 120 300 --out benchmarks/results/time_to_quality.json \
         --plot benchmarks/results/time_to_quality.png
 
-A configuration is `sync:B` (a sync run of batch B) or `async:N[:R]` (an async run of `--batch-size` B, N slots
-and R = `evaluation.in_flight_per_elite`, 1 unless given).
+A configuration is `sync:B` (a sync run of batch B), `tick:N[:RHO]` (a tick run of `--batch-size` B, N slots and
+RHO = `evaluation.slots_per_evaluation`, its default unless given) or `async:N[:R]` (an async run of
+`--batch-size` B, N slots and R = `evaluation.in_flight_per_elite`, 1 unless given).
 Every one is a real `gacqd run` (pga-me-td3, T = `--episode-length`) for the last wall-clock mark after its
 compile, or until `--evaluations`. G is the critic loops of a generation of `--batch-size` offspring and is
 scaled with the batch (a sync run of B = 1024 at G = 150 runs 1,200 loops a generation), so every
@@ -33,16 +34,16 @@ from services.run import metrics as M
 
 
 def parse_config(spec: str) -> str:
-    """`sync:B` or `async:N[:R]`, checked."""
+    """`sync:B`, `tick:N[:RHO]` or `async:N[:R]`, checked."""
     pipeline, *fields = spec.split(":")
     try:
-        ok = (pipeline == "sync" and len(fields) == 1 or pipeline == "async" and len(fields) in (1, 2)) and \
+        ok = (pipeline == "sync" and len(fields) == 1 or pipeline in ("tick", "async") and len(fields) in (1, 2)) and \
             int(fields[0]) >= 1 and (len(fields) == 1 or float(fields[1]) >= 0)
     except ValueError:
         ok = False
     if not ok:
-        raise argparse.ArgumentTypeError(f"a configuration is sync:B or async:N[:R] (B, N positive ints, R >= 0), "
-                                         f"got {spec!r}")
+        raise argparse.ArgumentTypeError(f"a configuration is sync:B, tick:N[:RHO] or async:N[:R] (B, N positive "
+                                         f"ints, R, RHO >= 0), got {spec!r}")
     return spec
 
 
@@ -52,10 +53,11 @@ def run_config(args, task: str, spec: str, loops: int, seed: int):
     pipeline, size, *r = spec.split(":")
     batch = int(size) if pipeline == "sync" else args.batch_size
     budget = [f"budget.time_limit={max(args.marks)}s", f"budget.evaluations={args.evaluations}"]
+    rate = {"async": "evaluation.in_flight_per_elite", "tick": "evaluation.slots_per_evaluation"}.get(pipeline)
     return cfg.resolve("pga-me-td3", [
         f"pipeline={pipeline}", f"batch_size={batch}", f"learner.num_loops={round(loops * batch / args.batch_size)}",
-        f"evaluation.slots={size if pipeline == 'async' else args.batch_size}",
-        *([f"evaluation.in_flight_per_elite={r[0]}"] if r else []),
+        f"evaluation.slots={size if pipeline != 'sync' else args.batch_size}",
+        *([f"{rate}={r[0]}"] if r else []),
         f"task.episode_length={args.episode_length}", f"seed={seed}", *budget, *args.set], task=task)
 
 
@@ -95,8 +97,9 @@ def one(args, task: str, spec: str, loops: int, seed: int, root: str) -> dict:
     at_seconds, at_evaluations = at_marks(rows, args.marks, args.evaluation_marks)
     step = max(1, len(rows) // 200)  # the curve for plots, at most ~200 points
     return {"task": task, "config": spec, "pipeline": pipeline, "batch_size": config.batch_size,
-            "slots": config.evaluation.slots if pipeline == "async" else None, "G": loops,
+            "slots": config.evaluation.slots if pipeline != "sync" else None, "G": loops,
             "in_flight_per_elite": config.evaluation.in_flight_per_elite if pipeline == "async" else None,
+            "slots_per_evaluation": config.evaluation.slots_per_evaluation if pipeline == "tick" else None,
             "loops_per_generation": config.learner.num_loops, "seed": seed, "episode_length": args.episode_length,
             "card": card_name(),
             "evaluations": rows[-1][M.EVALUATIONS], "seconds": rows[-1][M.TIME],

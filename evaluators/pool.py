@@ -18,6 +18,7 @@ import numpy as np
 import ray
 
 from evaluators.rollout import BatchEvaluator, Evaluation, EvaluatorConfig, Transitions, build_evaluator, policy_keys
+from learner import transfers
 
 log = logging.getLogger("gacqd.evaluators")
 PLACEMENTS = ("spread", "pack")
@@ -42,7 +43,12 @@ class EvaluatorWorker:
     @ray.method(num_returns=3)
     def evaluate(self, genotypes: np.ndarray, keys: np.ndarray) -> tuple[Evaluation, Transitions, tuple[int, str]]:
         """Roll out `genotypes` with per-policy `keys`; both results are host arrays, then (pid, node id)."""
-        return *jax.device_get(self.evaluator(genotypes, keys)), self.where()
+        transfers.count(transfers.FROM_PROCESS, (genotypes, keys))
+        return *transfers.to_host(self.evaluator(genotypes, keys)), self.where()
+
+    def transfers(self) -> dict[str, int]:
+        """This process's bytes moved (`learner.transfers`)."""
+        return transfers.counts()
 
     def where(self) -> tuple[int, str]:
         """(process id, Ray node id) of this worker."""
@@ -141,6 +147,7 @@ class EvaluatorPool:
             while True:
                 try:
                     parts.append(ray.get(calls[w][0]))
+                    transfers.count(transfers.FROM_PROCESS, parts[-1])
                     where.append(ray.get(calls[w][2]))
                     break
                 except ray.exceptions.RayActorError as err:  # lost, or unreachable until Ray sees its node gone
@@ -178,6 +185,10 @@ class EvaluatorPool:
 
     def worker_pids(self) -> list[int]:
         return ray.get([w.pid.remote() for w in self._workers])
+
+    def transfers(self) -> list[dict[str, int]]:
+        """Each worker's bytes moved (`learner.transfers`)."""
+        return ray.get([w.transfers.remote() for w in self._workers])
 
     def worker_devices(self) -> list[str]:
         return ray.get([w.device.remote() for w in self._workers])

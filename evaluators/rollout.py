@@ -12,6 +12,7 @@ import numpy as np
 
 from evaluators.episode import Episode, check_start_key
 from evaluators.tasks import TASKS, SolverSettings, Task, make_task
+from learner import transfers
 from learner.networks import PolicyNetwork, PolicySpec
 from learner.programs import cached_jit
 
@@ -123,6 +124,8 @@ class BatchEvaluator:
         self.episode.check_genotypes(genotypes)
         self.episode.check_keys(keys, genotypes.shape[0])
         start_key = None if self.start_key is None else jnp.asarray(self.start_key)
+        if isinstance(genotypes, np.ndarray):
+            genotypes, keys = transfers.to_device((genotypes, np.asarray(keys)))
         return self._rollout(jnp.asarray(genotypes), jnp.asarray(keys), start_key)
 
     def evaluate(self, genotypes, key: jax.Array) -> tuple[Evaluation, Transitions]:

@@ -19,13 +19,13 @@ import os
 import time
 from typing import NamedTuple
 
-import jax
 import numpy as np
 import ray
 
 from evaluators.pool import scheduling_strategy
 from evaluators.rollout import BatchEvaluator, EvaluatorConfig, build_episode, build_evaluator
 from evaluators.streaming import Finished, StreamingEvaluator
+from learner import transfers
 
 log = logging.getLogger("gacqd.evaluators")
 
@@ -52,6 +52,7 @@ class StreamingWorker:
 
     def submit(self, ids: np.ndarray, genotypes: np.ndarray, keys: np.ndarray) -> int:
         """Queue episodes; returns how many this worker holds (queued or running)."""
+        transfers.count(transfers.FROM_PROCESS, (ids, genotypes, keys))
         self.stream.submit(ids, genotypes, keys)
         return self.stream.queued + self.stream.running
 
@@ -59,7 +60,7 @@ class StreamingWorker:
     def advance(self, chunks: int) -> tuple[Finished, StreamRows]:
         """`chunks` chunks (idle slots step too: the shape stays fixed); the episodes that ended, and the rows."""
         finished, rows, _ = self.stream.advance(chunks)  # dispatched one after the other, then read
-        rows = jax.device_get(rows)
+        rows = transfers.to_host(rows)
         flat = lambda name: np.concatenate([np.reshape(getattr(r, name), (-1,) + getattr(r, name).shape[2:])  # noqa: E731
                                             for r in rows])
         return (finished,
@@ -72,6 +73,10 @@ class StreamingWorker:
     def where(self) -> tuple[int, str]:
         """(process id, Ray node id) of this worker."""
         return os.getpid(), ray.get_runtime_context().get_node_id()
+
+    def transfers(self) -> dict[str, int]:
+        """This process's bytes moved (`learner.transfers`)."""
+        return transfers.counts()
 
 
 class StreamingPool:
@@ -157,6 +162,7 @@ class StreamingPool:
             except ray.exceptions.RayActorError as err:
                 self._restart(w, err)
                 continue
+            transfers.count(transfers.FROM_PROCESS, done)
             for i in done.ids.tolist():
                 del self._held[w][i]
             finished.append(done)
@@ -194,6 +200,10 @@ class StreamingPool:
 
     def worker_pids(self) -> list[int]:
         return ray.get([w.pid.remote() for w in self._workers])
+
+    def transfers(self) -> list[dict[str, int]]:
+        """Each worker's bytes moved (`learner.transfers`)."""
+        return ray.get([w.transfers.remote() for w in self._workers])
 
     def placement(self) -> list[tuple[int, str]]:
         """(pid, Ray node id) of every worker now."""

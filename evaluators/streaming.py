@@ -27,6 +27,7 @@ import numpy as np
 
 from evaluators.episode import Episode, check_start_key, episode_keys
 from evaluators.rollout import Evaluation
+from learner import transfers
 from learner.programs import cached_jit
 
 
@@ -288,7 +289,7 @@ class StreamingEvaluator:
             for n, (i, _, _) in enumerate(entries):
                 self._live[self._tail + n] = i
                 self._id_at[(self._tail + n) % self.queue_size] = i
-            self._queue = self._enqueue(self._queue, *self._block(entries))
+            self._queue = self._enqueue(self._queue, *transfers.to_device(self._block(entries)))
             self._tail += room
 
     def advance(self, chunks: int = 1) -> tuple[Finished, list[ChunkRows], list[np.ndarray]]:
@@ -300,7 +301,7 @@ class StreamingEvaluator:
             self._slots, self._queue, result, chunk_rows = self._chunk(self._slots, self._queue, self._start_key)
             results.append(result)
             rows.append(chunk_rows)
-        results, positions = jax.device_get((results, [r.position for r in rows]))
+        results, positions = transfers.to_host((results, [r.position for r in rows]))
         tags = [np.where(p >= 0, self._id_at[np.maximum(p, 0) % self.queue_size], -1) for p in positions]
         ended = [np.flatnonzero(r.finished) for r in results]
         ids = np.concatenate([self._id_at[e] for e in ended])

@@ -19,8 +19,9 @@ ring of R offspring (made, queued, running, finished, inserted), the archive's d
     learn    their valid steps into the replay; then critic and actor loops in proportion to the evaluations
              finished (G loops per B evaluations, so G keeps its meaning), in blocks of `loop_block`
     report   the inserted offspring, oldest first: kilobytes of ids, origins, fitness, descriptors, lengths,
-             cells, staleness, and the genotypes of those the mirror took (up to `report_elites` a tick; the
-             rest the next), then their ring entries are free
+             cells, staleness, and the genotypes of those the mirror took (up to `spec.report_size(n)` a tick:
+             twice the episodes of T steps that n slots finish in C steps, at most `report_elites`; the rest
+             the next), then their ring entries are free
 
 The host dispatches tick k + 1 before it reads tick k's report (`services.run.tick_loop`), so the device never
 waits for it. Staleness: an offspring made when the mirror held E_sel evaluations and inserted when it held
@@ -34,6 +35,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from typing import Any, NamedTuple
 
 import jax
@@ -168,7 +170,7 @@ class TickSpec:
     max_slots: int  # N
     chunk_steps: int = 25  # C
     slots_per_evaluation: float = 0.05  # rho
-    report_elites: int = 32  # A
+    report_elites: int = 64  # A: the most genotypes a tick's report carries
     loop_block: int = 10  # learner loops per while-loop iteration (a GPU reads the loop's predicate per iteration)
     start_key: tuple[int, int] | None = None  # the run's one start state; None: each from its own key
     refill_when_taken: bool | None = None  # a refill under a conditional (True) or a select (False); None: on a CPU
@@ -210,6 +212,12 @@ class TickSpec:
     def program_size(self, live_slots: int) -> int:
         """The smallest compiled slot count that steps `live_slots` slots."""
         return next(n for n in self.sizes if n >= live_slots)
+
+    def report_size(self, n: int) -> int:
+        """The genotypes the report of a tick of n slots has room for: twice the episodes of T steps that n
+        slots finish in C steps (early falls and a run's first, mostly added, offspring fit), at most
+        `report_elites`. The rows are padding where fewer were added: this bounds the bytes read per tick."""
+        return min(self.report_elites, max(1, math.ceil(2 * n * self.chunk_steps / self.episode.length)))
 
 
 class Tick:
@@ -464,13 +472,13 @@ class Tick:
         counters = c._replace(loops=c.loops + loops, credit=credit - blocks * per_block)
         return state._replace(learner=learner_state, counters=counters), means, loops
 
-    def _report(self, state: TickState, capacity: int) -> tuple[TickState, Report]:
-        """The inserted offspring, oldest first, as far as `capacity` rows and `report_elites` genotypes go."""
+    def _report(self, state: TickState, capacity: int, elites: int) -> tuple[TickState, Report]:
+        """The inserted offspring, oldest first, as far as `capacity` rows and `elites` genotypes go."""
         spec, ring, c = self.spec, state.ring, state.counters
         order, present = _oldest(ring.status == INSERTED, ring.finish, capacity)
         added = present & (ring.inserted[order] <= Status.IMPROVED)
-        take = present & (jnp.cumsum(added) <= spec.report_elites)  # a prefix: oldest first
-        with_genotype = jnp.nonzero(added & take, size=spec.report_elites, fill_value=capacity)[0]
+        take = present & (jnp.cumsum(added) <= elites)  # a prefix: oldest first
+        with_genotype = jnp.nonzero(added & take, size=elites, fill_value=capacity)[0]
         genotype_row = jnp.where(with_genotype < capacity, with_genotype, -1).astype(jnp.int32)
         genotypes = ring.genotypes[order[jnp.minimum(with_genotype, capacity - 1)]]
         genotypes = jnp.where((genotype_row >= 0)[:, None], genotypes, 0.0)
@@ -484,16 +492,15 @@ class Tick:
         counters = c._replace(reported=c.reported + jnp.sum(take, dtype=jnp.int32))
         return state._replace(ring=ring._replace(status=status), counters=counters), report
 
-    def _no_report(self, capacity: int) -> Report:
-        """A report of nothing, of the shapes `_report(state, capacity)` gives."""
+    def _no_report(self, capacity: int, elites: int) -> Report:
+        """A report of nothing, of the shapes `_report(state, capacity, elites)` gives."""
         g, feet = self.episode.policy.genotype_size, len(self.episode.task.foot_geoms)
         shapes = {"present": (capacity,), "parents": (capacity, 2), "key": (capacity, 2),
-                  "descriptors": (capacity, feet), "genotypes": (self.spec.report_elites, g),
-                  "genotype_row": (self.spec.report_elites,)}
+                  "descriptors": (capacity, feet), "genotypes": (elites, g), "genotype_row": (elites,)}
         dtypes = {"present": bool, "key": jnp.uint32, "fitness": jnp.float32, "descriptors": jnp.float32,
                   "genotypes": jnp.float32}
         report = Report(**{f: jnp.zeros(shapes.get(f, (capacity,)), dtypes.get(f, jnp.int32)) for f in Report._fields})
-        return report._replace(genotype_row=jnp.full((self.spec.report_elites,), -1, jnp.int32))
+        return report._replace(genotype_row=jnp.full((elites,), -1, jnp.int32))
 
     # ---- the programs ------------------------------------------------------------------------------
 
@@ -510,8 +517,9 @@ class Tick:
             replay_size = state.learner.replay.size
         else:
             losses, loops, replay_size = {}, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32)
-        state, report = jax.lax.cond(jnp.any(state.ring.status == INSERTED), lambda s: self._report(s, 2 * n),
-                                     lambda s: (s, self._no_report(2 * n)), state)
+        elites = spec.report_size(n)
+        state, report = jax.lax.cond(jnp.any(state.ring.status == INSERTED), lambda s: self._report(s, 2 * n, elites),
+                                     lambda s: (s, self._no_report(2 * n, elites)), state)
         state = state._replace(counters=state.counters._replace(tick=state.counters.tick + 1))
         valid = rows[1]
         env_steps = jnp.sum(valid, dtype=jnp.int32)
@@ -521,10 +529,11 @@ class Tick:
         return state, result
 
     def _flush(self, state: TickState) -> tuple[TickState, Report]:
-        """Insert what has finished and report what is inserted (no step, no making): the end of a run."""
+        """Insert what has finished and report what is inserted, up to `report_elites` genotypes (no step, no
+        making): the end of a session, called until its report is empty."""
         capacity = self.spec.ring_size
         state = self._insert(state, capacity)
-        return self._report(state, capacity)
+        return self._report(state, capacity, self.spec.report_elites)
 
 
 def _oldest(candidate: jax.Array, finish: jax.Array, k: int) -> tuple[jax.Array, jax.Array]:

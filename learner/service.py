@@ -12,6 +12,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from learner import transfers
 from learner.gac import Learner, LearnerConfig, LearnerState
 from learner.replay import batch_from_rows, batch_from_transitions
 
@@ -40,7 +41,8 @@ class LearnerService:
 
         added = 0
         for part in (ray.get(p) if isinstance(p, ray.ObjectRef) else p for p in parts):
-            batch, valid = to_batch(jax.device_put(part))
+            transfers.count(transfers.FROM_PROCESS, part)
+            batch, valid = to_batch(transfers.to_device(part))
             self._state = self.learner.add(self._state, batch, valid)
             added += int(np.sum(part.valid))
         self.transitions_added += added
@@ -50,7 +52,7 @@ class LearnerService:
         """G loops of critic and actor steps; the mean losses, the replay size and the seconds taken."""
         start = time.perf_counter()
         self._state, metrics = self.learner.train(self._state, num_loops)
-        metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
+        metrics = {k: float(v) for k, v in transfers.to_host(metrics).items()}
         metrics["replay_size"] = int(self._state.replay.size)
         c = self.learner.config
         metrics["critic_steps"] = (c.num_loops if num_loops is None else num_loops) * c.critic_steps
@@ -70,11 +72,16 @@ class LearnerService:
         if parents.dtype != np.float32 or parents.ndim != 2 or parents.shape[1] != expected:
             raise ValueError(f"parents must be float32 of shape [P, {expected}], got {parents.dtype} "
                              f"{list(parents.shape)}")
-        return np.asarray(self.learner.vary(self._state, parents, key))
+        transfers.count(transfers.FROM_PROCESS, parents)
+        return transfers.to_host(self.learner.vary(self._state, transfers.to_device(parents), key))
 
     def actor(self) -> np.ndarray:
         """The greedy actor's genotype."""
-        return np.asarray(self.learner.actor_genotype(self._state))
+        return transfers.to_host(self.learner.actor_genotype(self._state))
+
+    def transfers(self) -> dict[str, int]:
+        """This process's bytes moved (`learner.transfers`)."""
+        return transfers.counts()
 
     def where(self) -> tuple[int, str]:
         """(process id, Ray node id) of this learner."""
@@ -93,14 +100,14 @@ class LearnerService:
     def state(self, include_replay: bool = True) -> dict:
         """Host copy of the networks, optimizer states, RNG and (optionally) the replay buffer."""
         state = self._state if include_replay else self._state._replace(replay=None)
-        return {"state": jax.device_get(state), "transitions_added": self.transitions_added}
+        return {"state": transfers.to_host(state), "transitions_added": self.transitions_added}
 
     def restore(self, saved: dict) -> None:
         """Load a `state()`; without a saved replay buffer, the current one is kept."""
         state = saved["state"]
         if state.replay is None:
             state = state._replace(replay=self._state.replay)
-        self._state = jax.device_put(state)
+        self._state = transfers.to_device(state)
         self.transitions_added = saved["transitions_added"]
 
 

@@ -128,7 +128,7 @@ def test_the_report_hands_over_the_added_genotypes_oldest_first(ticked):
     for r in results:
         rows = np.flatnonzero(r.report.present)
         added = rows[r.report.status[rows] <= Status.IMPROVED]
-        assert len(added) <= spec.report_elites
+        assert len(added) <= spec.report_size(int(r.slots)) == len(r.report.genotype_row) <= spec.report_elites
         with_genotype = r.report.genotype_row[r.report.genotype_row >= 0]
         np.testing.assert_array_equal(with_genotype, added)
         for slot, row in enumerate(with_genotype):
@@ -229,6 +229,23 @@ def test_a_tick_reads_the_device_once_and_uses_no_ray(tick_run):
     (loop,) = record["loops"]
     assert loop.fetches == loop.ticks + 1 == record["fetches_in_run"]
     assert sum(r["ticks"] for r in RunDirectory(summary["run_dir"]).rows()) <= loop.ticks
+
+
+def test_a_session_that_stops_mid_run_hands_the_archive_every_elite_the_mirror_took(tmp_path):
+    """One genotype per report: the added elites back up in the ring, and the session's end (its time limit)
+    reports them all, over as many flushes as that takes."""
+    config = cfg.resolve("pga-me-td3", TICK + ["evaluation.report_elites=1", "budget.time_limit=0.2s"])
+    with recording() as record:
+        summary = execute(config, str(tmp_path / "run"), quiet=True)
+    (loop,) = record["loops"]
+    assert summary["stopped_by"].startswith("the time limit") and loop.fetches > loop.ticks + 1
+    device = loop.mirror_rows()
+    store = ArchiveStore(RunDirectory(summary["run_dir"]).archive)
+    try:
+        np.testing.assert_array_equal(device["ids"], store.archive.ids[store.archive.filled_cells])
+        np.testing.assert_array_equal(device["genotypes"], store.archive.genotypes[store.archive.filled_cells])
+    finally:
+        store.close()
 
 
 def test_kill_9_then_resume_loses_and_double_counts_no_evaluation(tmp_path):

@@ -102,7 +102,7 @@ class EvaluationConfig:
     in_flight_per_elite: float = 1.0
     # tick: the live slots are clamp(slots_per_evaluation x evaluations done, B, N) (evaluators.tick)
     slots_per_evaluation: float = 0.05
-    report_elites: int = 32  # tick: genotypes of added elites a tick hands the host at most (the rest: the next)
+    report_elites: int = 64  # tick: genotypes of added elites a tick hands the host at most (the rest: the next)
 
     def __post_init__(self) -> None:
         for name in ("num_workers", "slots", "chunk_steps", "chunks_per_poll", "report_elites"):

@@ -20,7 +20,7 @@ import ray
 
 from archive_store.archive import ORIGINS, Status
 from archive_store.store import RequestIdReused
-from learner import emitters
+from learner import emitters, transfers
 from learner.emitters import Split
 from learner.networks import PolicyNetwork
 from services.run import metrics as M
@@ -54,6 +54,7 @@ class Offspring:
         for origin, value in self.groups.items():
             if isinstance(value, ray.ObjectRef):
                 genotypes = ray.get(value)
+                transfers.count(transfers.FROM_PROCESS, genotypes)
                 self.groups[origin] = genotypes[None] if origin == "actor" else genotypes
         return self.groups, self.parent_ids
 
@@ -74,7 +75,8 @@ def make_offspring(state: RunState, policy: PolicyNetwork, learner, index: int, 
     groups, parent_ids = {}, {}
     if n_ga:
         x, y = selected["genotypes"][:n_ga], selected["genotypes"][n_ga:2 * n_ga]
-        groups["ga"] = np.asarray(_iso_line(k_init, x, y, c.variation.iso_sigma, c.variation.line_sigma))
+        x, y = transfers.to_device((x, y))
+        groups["ga"] = transfers.to_host(_iso_line(k_init, x, y, c.variation.iso_sigma, c.variation.line_sigma))
         parent_ids["ga"] = np.stack([selected["ids"][:n_ga], selected["ids"][n_ga:2 * n_ga]], axis=1)
     if n_pg:
         groups["pg"] = learner.vary.remote(selected["genotypes"][2 * n_ga:], np.asarray(k_vary))

@@ -8,6 +8,10 @@ do not cover is the driver's own bookkeeping.
 outside `evaluate`, the learner outside `vary` and `learn` (single-policy: outside `train`). Offspring are
 made from the archive and learner of their own generation, so their staleness is 0.
 
+`tick`: one program on the device does all of a stretch of the loop; `evaluate` is the time the host waited
+for a tick's report, `insert` and `checkpoint` its own work beside the device's. The slots' occupancy and the
+staleness come from the rows, as for `async`.
+
 `async`: the services work at once, and a phase is the time the driver waited for it (`evaluate`: for
 the workers' chunks, `vary`: for PG offspring, `learn`: for a learner that fell behind). What the services
 did comes from the rows' own counts: the evaluators' slot occupancy (steps of episodes over slot-steps
@@ -29,8 +33,8 @@ from services.run import metrics as M
 def profile(rows: list[dict], pipeline: str = "sync") -> dict:
     """Seconds per phase (total, share of the run's, median per generation), the services' idle shares,
     the run's rate, and the staleness distribution, from a run's metrics rows."""
-    if pipeline not in ("sync", "async"):
-        raise ValueError(f"pipeline must be 'sync' or 'async', got {pipeline!r}")
+    if pipeline not in ("sync", "tick", "async"):
+        raise ValueError(f"pipeline must be 'sync', 'tick' or 'async', got {pipeline!r}")
     if not rows:
         raise ValueError("the run has no metrics rows yet: no generation has finished")
     total = float(sum(r[M.TIME_GENERATION] for r in rows))
@@ -57,8 +61,9 @@ def profile(rows: list[dict], pipeline: str = "sync") -> dict:
     env_steps = sum(r[M.ENV_STEPS] for r in rows)
     slot_steps = sum(r[M.ENV_STEPS] / r[M.SLOT_OCCUPANCY] for r in rows if r.get(M.SLOT_OCCUPANCY))
     learner_seconds = sum(r[M.LEARNER_BUSY] * r[M.TIME_GENERATION] for r in rows if r.get(M.LEARNER_BUSY) is not None)
-    result["idle_share"] = {"evaluator_slots": 1.0 - env_steps / slot_steps if slot_steps else 1.0,
-                            "learner": 1.0 - learner_seconds / total}
+    result["idle_share"] = {"evaluator_slots": 1.0 - env_steps / slot_steps if slot_steps else 1.0}
+    if pipeline == "async":  # the tick's learner works inside the tick's program
+        result["idle_share"]["learner"] = 1.0 - learner_seconds / total
     result["staleness"] = {part: staleness(rows, key) for part, key in (("archive", M.STALENESS_ARCHIVE),
                                                                         ("learner", M.STALENESS_LEARNER))}
     return result

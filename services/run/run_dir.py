@@ -10,6 +10,8 @@
     ledger/              pipeline tick: every tick's report, journaled before the archive sees it
                          (`services.run.tick_loop.Ledger`); the files a checkpoint covers are removed
     tensorboard/         the metrics rows as TensorBoard scalars (`tensorboard --logdir RUN_DIR`)
+    transfers.json       per session that ran to its budget: its evaluations and the bytes each process moved
+                         (host to device, device to host, in from another process: `learner.transfers`)
     plots/               curves and the archive picture, written when the run ends
 """
 
@@ -52,6 +54,7 @@ class RunDirectory:
         self.archive_address = os.path.join(self.path, ARCHIVE_ADDRESS)
         self.tensorboard = os.path.join(self.path, "tensorboard")
         self.ledger = os.path.join(self.path, "ledger")
+        self.transfers = os.path.join(self.path, "transfers.json")
         self._created = False  # `create` wrote here ...
         self._made_root: str | None = None  # ... in this new folder (None: in the path's own, empty, folder)
 
@@ -132,6 +135,15 @@ class RunDirectory:
             f.write(json.dumps(row) + "\n")
         with open(self.metrics_csv, "a", newline="") as f:
             csv.DictWriter(f, COLUMNS, extrasaction="ignore").writerow(row)
+
+    def add_transfers(self, evaluations: int, processes: list[dict]) -> None:
+        """Record a session's bytes moved, per process, beside the evaluations it made."""
+        sessions = []
+        if os.path.exists(self.transfers):
+            with open(self.transfers) as f:
+                sessions = json.load(f)["sessions"]
+        sessions.append({"evaluations": int(evaluations), "processes": processes})
+        atomic_write(self.transfers, json.dumps({"sessions": sessions}, indent=2).encode())
 
     # ---- checkpoints -------------------------------------------------------------------------------
 

@@ -108,9 +108,11 @@ class Services:
         self.server = self.archive = self.pool = self.learner = self.address_file = None
         self.started_ray = False
         try:
+            if not loop.in_process:  # Ray's processes start before this one serves gRPC (they fork)
+                self._start_ray(address)
             self._open_archive(config, run, archive, token, tls)
             if not loop.in_process:
-                self._start_ray(config, loop, address)
+                self._start_actors(config, loop)
         except BaseException:
             self.close()
             raise
@@ -133,10 +135,9 @@ class Services:
         if archive:  # once it answered: a restarted service is waited for, its requests retried under their ids
             self.archive.reconnect_s = ARCHIVE_RECONNECT_S
 
-    def _start_ray(self, config: RunConfig, loop: type[Loop], address: str | None) -> None:
+    def _start_ray(self, address: str | None) -> None:
         import ray
 
-        from evaluators.rollout import EvaluatorConfig, build_evaluator
         from services.run.runtime import connect_ray, start_local_ray
 
         self.started_ray = not ray.is_initialized()
@@ -144,6 +145,13 @@ class Services:
             connect_ray(address, log_to_driver=False)
         else:
             start_local_ray(log_to_driver=False)
+
+    def _start_actors(self, config: RunConfig, loop: type[Loop]) -> None:
+        """The learner (or trainer) and the evaluator pool the loop asks for, on the Ray cluster."""
+        import ray
+
+        from evaluators.rollout import EvaluatorConfig, build_evaluator
+
         cluster_gpus = ray.cluster_resources().get("GPU", 0.0)
         e = config.evaluation
         learner_gpus, worker_gpus = placement(cluster_gpus, e.num_workers)
@@ -196,6 +204,19 @@ class Services:
         actor = ray.remote(SinglePolicyService).options(num_cpus=1, num_gpus=num_gpus,
                                                         runtime_env={"env_vars": env_vars})
         return actor.remote(config)
+
+    def transfers(self) -> list[dict]:
+        """The bytes each process of the run moved (`learner.transfers`): this one, the evaluators', the learner's."""
+        from learner import transfers
+
+        processes = [{"process": "driver", **transfers.counts()}]
+        if self.pool is not None:
+            processes += [{"process": f"evaluator {i}", **c} for i, c in enumerate(self.pool.transfers())]
+        if self.learner is not None and hasattr(self.learner, "transfers"):
+            import ray
+
+            processes.append({"process": "learner", **ray.get(self.learner.transfers.remote())})
+        return processes
 
     def close(self) -> None:
         if self.pool is not None:
@@ -318,7 +339,9 @@ def execute(config: RunConfig, run_dir: str, resume: bool = False, address: str 
                 compile_ahead(loop, config, services.learner is not None)
                 started = True
                 try:
+                    evaluations_before = state.evaluations
                     reason = loop.run()
+                    run.add_transfers(state.evaluations - evaluations_before, services.transfers())
                 except KeyboardInterrupt:
                     state.checkpoint()
                     progress.close()

@@ -38,6 +38,7 @@ from archive_store.serialization import pack, unpack_trusted
 from archive_store.tessellation import Tessellation
 from evaluators.rollout import EvaluatorConfig, build_episode
 from evaluators.tick import Tick, TickSpec
+from learner import transfers
 from learner.emitters import Emitters
 from learner.gac import Learner
 from services.run import metrics as M
@@ -186,6 +187,7 @@ class TickLoop:
         checkpoint (or a fresh one), empty slots and ring, offspring numbers going on from the run's."""
         c, info = self.config, self.state.archive.info()
         rows = self.state.archive.query(top=info["num_cells"], genotypes=True)
+        transfers.count(transfers.TO_DEVICE, rows)
         mirror = mirrors.from_rows(rows, info["num_cells"], info["genotype_size"], info["descriptor_size"])
         learner_state = None
         if self.learner is not None:
@@ -195,7 +197,7 @@ class TickLoop:
                 saved = saved_learner_state(checkpoint, replay_buffer, learner_state)
                 if saved.replay is None:
                     saved = saved._replace(replay=learner_state.replay)
-                learner_state = jax.device_put(saved)
+                learner_state = transfers.to_device(saved)
         seed = jax.random.PRNGKey(c.seed)
         key = jax.random.fold_in(jax.random.fold_in(seed, MAKE_STREAM), self.session)
         done = self.state.evaluations + self.generation.count
@@ -265,7 +267,7 @@ class TickLoop:
     def _read(self, result) -> bool:
         """Read a tick's result (the blocking read) and take its report; whether the run has finished."""
         start = time.perf_counter()
-        result = jax.device_get(result)
+        result = transfers.to_host(result)
         self.fetches += 1
         self.times["evaluate"] += time.perf_counter() - start
         c = result.counters
@@ -279,11 +281,15 @@ class TickLoop:
         return int(c.made) >= int(c.make_limit) and int(c.reported) == int(c.made)
 
     def _flush(self) -> None:
-        """The end of a session: what has finished is inserted and reported (offspring still queued or running
-        are dropped)."""
-        self.device, report = self.compiled["flush"](self.device)
-        self._take(jax.device_get(report), {})
-        self.fetches += 1
+        """The end of a session: what has finished is inserted and reported, as many reports as that takes
+        (offspring still queued or running are dropped)."""
+        while True:
+            self.device, report = self.compiled["flush"](self.device)
+            report = transfers.to_host(report)
+            self.fetches += 1
+            self._take(report, {})
+            if not report.present.any():
+                return
 
     def _take(self, report, tick: dict) -> None:
         """A tick's report into the ledger, then the archive and the counters."""
@@ -390,6 +396,7 @@ class TickLoop:
         self.refreshed = time.monotonic()
         info = self.state.archive.info()
         rows = self.state.archive.query(top=info["num_cells"], genotypes=True)
+        transfers.count(transfers.TO_DEVICE, rows)
         other = mirrors.from_rows(rows, info["num_cells"], info["genotype_size"], info["descriptor_size"])
         self.device = self.programs.refresh(self.device, other)
 
@@ -408,7 +415,7 @@ class TickLoop:
         copy = self._copy(state if with_buffer else state._replace(replay=None))
 
         def fetch() -> dict:
-            host = jax.device_get(copy)
+            host = transfers.to_host(copy)
             return {"state": host if with_buffer else host._replace(replay=None), "transitions_added": 0}
 
         return fetch

@@ -1,0 +1,52 @@
+"""The bytes a process moves, counted where it moves them: host to device, device to host, and in from another
+process (Ray arguments, returns and object references). Every pipeline's costs on an accelerator show on a CPU
+too: a run writes its processes' counts beside its metrics (`RUN_DIR/transfers.json`, per process), and
+`benchmarks/transfers.py` divides them by the evaluations.
+
+The counts are this process's, since it started (`counts()`); a Ray actor answers them through its
+`transfers()` method.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import jax
+import numpy as np
+
+TO_DEVICE, TO_HOST, FROM_PROCESS = "to_device", "to_host", "from_process"
+_counts = {TO_DEVICE: 0, TO_HOST: 0, FROM_PROCESS: 0}
+_calls = {TO_DEVICE: 0, TO_HOST: 0, FROM_PROCESS: 0}
+_lock = threading.Lock()
+
+
+def nbytes(tree) -> int:
+    """The bytes of a pytree's arrays (host or device)."""
+    return int(sum(np.asarray(x).nbytes if not hasattr(x, "nbytes") else x.nbytes for x in jax.tree.leaves(tree)))
+
+
+def count(kind: str, tree) -> None:
+    """Add `tree`'s bytes to this process's count of `kind`."""
+    size = nbytes(tree)
+    with _lock:
+        _counts[kind] += size
+        _calls[kind] += 1
+
+
+def to_host(tree):
+    """`jax.device_get(tree)`, counted."""
+    host = jax.device_get(tree)
+    count(TO_HOST, host)
+    return host
+
+
+def to_device(tree):
+    """`jax.device_put(tree)`, counted."""
+    count(TO_DEVICE, tree)
+    return jax.device_put(tree)
+
+
+def counts() -> dict[str, int]:
+    """This process's bytes (and calls, `KIND_calls`) so far."""
+    with _lock:
+        return {**_counts, **{f"{k}_calls": v for k, v in _calls.items()}}
