@@ -10,6 +10,8 @@ import time
 
 import psutil
 
+UNBUFFERED = {**os.environ, "PYTHONUNBUFFERED": "1"}
+
 
 def gacqd(*args: str) -> list[str]:
     """The command line of `gacqd ARGS` with this interpreter."""
@@ -23,6 +25,22 @@ def wait_for_rows(proc: subprocess.Popen, run, rows: int, timeout: float = 600) 
         assert proc.poll() is None, proc.stdout.read()
         assert time.monotonic() < deadline, "the run made no progress"
         time.sleep(0.02)
+
+
+def run_then_kill(run, args: list[str], rows: int) -> list[dict]:
+    """Start `gacqd run ARGS --run-dir RUN --quiet` (`run` a RunDirectory), SIGKILL its process tree once the run
+    holds `rows` metrics rows, and return the rows it had."""
+    proc = subprocess.Popen(gacqd("run", *args, "--run-dir", run.path, "--quiet"), env=UNBUFFERED,
+                            start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    wait_for_rows(proc, run, rows)
+    kill_tree(proc)  # the run's own processes (driver, Ray's, workers), by id
+    return run.rows()
+
+
+def resume(run) -> subprocess.CompletedProcess:
+    """`gacqd resume RUN --quiet` to its end (`run` a RunDirectory)."""
+    return subprocess.run(gacqd("resume", run.path, "--quiet"), env=UNBUFFERED, capture_output=True, text=True,
+                          timeout=600)
 
 
 def kill_tree(proc: subprocess.Popen) -> None:

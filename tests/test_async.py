@@ -10,14 +10,13 @@ import contextlib
 import math
 import os
 import signal
-import subprocess
 import time
 
 import jax
 import numpy as np
 import pytest
 import ray
-from processes import gacqd, kill_tree, wait_for_rows
+from processes import resume, run_then_kill
 
 from archive_store.archive import ORIGINS
 from archive_store.store import ArchiveStore
@@ -150,21 +149,13 @@ def test_fresh_offspring_keep_their_archive_staleness_within_the_bound(ray_sessi
 
 
 def test_kill_9_then_resume_loses_and_double_counts_no_evaluation(ray_session, tmp_path):
-    run_dir = str(tmp_path / "killed")
+    run = RunDirectory(str(tmp_path / "killed"))
     settings = [a for s in ASYNC if not s.startswith("budget.") for a in ("--set", s)]
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    proc = subprocess.Popen(gacqd("run", "--preset", "pga-me-td3", "--generations", str(BLOCKS), "--run-dir",
-                                  run_dir, "--quiet", *settings), env=env, start_new_session=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    run = RunDirectory(run_dir)
-    wait_for_rows(proc, run, 4)
-    kill_tree(proc)
-    before = run.rows()
+    before = run_then_kill(run, ["--preset", "pga-me-td3", "--generations", str(BLOCKS), *settings], 4)
     checkpoint_at = run.load_checkpoint()[0]["generation"]
     assert 4 <= len(before) < BLOCKS and checkpoint_at <= len(before)
 
-    resumed = subprocess.run(gacqd("resume", run_dir, "--quiet"), env=env, capture_output=True, text=True,
-                             timeout=600)
+    resumed = resume(run)
     assert resumed.returncode == 0, resumed.stdout + resumed.stderr
     after = run.rows()
     assert [r["generation"] for r in after] == list(range(BLOCKS))

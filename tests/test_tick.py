@@ -9,8 +9,6 @@ host and device but its one report, and nothing through Ray.
 from __future__ import annotations
 
 import contextlib
-import os
-import subprocess
 import threading
 
 import jax
@@ -18,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import ray
-from processes import gacqd, kill_tree, wait_for_rows
+from processes import resume, run_then_kill
 
 from archive_store import mirror as mirrors
 from archive_store.archive import ORIGINS, Status
@@ -249,20 +247,12 @@ def test_a_session_that_stops_mid_run_hands_the_archive_every_elite_the_mirror_t
 
 
 def test_kill_9_then_resume_loses_and_double_counts_no_evaluation(tmp_path):
-    run_dir = str(tmp_path / "killed")
+    run = RunDirectory(str(tmp_path / "killed"))
     settings = [a for s in TICK + ["checkpoint.every=3"] for a in ("--set", s)]
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    proc = subprocess.Popen(gacqd("run", "--preset", "pga-me-td3", "--generations", "40", "--run-dir", run_dir,
-                                  "--quiet", *settings), env=env, start_new_session=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    run = RunDirectory(run_dir)
-    wait_for_rows(proc, run, 10)
-    kill_tree(proc)
-    before = run.rows()
+    before = run_then_kill(run, ["--preset", "pga-me-td3", "--generations", "40", *settings], 10)
     checkpoint_at = run.load_checkpoint()[0]["generation"]
     assert 10 <= len(before) < 40 and checkpoint_at <= len(before)
-    resumed = subprocess.run(gacqd("resume", run_dir, "--quiet"), env=env, capture_output=True, text=True,
-                             timeout=600)
+    resumed = resume(run)
     assert resumed.returncode == 0, resumed.stdout + resumed.stderr
     after = run.rows()
     assert [r["evaluations"] for r in after] == [B * (g + 1) for g in range(40)]
