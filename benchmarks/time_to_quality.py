@@ -4,9 +4,10 @@
         async:4096 --G 150 5000 --seeds 0 --marks 30 60 120 300 --out benchmarks/results/time_to_quality.json \
         --plot benchmarks/results/time_to_quality.png
 
-A configuration is `sync:B` (a sync run of batch B), `tick:N[:RHO]` (a tick run of `--batch-size` B, N slots and
-RHO = `evaluation.slots_per_evaluation`, its default unless given) or `async:N[:R]` (an async run of
-`--batch-size` B, N slots and R = `evaluation.in_flight_per_elite`, 1 unless given).
+A configuration is `sync:B` (a sync run of batch B), `tick:N[:RHO[:B]]` (a tick run of N slots, RHO =
+`evaluation.slots_per_evaluation`, its default unless given, and batches of B, `--batch-size` unless given)
+or `async:N[:R]` (an async run of `--batch-size` B, N slots and R = `evaluation.in_flight_per_elite`, 1
+unless given).
 Every one is a real `gacqd run` (pga-me-td3, T = `--episode-length`) for the last wall-clock mark after its
 compile, or until `--evaluations`. G is the critic loops of a generation of `--batch-size` offspring and is
 scaled with the batch (a sync run of B = 1024 at G = 150 runs 1,200 loops a generation), so every
@@ -34,15 +35,16 @@ from services.run import metrics as M
 
 
 def parse_config(spec: str) -> str:
-    """`sync:B`, `tick:N[:RHO]` or `async:N[:R]`, checked."""
+    """`sync:B`, `tick:N[:RHO[:B]]` or `async:N[:R]`, checked."""
     pipeline, *fields = spec.split(":")
+    most = {"sync": 1, "tick": 3, "async": 2}.get(pipeline, 0)
     try:
-        ok = (pipeline == "sync" and len(fields) == 1 or pipeline in ("tick", "async") and len(fields) in (1, 2)) and \
-            int(fields[0]) >= 1 and (len(fields) == 1 or float(fields[1]) >= 0)
+        ok = 1 <= len(fields) <= most and int(fields[0]) >= 1 and (len(fields) < 2 or float(fields[1]) >= 0) and \
+            (len(fields) < 3 or 1 <= int(fields[2]) <= int(fields[0]))
     except ValueError:
         ok = False
     if not ok:
-        raise argparse.ArgumentTypeError(f"a configuration is sync:B, tick:N[:RHO] or async:N[:R] (B, N positive "
+        raise argparse.ArgumentTypeError(f"a configuration is sync:B, tick:N[:RHO[:B]] or async:N[:R] (B <= N positive "
                                          f"ints, R, RHO >= 0), got {spec!r}")
     return spec
 
@@ -51,7 +53,7 @@ def run_config(args, task: str, spec: str, loops: int, seed: int):
     from services.run import config as cfg
 
     pipeline, size, *r = spec.split(":")
-    batch = int(size) if pipeline == "sync" else args.batch_size
+    batch = int(size) if pipeline == "sync" else int(r[1]) if len(r) > 1 else args.batch_size
     budget = [f"budget.time_limit={max(args.marks)}s", f"budget.evaluations={args.evaluations}"]
     rate = {"async": "evaluation.in_flight_per_elite", "tick": "evaluation.slots_per_evaluation"}.get(pipeline)
     return cfg.resolve("pga-me-td3", [

@@ -278,9 +278,9 @@ class Tick:
         filled = jnp.any(state.mirror.filled)
 
         def may_make(carry) -> jax.Array:
-            c = carry[2]  # the first batch of random policies alone: the next are made from its elites
+            c = carry[2]  # the first batch of random policies alone: the next are made from all its elites
             return ((c.made < c.make_limit) & (c.made - c.finished <= live) & (r - (c.made - c.reported) >= b)
-                    & (filled | (c.made == c.finished)))
+                    & ((filled & (c.finished >= b)) | (c.made == c.finished)))
 
         def make(carry):  # the loop carries what a batch changes (not the mirror, the learner or the slots)
             ring, queue, counters, key = carry
