@@ -9,6 +9,7 @@ host and device but its one report, and nothing through Ray.
 from __future__ import annotations
 
 import contextlib
+import json
 import threading
 
 import jax
@@ -226,7 +227,13 @@ def test_a_tick_reads_the_device_once_and_uses_no_ray(tick_run):
     config, summary, record = tick_run
     (loop,) = record["loops"]
     assert loop.fetches == loop.ticks + 1 == record["fetches_in_run"]
-    assert sum(r["ticks"] for r in RunDirectory(summary["run_dir"]).rows()) <= loop.ticks
+    run = RunDirectory(summary["run_dir"])
+    assert sum(r["ticks"] for r in run.rows()) <= loop.ticks
+    with open(run.transfers) as f:
+        (session,) = json.load(f)["sessions"]
+    (driver,) = session["processes"]  # the run's one process: nothing in from another, every read counted
+    assert session["evaluations"] == summary["evaluations"] and driver["from_process"] == 0
+    assert driver["to_host_calls"] >= loop.fetches and driver["to_host"] > 0
 
 
 def test_a_session_that_stops_mid_run_hands_the_archive_every_elite_the_mirror_took(tmp_path):

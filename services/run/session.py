@@ -105,8 +105,11 @@ class Services:
 
     def __init__(self, config: RunConfig, run: RunDirectory, loop: type[Loop], address: str | None = None,
                  archive: str | None = None, token: str | None = None, tls: bool | str | None = None):
+        from learner import transfers
+
         self.server = self.archive = self.pool = self.learner = self.address_file = None
         self.started_ray = False
+        self.driver_counts = transfers.counts()  # this process's counts go on over runs: the run's are the rest
         try:
             if not loop.in_process:  # Ray's processes start before this one serves gRPC (they fork)
                 self._start_ray(address)
@@ -206,10 +209,12 @@ class Services:
         return actor.remote(config)
 
     def transfers(self) -> list[dict]:
-        """The bytes each process of the run moved (`learner.transfers`): this one, the evaluators', the learner's."""
+        """The bytes each process of the run moved since these services started (`learner.transfers`): this one,
+        the evaluators', the learner's."""
         from learner import transfers
 
-        processes = [{"process": "driver", **transfers.counts()}]
+        now = transfers.counts()
+        processes = [{"process": "driver", **{k: v - self.driver_counts[k] for k, v in now.items()}}]
         if self.pool is not None:
             processes += [{"process": f"evaluator {i}", **c} for i, c in enumerate(self.pool.transfers())]
         if self.learner is not None and hasattr(self.learner, "transfers"):
