@@ -25,6 +25,7 @@ from archive_store.store import ArchiveStore
 from archive_store.tessellation import CVT
 from evaluators.rollout import EvaluatorConfig, build_episode, build_evaluator
 from evaluators.tick import Tick, TickSpec
+from learner import transfers
 from learner.algorithm import ActorCriticConfig
 from learner.emitters import Emitters, batch_split
 from learner.gac import Learner, LearnerConfig
@@ -173,6 +174,7 @@ def recording():
 @pytest.fixture(scope="module")
 def tick_run(tmp_path_factory):
     config = cfg.resolve("pga-me-td3", TICK + ["budget.generations=20"])
+    transfers.count(transfers.FROM_PROCESS, np.zeros(8, np.float32))  # this process's, before the run: not the run's
     with recording() as record:
         summary = execute(config, str(tmp_path_factory.mktemp("tick") / "run"), quiet=True)
         record["fetches_in_run"] = record["fetches"]
