@@ -238,14 +238,15 @@ def test_a_tick_reads_the_device_once_and_uses_no_ray(tick_run):
     assert driver["to_host_calls"] >= loop.fetches and driver["to_host"] > 0
 
 
-def test_a_session_that_stops_mid_run_hands_the_archive_every_elite_the_mirror_took(tmp_path):
-    """One genotype per report: the added elites back up in the ring, and the session's end (its time limit)
-    reports them all, over as many flushes as that takes."""
-    config = cfg.resolve("pga-me-td3", TICK + ["evaluation.report_elites=1", "budget.time_limit=0.2s"])
+def test_a_session_that_stops_mid_run_hands_the_archive_every_elite_the_mirror_took(tmp_path, monkeypatch):
+    """One genotype per report: the first batch's added elites back up in the ring, and the session's end
+    (here after 4 ticks, as a time limit would end it) reports them all, over as many flushes as that takes."""
+    config = cfg.resolve("pga-me-td3", TICK + ["evaluation.report_elites=1", "budget.generations=20"])
+    monkeypatch.setattr(tick_loop.TickLoop, "_time_up", lambda self: "four ticks" if self.ticks >= 4 else None)
     with recording() as record:
         summary = execute(config, str(tmp_path / "run"), quiet=True)
     (loop,) = record["loops"]
-    assert summary["stopped_by"].startswith("the time limit") and loop.fetches > loop.ticks + 1
+    assert summary["stopped_by"] == "four ticks" and loop.fetches > loop.ticks + 1
     device = loop.mirror_rows()
     store = ArchiveStore(RunDirectory(summary["run_dir"]).archive)
     try:
