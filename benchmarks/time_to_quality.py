@@ -49,18 +49,23 @@ def parse_config(spec: str) -> str:
     return spec
 
 
+def pipeline_overrides(spec: str, batch_size: int, loops: int) -> list[str]:
+    """The config overrides of a configuration (`parse_config`'s): its pipeline, batch, slots and rate, and G
+    scaled from `loops` per `batch_size` offspring to its own batch."""
+    pipeline, size, *r = spec.split(":")
+    batch = int(size) if pipeline == "sync" else int(r[1]) if len(r) > 1 else batch_size
+    rate = {"async": "evaluation.in_flight_per_elite", "tick": "evaluation.slots_per_evaluation"}.get(pipeline)
+    return [f"pipeline={pipeline}", f"batch_size={batch}", f"learner.num_loops={round(loops * batch / batch_size)}",
+            f"evaluation.slots={size if pipeline != 'sync' else batch_size}", *([f"{rate}={r[0]}"] if r else [])]
+
+
 def run_config(args, task: str, spec: str, loops: int, seed: int):
     from services.run import config as cfg
 
-    pipeline, size, *r = spec.split(":")
-    batch = int(size) if pipeline == "sync" else int(r[1]) if len(r) > 1 else args.batch_size
     budget = [f"budget.time_limit={max(args.marks)}s", f"budget.evaluations={args.evaluations}"]
-    rate = {"async": "evaluation.in_flight_per_elite", "tick": "evaluation.slots_per_evaluation"}.get(pipeline)
-    return cfg.resolve("pga-me-td3", [
-        f"pipeline={pipeline}", f"batch_size={batch}", f"learner.num_loops={round(loops * batch / args.batch_size)}",
-        f"evaluation.slots={size if pipeline != 'sync' else args.batch_size}",
-        *([f"{rate}={r[0]}"] if r else []),
-        f"task.episode_length={args.episode_length}", f"seed={seed}", *budget, *args.set], task=task)
+    return cfg.resolve("pga-me-td3", [*pipeline_overrides(spec, args.batch_size, loops),
+                                      f"task.episode_length={args.episode_length}", f"seed={seed}", *budget, *args.set],
+                       task=task)
 
 
 def curves(row: dict) -> dict:

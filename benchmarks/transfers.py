@@ -19,7 +19,7 @@ import sys
 import tempfile
 
 from benchmarks.common import card_name, versions, write_records
-from benchmarks.time_to_quality import parse_config
+from benchmarks.time_to_quality import parse_config, pipeline_overrides
 
 KINDS = ("to_device", "to_host", "from_process")
 
@@ -51,18 +51,13 @@ def one(args, spec: str, root: str) -> dict:
     from services.run.run_dir import RunDirectory
     from services.run.session import execute
 
-    pipeline, size, *rate = spec.split(":")
-    batch = int(size) if pipeline == "sync" else args.batch_size
-    key = {"async": "evaluation.in_flight_per_elite", "tick": "evaluation.slots_per_evaluation"}.get(pipeline)
     config = cfg.resolve("pga-me-td3", [
-        f"pipeline={pipeline}", f"batch_size={batch}", f"learner.num_loops={args.G}",
-        f"evaluation.slots={size if pipeline != 'sync' else batch}", *([f"{key}={rate[0]}"] if rate else []),
-        f"task.episode_length={args.episode_length}", f"budget.evaluations={args.evaluations}",
-        f"checkpoint.every={10**9}", f"seed={args.seed}"], task=args.task)
+        *pipeline_overrides(spec, args.batch_size, args.G), f"task.episode_length={args.episode_length}",
+        f"budget.evaluations={args.evaluations}", f"checkpoint.every={10**9}", f"seed={args.seed}"], task=args.task)
     summary = execute(config, os.path.join(root, spec.replace(":", "_")), quiet=True)
     with open(RunDirectory(summary["run_dir"]).transfers) as f:
         measured = per_evaluation(json.load(f))
-    return {"task": args.task, "config": spec, "pipeline": pipeline, "batch_size": batch,
+    return {"task": args.task, "config": spec, "pipeline": config.pipeline, "batch_size": config.batch_size,
             "episode_length": args.episode_length, "G": args.G, "card": card_name(), **measured,
             "versions": versions()}
 
@@ -72,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--task", default="ant_uni")
     parser.add_argument("--configs", nargs="+", type=parse_config, default=["sync:32", "tick:32", "async:32"])
     parser.add_argument("--batch-size", type=int, default=32, help="B of the tick and async configurations")
-    parser.add_argument("--G", type=int, default=150)
+    parser.add_argument("--G", type=int, default=150, help="critic loops per --batch-size offspring")
     parser.add_argument("--episode-length", type=int, default=250)
     parser.add_argument("--evaluations", type=int, default=640)
     parser.add_argument("--seed", type=int, default=0)

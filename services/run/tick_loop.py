@@ -273,7 +273,7 @@ class TickLoop:
         c = result.counters
         self.live_slots = int(result.live_slots)
         self.made = int(result.next_number)
-        tick = {"ticks": 1, "fetched_bytes": sum(x.nbytes for x in jax.tree.leaves(result)),
+        tick = {"ticks": 1, "fetched_bytes": transfers.nbytes(result),
                 "slot_steps": int(result.slots) * self.spec.chunk_steps, "env_steps": int(result.env_steps),
                 "loops": int(result.loops_run), "live_slots": self.live_slots,
                 **{f"loss_{k}": float(v) for k, v in result.learner.items()}, "replay_size": int(result.replay_size)}
