@@ -113,6 +113,30 @@ def best_per_cell(candidates: np.ndarray, fitness: np.ndarray, cells: np.ndarray
     return order[first]
 
 
+def plan_insert(tessellation: Tessellation, fitness, descriptors, elite_fitness: np.ndarray, elite_ids: np.ndarray,
+                valid: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The insert decision, a pure function: each candidate's status and cell (-1 where INVALID) against the
+    elites' fitness and ids per cell (-inf and -1 where empty). A candidate with a NaN or infinite fitness or
+    descriptor (or False in `valid`) is INVALID; within the batch the fittest candidate of each cell competes
+    (the first on ties) and replaces the occupant only if strictly fitter: NEW in an empty cell, IMPROVED
+    in a filled one. `Archive.plan` decides with it, and `ArchiveClient.insert` against the elites it last
+    saw (a lower bound: elites only get fitter), so that it sends only the candidates that may be added."""
+    fitness = np.asarray(fitness, np.float32)
+    descriptors = np.asarray(descriptors, np.float32)
+    ok = np.isfinite(fitness) & np.all(np.isfinite(descriptors), axis=1)
+    if valid is not None:
+        ok &= valid
+    cells = np.full(len(fitness), -1, np.int64)
+    cells[ok] = tessellation.cells(descriptors[ok])
+    status = np.full(len(fitness), Status.NOT_ADDED, np.int8)
+    status[~ok] = Status.INVALID
+    best = best_per_cell(np.flatnonzero(ok), fitness, cells)
+    if len(best):
+        winners = best[fitness[best] > elite_fitness[cells[best]]]
+        status[winners] = np.where(elite_ids[cells[winners]] < 0, Status.NEW, Status.IMPROVED)
+    return status, cells
+
+
 def uniform_selector(rng: np.random.Generator, filled_cells: np.ndarray, n: int) -> np.ndarray:
     """n cells drawn uniformly, with replacement, from the filled ones."""
     return filled_cells[rng.integers(0, len(filled_cells), n)]
@@ -127,7 +151,7 @@ class Archive:
     Besides its genotype, fitness and descriptor, an elite keeps where it came from (`generation`,
     `origin`, `parents`, `inserted_at`) and how it was evaluated: `eval_key` (the per-policy PRNG key, two
     uint32 words) and `eval_slot` (its index in the evaluator's batch and that batch's size), which is what
-    an exact replay needs (see `services.run.playback`); -1 where the inserter gave none.
+    an exact playback needs (see `services.run.playback`); -1 where the inserter gave none.
     """
 
     def __init__(self, tessellation: Tessellation, genotype_size: int, qd_offset: float = 0.0,
@@ -165,24 +189,8 @@ class Archive:
             raise ValueError(f"genotypes must have shape [{b}, {self.genotype_size}], got {list(np.shape(genotypes))}")
 
     def plan(self, fitness: np.ndarray, descriptors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Statuses and cells of a batch, without changing anything (a pure decision).
-
-        Within the batch the fittest candidate of each cell competes (the first on ties) and replaces the
-        occupant only if strictly fitter.
-        """
-        fitness = np.asarray(fitness, np.float32)
-        descriptors = np.asarray(descriptors, np.float32)
-        valid = np.isfinite(fitness) & np.all(np.isfinite(descriptors), axis=1)
-        cells = np.full(len(fitness), -1, np.int64)
-        cells[valid] = self.tessellation.cells(descriptors[valid])
-        status = np.full(len(fitness), Status.NOT_ADDED, np.int8)
-        status[~valid] = Status.INVALID
-        best = best_per_cell(np.flatnonzero(valid), fitness, cells)
-        if len(best):
-            better = fitness[best] > self.fitness[cells[best]]
-            winners = best[better]
-            status[winners] = np.where(self.ids[cells[winners]] < 0, Status.NEW, Status.IMPROVED)
-        return status, cells
+        """Statuses and cells of a batch, without changing anything (`plan_insert` against this archive)."""
+        return plan_insert(self.tessellation, fitness, descriptors, self.fitness, self.ids)
 
     def effect(self, status: np.ndarray, cells: np.ndarray, genotypes, fitness, descriptors,
                origin: str | Sequence[str] | np.ndarray = "ga", generation: int = 0, parents=None, eval_key=None,

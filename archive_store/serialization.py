@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import msgpack
@@ -46,3 +47,21 @@ def unpack_trusted(data: bytes) -> Any:
     Network input goes through `services.archive.wire`, which validates every field instead.
     """
     return _decode_arrays(msgpack.unpackb(data, raw=False))
+
+
+def jsonable(value: Any) -> Any:
+    """`value` as plain JSON data: numpy arrays and scalars as lists and numbers, tuples as lists, and NaN and
+    the infinities (which JSON has not) as null, at any depth."""
+    if isinstance(value, dict):
+        return {k: jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return jsonable(value.tolist())
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (np.floating, float)):
+        return float(value) if math.isfinite(value) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    return value

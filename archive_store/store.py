@@ -16,6 +16,8 @@ import collections
 import os
 import threading
 import time
+from collections.abc import Callable, Sequence
+from typing import NamedTuple
 
 import numpy as np
 
@@ -25,7 +27,7 @@ from archive_store.serialization import pack, unpack_trusted
 from archive_store.tessellation import Tessellation
 
 RECENT_REQUESTS = 10_000
-__all__ = ["ArchiveStore", "JournalWriteError", "RequestIdReused", "read_store"]
+__all__ = ["ArchiveStore", "JournalWriteError", "RequestIdReused", "read_store", "replay"]
 
 
 class RequestIdReused(ValueError):
@@ -57,18 +59,10 @@ class ArchiveStore:
             digest, index = (later + [None, None])[:2]
             self.recent[rid] = (InsertResult(status, cells, ids, index), digest)
         self.journal = Journal(os.path.join(directory, self.JOURNAL))
-        self.replayed = 0
-        for i, (offset, payload) in enumerate(self.journal.recovered):
-            try:
-                record = self._check_record(unpack_trusted(payload))
-            except Exception as err:  # noqa: BLE001 - whatever does not decode ends the intact journal
-                self.journal.cut(offset, f"record {i} passes its CRC but is not an insert record "
-                                         f"({type(err).__name__}: {err})")
-                break
-            if record["seq"] <= self.seq:
-                continue  # already in the snapshot (a crash between snapshot and journal reset)
-            self._apply(record)
-            self.replayed += 1
+        replayed = replay(self.archive, self.seq, [payload for _, payload in self.journal.recovered], self._apply)
+        self.replayed = replayed.applied
+        if replayed.stopped is not None:
+            self.journal.cut(self.journal.recovered[replayed.stopped][0], replayed.why)
 
     @classmethod
     def create(cls, directory: str, tessellation: Tessellation, genotype_size: int, qd_offset: float = 0.0,
@@ -85,20 +79,6 @@ class ArchiveStore:
     @staticmethod
     def exists(directory: str) -> bool:
         return os.path.exists(os.path.join(directory, ArchiveStore.META))
-
-    def _check_record(self, record) -> dict:
-        """`record` if it is a whole insert record for this archive, else a ValueError saying what is wrong."""
-        if not isinstance(record, dict) or not {"seq", "request_id", "status", "cells", "effect"} <= set(record):
-            raise ValueError("not a map with seq, request_id, status, cells and effect")
-        effect, n = record["effect"], len(record["effect"].get("cells", []))
-        expected = {"ids": (n,), "fitness": (n,), "genotypes": (n, self.archive.genotype_size),
-                    "descriptors": (n, self.archive.tessellation.descriptor_size)}
-        for name, shape in expected.items():
-            if np.shape(effect.get(name)) != shape:
-                raise ValueError(f"effect {name} has shape {list(np.shape(effect.get(name)))}, not {list(shape)}")
-        if np.shape(record["status"]) != np.shape(record["cells"]):
-            raise ValueError("status and cells differ in length")
-        return record
 
     def _apply(self, record: dict) -> InsertResult:
         self.archive.apply(record["effect"])
@@ -157,6 +137,61 @@ class ArchiveStore:
         self.journal.close()
 
 
+def check_record(record, archive: Archive) -> dict:
+    """`record` if it is a whole insert record for `archive`, else a ValueError saying what is wrong."""
+    if not isinstance(record, dict) or not {"seq", "request_id", "status", "cells", "effect"} <= set(record):
+        raise ValueError("not a map with seq, request_id, status, cells and effect")
+    if not isinstance(record["seq"], int) or isinstance(record["seq"], bool):
+        raise ValueError(f"seq must be an integer, got {record['seq']!r:.40}")
+    if not isinstance(record["effect"], dict):
+        raise ValueError("effect is not a map")
+    effect, n = record["effect"], len(record["effect"].get("cells", []))
+    expected = {"ids": (n,), "fitness": (n,), "genotypes": (n, archive.genotype_size),
+                "descriptors": (n, archive.tessellation.descriptor_size)}
+    for name, shape in expected.items():
+        if np.shape(effect.get(name)) != shape:
+            raise ValueError(f"effect {name} has shape {list(np.shape(effect.get(name)))}, not {list(shape)}")
+    if np.shape(record["status"]) != np.shape(record["cells"]):
+        raise ValueError("status and cells differ in length")
+    return record
+
+
+class Replayed(NamedTuple):
+    """What `replay` did: the seq reached, the records applied, and where it stopped (None: at the end)."""
+
+    seq: int
+    applied: int
+    stopped: int | None = None  # the index of the record the intact journal ends before
+    why: str | None = None
+    gap: bool = False  # it stopped at a record that does not follow on (a seq skipped): a compacted journal
+
+
+def replay(archive: Archive, seq: int, payloads: Sequence[bytes],
+           apply: Callable[[dict], object] | None = None) -> Replayed:
+    """Replay journal records onto `archive`, which holds the inserts up to `seq` (its snapshot's), the one way
+    both an `ArchiveStore` recovering and `read_store` read a journal: records at or below `seq` are in the
+    snapshot already and passed over; each later one must be a whole insert record for the archive
+    (`check_record`) and the next seq, and is given to `apply` (default: the archive applies its effect).
+    The first that is neither ends the intact journal: the store cuts it off there, `read_store` reads up to it (or,
+    for a seq skipped, reads again: a server compacted the journal meanwhile)."""
+    apply = apply or (lambda record: archive.apply(record["effect"]))
+    applied = 0
+    for i, payload in enumerate(payloads):
+        try:
+            record = check_record(unpack_trusted(payload), archive)
+        except Exception as err:  # noqa: BLE001 - whatever does not decode ends the intact journal
+            return Replayed(seq, applied, i, f"record {i} passes its CRC but is not an insert record "
+                                             f"({type(err).__name__}: {err})")
+        if record["seq"] <= seq:
+            continue  # already in the snapshot (a crash between snapshot and journal reset)
+        if record["seq"] != seq + 1:
+            return Replayed(seq, applied, i, f"record {i} has seq {record['seq']} where {seq + 1} follows (inserts "
+                                             "are missing before it)", gap=True)
+        apply(record)
+        seq, applied = record["seq"], applied + 1
+    return Replayed(seq, applied)
+
+
 def _read_meta(directory: str) -> dict:
     path = os.path.join(directory, ArchiveStore.META)
     if not os.path.exists(path):
@@ -194,20 +229,7 @@ def read_store(directory: str, attempts: int = 5) -> tuple[Archive, dict, int]:
         snap = _restore_snapshot(directory, archive)
         seq = int(snap["seq"]) if snap else 0
         records, _ = read_records(os.path.join(directory, ArchiveStore.JOURNAL))
-        consistent = True
-        for payload in records:
-            try:
-                record = unpack_trusted(payload)
-                record_seq = int(record["seq"])
-            except Exception:  # noqa: BLE001 - an undecodable record ends the intact journal, as for the store
-                break
-            if record_seq <= seq:
-                continue  # already in the snapshot
-            if record_seq != seq + 1:
-                consistent = False  # the journal was compacted after the snapshot was read
-                break
-            archive.apply(record["effect"])
-            seq = record_seq
-        if consistent:
-            return archive, meta["info"], seq
+        replayed = replay(archive, seq, records)
+        if not replayed.gap:  # (a gap: the journal was compacted after the snapshot was read)
+            return archive, meta["info"], replayed.seq
     raise RuntimeError(f"the archive in {directory} kept changing while it was read ({attempts} attempts); try again")

@@ -82,7 +82,7 @@ class PoolResult:
 
     `keys` and `slots` say how each policy was evaluated: its per-policy key, and its slot in its worker's
     batch with that batch's size. Under the same key, in the same slot of a batch of the same size, on the
-    same kind of device, an evaluation is bit for bit the same (`services.run.playback` replays so).
+    same kind of device, an evaluation is bit for bit the same (`services.run.playback` plays an elite back so).
     """
 
     evaluation: Evaluation

@@ -252,6 +252,29 @@ def test_crash_between_snapshot_and_journal_reset_replays_nothing_twice(tmp_path
     _same_state(reopened.archive, store.archive)
 
 
+def test_read_store_and_the_store_replay_a_journal_alike(tmp_path):
+    """A record that passes its CRC but is no insert record for the archive (an effect of another genotype
+    size) ends the intact journal for `read_store` as for a recovering `ArchiveStore`: both stop before it."""
+    from archive_store.serialization import pack
+    from archive_store.store import read_store
+
+    rng = np.random.default_rng(2)
+    store = ArchiveStore.create(str(tmp_path), Grid([4, 4]), G)
+    store.insert("r0", *_batch(rng))
+    good = store.archive.num_elites
+    genotypes, fitness, descriptors = _batch(rng, shift=5.0)
+    status, cells = store.archive.plan(fitness, descriptors)
+    effect = store.archive.effect(status, cells, genotypes, fitness, descriptors)
+    effect["genotypes"] = np.zeros((len(effect["cells"]), G + 1), np.float32)  # a record of another archive
+    store.journal.append(pack({"seq": 2, "request_id": "r1", "status": status, "cells": cells, "effect": effect}))
+    store.close()
+    archive, _, seq = read_store(str(tmp_path))  # read first: opening the store cuts the record off
+    reopened = ArchiveStore(str(tmp_path))
+    assert (seq, archive.num_elites) == (reopened.seq, reopened.archive.num_elites) == (1, good)
+    _same_state(archive, reopened.archive)
+    reopened.close()
+
+
 def test_a_rejected_insert_changes_nothing(tmp_path):
     store = ArchiveStore.create(str(tmp_path), Grid([4, 4]), G)
     with pytest.raises(ValueError, match="genotypes must have shape \\[2, 3\\]"):

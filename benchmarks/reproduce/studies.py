@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import re
 import shutil
@@ -26,6 +25,7 @@ import sys
 import time
 
 from services.run import metrics as M
+from services.run.run_dir import RunDirectory
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 TASKS = ("ant_uni", "halfcheetah_uni", "humanoid_uni")
@@ -70,12 +70,8 @@ def studies(evaluations: int = EVALUATIONS) -> dict[str, list[Run]]:
 
 def last_row(run_dir: str) -> dict | None:
     """The last metrics row of a run directory (None if it has none)."""
-    try:
-        with open(os.path.join(run_dir, "metrics.jsonl")) as f:
-            lines = [line for line in f if line.strip()]
-    except FileNotFoundError:
-        return None
-    return json.loads(lines[-1]) if lines else None
+    rows = RunDirectory(run_dir).rows()
+    return rows[-1] if rows else None
 
 
 def evaluations_done(run_dir: str) -> int:
@@ -94,7 +90,7 @@ def finished(run_dir: str, run: Run, evaluations: int) -> bool:
 
 def command(run: Run, run_dir: str, evaluations: int, extra: list[str]) -> list[str]:
     gacqd = [sys.executable, "-m", "services.cli"]
-    if os.path.exists(os.path.join(run_dir, "config.toml")):
+    if RunDirectory(run_dir).is_run:
         return [*gacqd, "resume", run_dir, "--quiet"]
     limits = ["--evaluations", str(evaluations)] + (["--time-limit", f"{int(run.seconds)}s"] if run.seconds else [])
     settings = [a for s in (*run.settings, *extra) for a in ("--set", s)]
@@ -104,10 +100,11 @@ def command(run: Run, run_dir: str, evaluations: int, extra: list[str]) -> list[
 
 def export(run_dir: str, out: str) -> None:
     """The run's config, metrics and plots (no checkpoints, no archive) to `out`."""
+    run, copy = RunDirectory(run_dir), RunDirectory(out)
     os.makedirs(out, exist_ok=True)
-    for name in ("config.toml", "run.json", "metrics.jsonl", "metrics.csv"):
-        shutil.copy2(os.path.join(run_dir, name), out)
-    shutil.copytree(os.path.join(run_dir, "plots"), os.path.join(out, "plots"), dirs_exist_ok=True)
+    for name in ("config_file", "run_json", "metrics_jsonl", "metrics_csv"):
+        shutil.copy2(getattr(run, name), getattr(copy, name))
+    shutil.copytree(run.plots, copy.plots, dirs_exist_ok=True)
 
 
 def run_study(study: str, root: str, deadline: float | None, export_dir: str | None, extra: list[str],

@@ -17,12 +17,11 @@ from collections.abc import Iterator
 import grpc
 import numpy as np
 
-from archive_store.archive import Status, batch_digest, best_per_cell, origin_codes
+from archive_store.archive import Status, batch_digest, origin_codes, plan_insert
 from archive_store.serialization import unpack_trusted
 from archive_store.store import RequestIdReused
 from archive_store.tessellation import Tessellation
-from services.archive.server import DEFAULT_MAX_MESSAGE_BYTES, HEALTH_SERVICE, SERVICE
-from services.archive.wire import encode
+from services.archive.wire import DEFAULT_MAX_MESSAGE_BYTES, HEALTH_SERVICE, SERVICE, encode
 
 RETRYABLE = (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED)
 log = logging.getLogger("gacqd.archive")
@@ -138,13 +137,12 @@ class ArchiveClient:
             if metadata.get(name) is not None:
                 rows[name] = np.asarray(metadata[name], dtype).reshape(b, 2)
 
-        status = np.full(b, Status.NOT_ADDED, np.int8)
-        cells = np.full(b, -1, np.int64)
+        # the archive's own decision against the elites last seen here: the candidates that may be added
+        status, cells = plan_insert(self._tessellation, fitness, descriptors, self._thresholds, self._cell_ids,
+                                    valid=np.all(np.isfinite(genotypes), axis=1))
+        send = np.flatnonzero(status <= Status.IMPROVED)
+        status[send] = Status.NOT_ADDED  # until the service answers
         ids = np.full(b, -1, np.int64)
-        valid = np.isfinite(fitness) & np.all(np.isfinite(descriptors), axis=1) & np.all(np.isfinite(genotypes), axis=1)
-        status[~valid] = Status.INVALID
-        cells[valid] = self._tessellation.cells(descriptors[valid])
-        send = self._may_be_added(np.flatnonzero(valid), fitness, cells)
         if len(send):
             generation = int(metadata.get("generation", 0))
             request = {"request_id": request_id or uuid.uuid4().hex, "genotypes": genotypes[send],
@@ -166,11 +164,6 @@ class ArchiveClient:
             for i in answered[ids[answered] >= 0]:
                 self._remember(int(cells[i]), int(ids[i]), genotypes[i])
         return {"status": status, "cells": cells, "ids": ids, "sent": len(send)}
-
-    def _may_be_added(self, candidates: np.ndarray, fitness: np.ndarray, cells: np.ndarray) -> np.ndarray:
-        """The candidates that could still be added: each cell's fittest, if above the last seen elite."""
-        best = best_per_cell(candidates, fitness, cells)
-        return np.sort(best[fitness[best] > self._thresholds[cells[best]]])
 
     def _remember(self, cell: int, elite_id: int, genotype: np.ndarray | None = None) -> None:
         """Track the elite of `cell`; a replaced elite's genotype is dropped from the cache."""

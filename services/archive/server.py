@@ -24,11 +24,8 @@ import numpy as np
 from archive_store.archive import ORIGINS, Status
 from archive_store.store import ArchiveStore, JournalWriteError, RequestIdReused
 from archive_store.tessellation import Tessellation
-from services.archive.wire import Message, WireError, decode, encode
+from services.archive.wire import DEFAULT_MAX_MESSAGE_BYTES, HEALTH_SERVICE, SERVICE, Message, WireError, decode, encode
 
-SERVICE = "gacqd.archive.v1.Archive"
-HEALTH_SERVICE = "grpc.health.v1.Health"
-DEFAULT_MAX_MESSAGE_BYTES = 256 * 2**20
 MAX_SELECT = 65_536
 MAX_QUERY = 100_000
 ROW_BYTES = 256  # an answer row's fields besides its genotype, with room for msgpack's framing

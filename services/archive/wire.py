@@ -14,8 +14,12 @@ import numpy as np
 
 from archive_store.serialization import ARRAY_KEYS, encode_array, pack
 
+SERVICE = "gacqd.archive.v1.Archive"  # the gRPC service: /SERVICE/METHOD
+HEALTH_SERVICE = "grpc.health.v1.Health"  # standard gRPC health checking, served beside it
+DEFAULT_MAX_MESSAGE_BYTES = 256 * 2**20  # both ends' message limit unless configured (genotype batches)
 ALLOWED_DTYPES = frozenset(("float32", "float64", "int8", "int32", "int64", "uint8", "uint32", "bool"))
-__all__ = ["WireError", "Message", "decode", "encode", "encode_array", "pack"]
+__all__ = ["DEFAULT_MAX_MESSAGE_BYTES", "HEALTH_SERVICE", "SERVICE", "WireError", "Message", "decode", "encode",
+           "encode_array", "pack"]
 
 
 class WireError(ValueError):

@@ -20,17 +20,18 @@ import math
 import os
 import re
 import sys
-import tomllib
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import stats
 
+from archive_store.serialization import jsonable
 from services.run import metrics as M
+from services.run.run_dir import RunDirectory
 
 DEFAULT_METRICS = M.CURVES
-UTILITY_ORIGINS = ("ga", "pg", "actor")  # the variation operators whose offspring the utility table counts
+UTILITY_ORIGINS = M.OPERATORS  # the variation operators whose offspring the utility table counts
 X_AXES = (M.EVALUATIONS, M.TIME)  # the curves' two x axes
 GRID_POINTS = 200
 
@@ -58,7 +59,7 @@ class Run:
     def column(self, metric: str) -> np.ndarray:
         """The metric over the generations, or a ValueError naming the run if it has no such metric."""
         if metric not in self.rows:
-            raise ValueError(f"{os.path.join(self.path, 'metrics.jsonl')}: no numeric metric {metric!r} "
+            raise ValueError(f"{RunDirectory(self.path).metrics_jsonl}: no numeric metric {metric!r} "
                              f"(has {', '.join(sorted(self.rows))})")
         return self.rows[metric]
 
@@ -72,10 +73,11 @@ def load_run(run_dir: str | os.PathLike) -> Run:
     path = os.fspath(run_dir)
     if not os.path.isdir(path):
         raise ValueError(f"{path}: not a directory")
-    config = _read_config(os.path.join(path, "config.toml"))
+    run = RunDirectory(path)
+    config = _check_config(run.config_table(), run.config_file)
     settings = {k: v for k, v in _flatten(config).items() if not k.startswith(_NOT_SETTINGS)}
     return Run(path, config["preset"], config["task"]["name"], config["task"].get("episode_length", 1000),
-               config["seed"], _read_metrics(os.path.join(path, "metrics.jsonl")), settings)
+               config["seed"], _metrics(run), settings)
 
 
 def _flatten(d: dict, prefix: str = "") -> dict:
@@ -85,14 +87,8 @@ def _flatten(d: dict, prefix: str = "") -> dict:
     return out
 
 
-def _read_config(file: str) -> dict:
-    try:
-        with open(file, "rb") as f:
-            config = tomllib.load(f)
-    except FileNotFoundError:
-        raise ValueError(f"{file}: missing (not a run directory?)") from None
-    except tomllib.TOMLDecodeError as err:
-        raise ValueError(f"{file}: not valid TOML: {err}") from None
+def _check_config(config: dict, file: str) -> dict:
+    """The fields of a run's config.toml that compare reads, checked; a ValueError names the file."""
     preset, task, seed = config.get("preset"), config.get("task"), config.get("seed")
     if not isinstance(preset, str):
         raise ValueError(f"{file}: 'preset' must be a string, got {preset!r}")
@@ -110,23 +106,12 @@ def _is_number(value: object) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
-def _read_metrics(file: str) -> dict[str, np.ndarray]:
-    try:
-        with open(file, encoding="utf-8") as f:
-            lines = f.read().splitlines()
-    except FileNotFoundError:
-        raise ValueError(f"{file}: missing (the run recorded no metrics)") from None
+def _metrics(run: RunDirectory) -> dict[str, np.ndarray]:
+    """The run's numeric metrics, one array per key; a ValueError names the file and line of what is wrong."""
+    file = run.metrics_jsonl
     records, numbers = [], []
-    for number, line in enumerate(lines, 1):
-        if not line.strip():
-            continue
+    for number, record in run.numbered_rows():
         where = f"{file}:{number}"
-        try:
-            record = json.loads(line)
-        except json.JSONDecodeError as err:
-            raise ValueError(f"{where}: not valid JSON ({err.msg} at column {err.colno})") from None
-        if not isinstance(record, dict):
-            raise ValueError(f"{where}: expected a JSON object, got {type(record).__name__}")
         for key in M.REQUIRED + M.NULLABLE:
             if key not in record:
                 raise ValueError(f"{where}: missing key {key!r}")
@@ -349,16 +334,6 @@ def format_table(summary_rows: list[dict], test_rows: list[dict], utility_rows: 
     return text
 
 
-def _jsonable(obj: object) -> object:
-    if isinstance(obj, dict):
-        return {k: _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
-
-
 def compare(run_dirs: Sequence[str | os.PathLike], out_dir: str,
             metrics: Sequence[str] = DEFAULT_METRICS) -> dict:
     """Load, group, summarize, test and plot; also writes `out_dir/compare.json` (NaN as null).
@@ -373,7 +348,7 @@ def compare(run_dirs: Sequence[str | os.PathLike], out_dir: str,
               "utility": variation_utility(groups)}
     result["plots"] = plot_curves(groups, out_dir, metrics)
     with open(os.path.join(out_dir, "compare.json"), "w", encoding="utf-8") as f:
-        json.dump(_jsonable(result), f, indent=2, allow_nan=False)
+        json.dump(jsonable(result), f, indent=2, allow_nan=False)
     return result
 
 
@@ -385,7 +360,7 @@ def command(args: argparse.Namespace) -> int:
         print(f"gacqd compare: {err}", file=sys.stderr)
         return 1
     if args.json:
-        print(json.dumps(_jsonable(result), indent=2, allow_nan=False))
+        print(json.dumps(jsonable(result), indent=2, allow_nan=False))
         return 0
     print(format_table(result["summary"], result["tests"], result["utility"]))
     print(f"\nwrote {os.path.join(args.out, 'compare.json')} and {len(result['plots'])} plot(s):")

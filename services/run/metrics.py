@@ -14,6 +14,7 @@ QD_SCORE, COVERAGE, MAX_FITNESS, MEAN_FITNESS, NUM_ELITES = (
     "qd_score", "coverage", "max_fitness", "mean_fitness", "num_elites")
 ARCHIVE = (QD_SCORE, COVERAGE, MAX_FITNESS, MEAN_FITNESS, NUM_ELITES)
 CURVES = (QD_SCORE, COVERAGE, MAX_FITNESS)  # what plots and comparisons show unless told otherwise
+OPERATORS = tuple(o for o in ORIGINS if o != "init")  # the variation operators (ga, pg, actor): `init` is no variation
 # seconds: each phase of the generation, and the whole generation
 PHASES = ("select", "vary", "train", "evaluate", "insert", "learn", "checkpoint")
 TIME_GENERATION = "time_generation"

@@ -49,10 +49,14 @@ class Elite:
 
 def archive_directory(path: str) -> str:
     """The archive store of a run directory (`RUN_DIR/archive/`), or `path` itself if it holds one."""
-    for candidate in (os.path.join(path, "archive"), path):
-        if ArchiveStore.exists(candidate):
-            return candidate
-    raise FileNotFoundError(f"no archive in {path}: looked for {os.path.join(path, 'archive', ArchiveStore.META)} "
+    from services.run.run_dir import RunDirectory
+
+    run = RunDirectory(path)
+    if run.has_archive:
+        return run.archive
+    if ArchiveStore.exists(path):
+        return path
+    raise FileNotFoundError(f"no archive in {path}: looked for {os.path.join(run.archive, ArchiveStore.META)} "
                             f"and {os.path.join(path, ArchiveStore.META)}")
 
 
@@ -173,9 +177,9 @@ def which(elite: Elite, seed: int | None = None, key=None) -> Playback:
     return Playback(episode_key(0 if seed is None else seed), 0, 1, "seed")
 
 
-def evaluator_config(elite: Elite, run: Playback, episode_length: int | None = None, stochastic: bool | None = None,
-                     record_qpos: bool = False):
-    """The evaluator config that plays `run` of `elite`: the archive's start for its own evaluation, the
+def evaluator_config(elite: Elite, playback: Playback, episode_length: int | None = None,
+                     stochastic: bool | None = None, record_qpos: bool = False):
+    """The evaluator config that plays `playback` of `elite`: the archive's start for its own evaluation, the
     key's own random start for another episode."""
     from evaluators.rollout import EvaluatorConfig
     from evaluators.tasks import SolverSettings
@@ -192,7 +196,8 @@ def evaluator_config(elite: Elite, run: Playback, episode_length: int | None = N
         solver = SolverSettings(**{k: v for k, v in elite.solver.items() if k in fields})
     return EvaluatorConfig(task=elite.task, episode_length=int(episode_length or elite.episode_length), policy=spec,
                            stochastic=stochastic, solver=solver,
-                           start_key=elite.start_key if run.source == "archive" else None, record_qpos=record_qpos)
+                           start_key=elite.start_key if playback.source == "archive" else None,
+                           record_qpos=record_qpos)
 
 
 @functools.lru_cache(maxsize=8)
@@ -203,16 +208,18 @@ def evaluator(config):
     return build_evaluator(config)
 
 
-def rollout(elite: Elite, run: Playback, episode_length: int | None = None, stochastic: bool | None = None,
+def rollout(elite: Elite, playback: Playback, episode_length: int | None = None, stochastic: bool | None = None,
             record_qpos: bool = False):
-    """(config, Evaluation, Transitions) of `run` in its slot of a batch of `run.batch` copies of the elite."""
+    """(config, Evaluation, Transitions) of `playback` in its slot of a batch of `playback.batch` copies of the
+    elite."""
     import jax
 
-    config = evaluator_config(elite, run, episode_length, stochastic, record_qpos)
-    genotypes = np.repeat(np.asarray(elite.genotype, np.float32)[None], run.batch, axis=0)
-    keys = np.repeat(run.key[None], run.batch, axis=0)
+    config = evaluator_config(elite, playback, episode_length, stochastic, record_qpos)
+    genotypes = np.repeat(np.asarray(elite.genotype, np.float32)[None], playback.batch, axis=0)
+    keys = np.repeat(playback.key[None], playback.batch, axis=0)
     evaluation, transitions = jax.device_get(evaluator(config)(genotypes, keys))
-    return config, jax.tree.map(lambda x: x[run.slot], evaluation), jax.tree.map(lambda x: x[run.slot], transitions)
+    slot = playback.slot
+    return config, jax.tree.map(lambda x: x[slot], evaluation), jax.tree.map(lambda x: x[slot], transitions)
 
 
 def play(elite: Elite, seed: int | None = None, episode_length: int | None = None, stochastic: bool | None = None,
@@ -226,14 +233,14 @@ def play(elite: Elite, seed: int | None = None, episode_length: int | None = Non
     alive, the one it fell at included), `terminated`, `key`, `key_from`, `slot` ([slot, batch size]),
     `exact`, and the elite's `stored_fitness` and `stored_descriptor` for comparison.
     """
-    run = which(elite, seed, key)
-    config, evaluation, transitions = rollout(elite, run, episode_length, stochastic)
+    playback = which(elite, seed, key)
+    config, evaluation, transitions = rollout(elite, playback, episode_length, stochastic)
     fitness = float(evaluation.fitness)
-    exact = (run.source == "archive" and elite.eval_slot is not None and config.episode_length == elite.episode_length
-             and config.stochastic == elite.stochastic)
+    exact = (playback.source == "archive" and elite.eval_slot is not None
+             and config.episode_length == elite.episode_length and config.stochastic == elite.stochastic)
     return {
-        "task": elite.task, "cell": elite.cell, "id": elite.id, "seed": seed, "key": run.key.tolist(),
-        "key_from": run.source, "slot": [run.slot, run.batch], "exact": exact,
+        "task": elite.task, "cell": elite.cell, "id": elite.id, "seed": seed, "key": playback.key.tolist(),
+        "key_from": playback.source, "slot": [playback.slot, playback.batch], "exact": exact,
         "episode_length": config.episode_length, "stochastic": config.stochastic,
         "return": fitness, "fitness": fitness, "descriptor": [float(x) for x in evaluation.descriptors],
         "steps": int(np.sum(transitions.valid)), "terminated": bool(np.any(transitions.terminations)),

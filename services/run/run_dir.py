@@ -1,7 +1,9 @@
 """A run directory: the files of one run.
 
     config.toml          the resolved config (`gacqd resume` reads it back)
-    run.json             run id (it prefixes the archive's request ids), creation time, preset, task
+    run.json             run id (it prefixes the archive's request ids), creation time, preset, task, and
+                         `archive`: HOST:PORT of the remote archive service it uses (`--archive`; absent for
+                         its embedded archive)
     metrics.jsonl/.csv   one row per generation (`services.run.metrics`)
     archive/             the embedded archive's store (snapshot + journal), unless the run used a remote one
     archive.address      while the run runs: HOST:PORT of its embedded archive service (`gacqd view` follows it)
@@ -17,11 +19,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import os
 import shutil
 import time
+import tomllib
 import uuid
 from typing import Any
 
@@ -46,6 +50,8 @@ class RunDirectory:
 
     def __init__(self, path: str):
         self.path = os.path.abspath(path)
+        self.config_file = os.path.join(self.path, "config.toml")
+        self.run_json = os.path.join(self.path, "run.json")
         self.checkpoints = os.path.join(self.path, "checkpoints")
         self.plots = os.path.join(self.path, "plots")
         self.archive = os.path.join(self.path, "archive")
@@ -116,10 +122,90 @@ class RunDirectory:
         atomic_write(os.path.join(self.path, "config.toml"), to_toml(config).encode())
 
     def rows(self) -> list[dict]:
+        """The metrics rows ([] before the first); a ValueError names the line that is not a row."""
         if not os.path.exists(self.metrics_jsonl):
             return []
-        with open(self.metrics_jsonl) as f:
-            return [json.loads(line) for line in f if line.strip()]
+        return [row for _, row in self.numbered_rows()]
+
+    def numbered_rows(self) -> list[tuple[int, dict]]:
+        """The metrics rows with their line numbers in metrics.jsonl (blank lines passed over); a ValueError
+        names the file (missing) or the line (not a JSON object) as `FILE:LINE: what is wrong`."""
+        try:
+            with open(self.metrics_jsonl, encoding="utf-8") as f:
+                lines = f.read().splitlines()
+        except FileNotFoundError:
+            raise ValueError(f"{self.metrics_jsonl}: missing (the run recorded no metrics)") from None
+        rows = []
+        for number, line in enumerate(lines, 1):
+            if not line.strip():
+                continue
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError as err:
+                raise ValueError(f"{self.metrics_jsonl}:{number}: not valid JSON ({err.msg} at column "
+                                 f"{err.colno})") from None
+            if not isinstance(row, dict):
+                raise ValueError(f"{self.metrics_jsonl}:{number}: expected a JSON object, got {type(row).__name__}")
+            rows.append((number, row))
+        return rows
+
+    def info(self) -> dict:
+        """run.json: the run's id, creation time, preset, task and (where it uses one) remote archive service."""
+        with open(self.run_json) as f:
+            return json.load(f)
+
+    def record_archive(self, address: str | None) -> None:
+        """Record in run.json the remote archive service a session of the run uses (`--archive HOST:PORT`), or
+        None where it uses its embedded one (RUN_DIR/archive/): `gacqd view RUN_DIR` says where the elites are."""
+        info = self.info()
+        if info.get("archive") != address:
+            info = {k: v for k, v in info.items() if k != "archive"} | ({"archive": address} if address else {})
+            atomic_write(self.run_json, json.dumps(info, indent=2).encode())
+
+    @property
+    def remote_archive(self) -> str | None:
+        """HOST:PORT of the remote archive service the run last used (run.json); None: its embedded one."""
+        return self.info().get("archive")
+
+    @property
+    def has_archive(self) -> bool:
+        """Whether the store of the run's embedded archive is on disk (RUN_DIR/archive/)."""
+        from archive_store.store import ArchiveStore
+
+        return ArchiveStore.exists(self.archive)
+
+    def config_text(self) -> str:
+        """config.toml as written."""
+        with open(self.config_file, encoding="utf-8") as f:
+            return f.read()
+
+    def config_table(self) -> dict:
+        """config.toml as a TOML table, unchecked (`open` reads it as a `RunConfig`); a ValueError names the
+        file and what is wrong with it."""
+        try:
+            with open(self.config_file, "rb") as f:
+                return tomllib.load(f)
+        except FileNotFoundError:
+            raise ValueError(f"{self.config_file}: missing (not a run directory?)") from None
+        except tomllib.TOMLDecodeError as err:
+            raise ValueError(f"{self.config_file}: not valid TOML: {err}") from None
+
+    def live_archive_address(self) -> str | None:
+        """HOST:PORT of the run's embedded archive service while the run runs (None: no such service)."""
+        try:
+            with open(self.archive_address) as f:
+                return f.read().strip() or None
+        except FileNotFoundError:
+            return None
+
+    def write_archive_address(self, address: str) -> None:
+        """Say where the run's embedded archive service listens, for `gacqd view RUN_DIR`, while the run runs."""
+        with open(self.archive_address, "w") as f:
+            f.write(address)
+
+    def remove_archive_address(self) -> None:
+        with contextlib.suppress(FileNotFoundError):
+            os.remove(self.archive_address)
 
     def write_rows(self, rows: list[dict]) -> None:
         """Rewrite both metrics files with exactly `rows` (used on create and on resume)."""

@@ -3,9 +3,11 @@
     GET /               the page (static/index.html, view.js, view.css; plotly.min.js from the plotly package:
                         nothing is fetched from the network)
     GET /api/state      everything the page shows, as JSON: the source, the run's config and metrics rows, the
-                        archive's tessellation and elites, its metrics
+                        archive's tessellation and elites, its metrics, the remote archive service the run used
+                        (`remote_archive`), and the names of the phases, origins, operators and curves (`names`)
     GET /api/events     a Server-Sent Events stream of what changes: `rows` (new metrics rows), `elites` (the
-                        cells an insert changed, with the archive's metrics), `metrics`
+                        cells an insert changed, with the archive's metrics), `metrics` (the first report, and
+                        after an insert that changed no cell; periodic reports of an unchanged archive are not sent)
 
 The archive comes from an archive service's Watch stream (`--archive`, or a running run's embedded archive,
 whose address the run writes to `RUN_DIR/archive.address`): each insert event names the cells it changed,
@@ -20,31 +22,22 @@ import asyncio
 import collections
 import json
 import logging
-import math
 import os
+import sys
 import threading
-from typing import Any
 
 import numpy as np
 from aiohttp import web
 
+from archive_store.archive import ORIGINS
+from archive_store.serialization import jsonable
+from services.run import metrics as M
+
 STATIC = os.path.join(os.path.dirname(os.path.abspath(__file__)), "static")
+# what the page draws by name, as the metrics rows and the archive name them (GET /api/state's `names`)
+NAMES = {"phases": list(M.PHASES), "origins": list(ORIGINS), "operators": list(M.OPERATORS), "curves": list(M.CURVES)}
 log = logging.getLogger("gacqd.view")
 SERIES_LENGTH = 10_000
-
-
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {k: _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _jsonable(value.tolist())
-    if isinstance(value, (np.floating, float)):
-        return float(value) if math.isfinite(value) else None
-    if isinstance(value, np.integer):
-        return int(value)
-    return value
 
 
 def elites_of(rows: dict) -> dict:
@@ -74,6 +67,7 @@ class Source:
     """What a view shows and how it learns of changes: `state()` once, then `follow(publish)`."""
 
     label = ""
+    notice: str | None = None  # a line for the command line (stderr) once the view listens, where one is due
 
     def state(self) -> dict:
         raise NotImplementedError
@@ -115,6 +109,8 @@ class ArchiveFeed:
         threading.Thread(target=stream, daemon=True, name="archive-watch").start()
         seq = None  # the last insert heard of: each insert's seq is one more, so a gap is an event lost
         while (event := await events.get())["event"] != "closed":
+            if event["event"] == "metrics" and event["seq"] == seq:
+                continue  # the periodic report of what was last published: nothing changed (no insert since)
             metrics = {k: v for k, v in event.items() if k not in ("event", "cells")}
             self.metrics_series.append(metrics)
             gap = seq is not None and event["seq"] > seq + (event["event"] == "insert")
@@ -136,10 +132,8 @@ def live_archive(run) -> tuple[object, str] | tuple[None, None]:
     """A client of the run's embedded archive service while the run runs (its address file), or (None, None)."""
     from services.archive.client import ArchiveClient
 
-    try:
-        with open(run.archive_address) as f:
-            address = f.read().strip()
-    except FileNotFoundError:
+    address = run.live_archive_address()
+    if address is None:
         return None, None
     client = ArchiveClient(address, timeout=5.0, retries=0)
     try:
@@ -164,18 +158,22 @@ class RunSource(Source):
         self.playback = playback or f"gacqd playback {self.run.path}"
         self.given = archive is not None
         self.feed = ArchiveFeed(archive, self.playback) if archive is not None else self._live_feed()
+        self.remote = self.run.remote_archive  # the service the run used, where it used a remote one
+        if self.remote and not self.given:
+            self.notice = (f"this run used the archive service at {self.remote}: its elites are there, not in "
+                           f"{self.run.path}; give --archive {self.remote} (with its --token / --tls) to see them")
 
     def _live_feed(self) -> ArchiveFeed | None:
         client, _ = live_archive(self.run)
         return ArchiveFeed(client, self.playback) if client is not None else None
 
     def state(self) -> dict:
-        with open(os.path.join(self.run.path, "config.toml")) as f:
-            state = {"kind": "run", "label": self.label, "config": f.read(), "rows": self.run.rows()}
+        state = {"kind": "run", "label": self.label, "config": self.run.config_text(), "rows": self.run.rows(),
+                 "remote_archive": self.remote}
         feed = self.feed
         if feed is not None:
             state["archive"] = feed.state()
-        elif os.path.isdir(self.run.archive):
+        elif self.run.has_archive:
             from archive_store.store import read_store
 
             archive, info, _ = read_store(self.run.archive)
@@ -274,7 +272,7 @@ class View:
         self.follower.cancel()
 
     async def publish(self, kind: str, payload: dict) -> None:
-        message = f"event: {kind}\ndata: {json.dumps(_jsonable(payload))}\n\n".encode()
+        message = f"event: {kind}\ndata: {json.dumps(jsonable(payload))}\n\n".encode()
         for queue in list(self.listeners):
             queue.put_nowait(message)
 
@@ -288,7 +286,7 @@ class View:
 
     async def _state(self, request: web.Request) -> web.Response:
         state = await asyncio.to_thread(self.source.state)
-        return web.json_response(_jsonable(state))
+        return web.json_response(jsonable({**state, "names": NAMES}))
 
     async def _events(self, request: web.Request) -> web.StreamResponse:
         response = web.StreamResponse(headers={"Content-Type": "text/event-stream", "Cache-Control": "no-cache"})
@@ -311,7 +309,8 @@ class View:
 
 
 def serve(source: Source, host: str, port: int, token: str | None = None, ssl_context=None, ready=None) -> None:
-    """Serve the view until interrupted; `ready(url)` is called once it listens."""
+    """Serve the view until interrupted; `ready(url)` is called once it listens, and the source's `notice`
+    (where it has one) is then printed on stderr."""
 
     async def main():
         runner = web.AppRunner(View(source, token).app)
@@ -323,6 +322,8 @@ def serve(source: Source, host: str, port: int, token: str | None = None, ssl_co
         url = f"{scheme}://{host}:{bound}/" + (f"?token={token}" if token else "")
         if ready:
             ready(url)
+        if source.notice:
+            print(f"gacqd view: {source.notice}", file=sys.stderr, flush=True)
         try:
             await asyncio.Event().wait()
         finally:

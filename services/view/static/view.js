@@ -1,12 +1,14 @@
 // The live page of `gacqd view`: the state from /api/state, then what changes from /api/events (SSE).
 "use strict";
 
-const PHASES = ["select", "vary", "train", "evaluate", "insert", "learn", "checkpoint"];
-const OPERATORS = ["ga", "pg", "actor"];
-const ORIGIN_COLOURS = { init: "#9e9e9e", ga: "#1f77b4", pg: "#d62728", actor: "#2ca02c" };
-const view = { rows: [], archive: null, elites: new Map(), series: [], selected: null, loaded: null, clickable: false };
+// The names of phases, origins, operators and curves come with the state (`names`: services.run.metrics and
+// archive_store.archive name them); an origin's colour is the palette's at its place among the origins.
+const PALETTE = ["#9e9e9e", "#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b"];
+const view = { rows: [], archive: null, elites: new Map(), series: [], selected: null, loaded: null, clickable: false,
+  names: { phases: [], origins: [], operators: [], curves: [] }, remote: null };
 
 function $(id) { return document.getElementById(id); }
+function colourOf(origin) { return PALETTE[view.names.origins.indexOf(origin)] || "#000"; }
 function fmt(v, digits = 1) {
   if (v === null || v === undefined) return "-";
   if (typeof v !== "number") return String(v);
@@ -25,7 +27,7 @@ function pairs(d) {
 
 function originScale(origins) {  // a discrete colour scale over origin codes 0..n-1 (zmin -0.5, zmax n-0.5)
   const n = origins.length;
-  return origins.flatMap((o, k) => [[k / n, ORIGIN_COLOURS[o] || "#000"], [(k + 1) / n, ORIGIN_COLOURS[o] || "#000"]]);
+  return origins.flatMap((o, k) => [[k / n, colourOf(o)], [(k + 1) / n, colourOf(o)]]);
 }
 
 // plotly's colour settings of a panel (`bound`: "z" for a heatmap, "c" for markers): fitness or origin
@@ -76,7 +78,11 @@ function cvtPanel(a, filled, empty, i, j, k, axes) {
 
 function drawArchive() {
   const a = view.archive;
-  if (!a) { $("archive").textContent = "This run has no archive on disk: give --archive HOST:PORT."; return; }
+  if (!a) {
+    $("archive").textContent = view.remote ? `This run used the archive service at ${view.remote}: give --archive ${view.remote}.`
+      : "This run has no archive on disk: give --archive HOST:PORT.";
+    return;
+  }
   const t = a.tessellation, d = t.descriptor_size, ps = pairs(d), columns = Math.min(3, ps.length);
   const filled = [...view.elites.values()].sort((x, y) => x.fitness - y.fitness);  // the fittest drawn last
   const filledCells = new Set(filled.map((e) => e.cell));
@@ -136,14 +142,13 @@ function setElites(columns) {  // an elite only ever gives way to a fitter one: 
 
 function line(x, y, name, extra = {}) { return { type: "scatter", mode: "lines", x, y, name, ...extra }; }
 
-const CURVES = ["qd_score", "coverage", "max_fitness"];
 const MARGIN = { l: 50, r: 10, t: 25, b: 35 }, CONFIG = { responsive: true, displaylogo: false };
 const titled = (text) => ({ margin: MARGIN, title: { text, font: { size: 12 } } });
 
 function drawCurves(x, points, xTitle) {  // QD-score, coverage and max fitness side by side
-  const axis = (k) => (k ? String(k + 1) : "");
+  const CURVES = view.names.curves, axis = (k) => (k ? String(k + 1) : "");
   Plotly.react("curves", CURVES.map((m, k) => line(x, points.map((p) => p[m]), m, { xaxis: "x" + axis(k), yaxis: "y" + axis(k) })), {
-    grid: { rows: 1, columns: 3, pattern: "independent" }, margin: MARGIN, showlegend: false,
+    grid: { rows: 1, columns: CURVES.length, pattern: "independent" }, margin: MARGIN, showlegend: false,
     annotations: CURVES.map((m, k) => ({ text: m, xref: `x${axis(k)} domain`, yref: `y${axis(k)} domain`, x: 0.5, y: 1.12, showarrow: false })),
     ...Object.fromEntries(CURVES.map((_, k) => [`xaxis${axis(k)}`, { title: { text: xTitle } }])),
   }, CONFIG);
@@ -157,7 +162,7 @@ function drawRun() {
     const rate = rows.slice(1).map((r, k) => (r.evaluations - rows[k].evaluations) / Math.max(r.time - rows[k].time, 1e-9));
     Plotly.react("rate", [line(rows.slice(1).map((r) => r[xKey]), rate, "evaluations/s")], titled("evaluations / s"), CONFIG);
     const g = rows.map((r) => r.generation);
-    Plotly.react("phases", PHASES.filter((p) => rows.some((r) => r["time_" + p])).map((p) =>
+    Plotly.react("phases", view.names.phases.filter((p) => rows.some((r) => r["time_" + p])).map((p) =>
       ({ type: "bar", name: p, x: g, y: rows.map((r) => r["time_" + p] || 0) })),
       { barmode: "stack", ...titled("seconds per phase, per generation") }, CONFIG);
     const stale = rows.some((r) => r.staleness_p50 !== undefined);
@@ -175,9 +180,9 @@ function drawRun() {
 }
 
 function drawUtility(rows, g) {
-  const used = OPERATORS.filter((o) => rows.some((r) => r["offspring_" + o]));
+  const used = view.names.operators.filter((o) => rows.some((r) => r["offspring_" + o]));
   Plotly.react("utility", used.map((o) => line(g, rows.map((r) => (r["offspring_" + o] ? 100 * (r["added_" + o] || 0) / r["offspring_" + o] : null)), o,
-    { line: { color: ORIGIN_COLOURS[o] } })),
+    { line: { color: colourOf(o) } })),
   titled("% of each operator's offspring added"), CONFIG);
   const body = used.map((o) => {
     const later = rows.filter((r) => r.generation > 0);
@@ -200,6 +205,8 @@ async function load() {
   const state = await (await fetch("api/state")).json();
   $("title").textContent = `GAC-QD · ${state.label}`;
   view.rows = state.rows || [];
+  view.names = state.names;
+  view.remote = state.remote_archive || null;
   view.archive = state.archive || null;
   view.elites.clear();
   if (view.archive) {
