@@ -35,6 +35,11 @@ class InsertResult:
         return int(np.sum(self.status == status))
 
 
+def origin_names(codes) -> list[str]:
+    """The names (`ORIGINS`) of origin codes: what an elite's origin is called wherever a person reads it."""
+    return [ORIGINS[int(code)] for code in codes]
+
+
 def origin_codes(origin: str | Sequence[str] | np.ndarray, b: int) -> np.ndarray:
     """uint8 [b] codes (indices into ORIGINS) of one origin for every row, or of one origin per row
     (names or codes)."""
@@ -58,11 +63,11 @@ def origin_codes(origin: str | Sequence[str] | np.ndarray, b: int) -> np.ndarray
 def table_of(rows: dict) -> list[dict]:
     """Elite rows (as `Archive.rows` or a remote query gives them) as records: cell, id, fitness, d0..,
     generation, origin, parent_0, parent_1, inserted_at, eval_key_0, eval_key_1, eval_slot, eval_batch."""
-    table = []
+    table, origins = [], origin_names(rows["origin"])
     for i in range(len(rows["cells"])):
         record = {"cell": int(rows["cells"][i]), "id": int(rows["ids"][i]), "fitness": float(rows["fitness"][i])}
         record.update({f"d{j}": float(v) for j, v in enumerate(rows["descriptors"][i])})
-        record.update({"generation": int(rows["generation"][i]), "origin": ORIGINS[int(rows["origin"][i])],
+        record.update({"generation": int(rows["generation"][i]), "origin": origins[i],
                        "parent_0": int(rows["parents"][i][0]), "parent_1": int(rows["parents"][i][1]),
                        "inserted_at": float(rows["inserted_at"][i]),
                        "eval_key_0": int(rows["eval_key"][i][0]), "eval_key_1": int(rows["eval_key"][i][1]),

@@ -80,6 +80,11 @@ class ArchiveStore:
     def exists(directory: str) -> bool:
         return os.path.exists(os.path.join(directory, ArchiveStore.META))
 
+    @staticmethod
+    def read_info(directory: str) -> dict:
+        """The info of the archive in `directory`, read from its metadata alone (no journal replayed)."""
+        return _read_meta(directory)["info"]
+
     def _apply(self, record: dict) -> InsertResult:
         self.archive.apply(record["effect"])
         result = result_of(np.asarray(record["status"]), np.asarray(record["cells"]), record["effect"])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import importlib.metadata
 import io
@@ -10,7 +11,6 @@ import logging
 import os
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from archive_store.journal import atomic_write
 
@@ -123,7 +123,13 @@ class CVT(Tessellation):
     def _init(self, centroids: np.ndarray, low: np.ndarray, high: np.ndarray, seed: int,
               quality: dict | None) -> None:
         self.centroids, self.low, self.high, self.seed, self.quality = centroids, low, high, seed, quality
-        self._tree = cKDTree(centroids)
+
+    @functools.cached_property
+    def _tree(self):
+        """The centroids' k-d tree, built at the first lookup (SciPy loads then: a served archive listens first)."""
+        from scipy.spatial import cKDTree
+
+        return cKDTree(self.centroids)
 
     def cells(self, descriptors: np.ndarray) -> np.ndarray:
         return self._tree.query(self.clip(descriptors))[1].astype(np.int64)
@@ -138,6 +144,7 @@ class CVT(Tessellation):
 
 def _kmeans(num_cells: int, low: np.ndarray, high: np.ndarray, seed: int, samples: int,
             iterations: int) -> tuple[np.ndarray, dict]:
+    from scipy.spatial import cKDTree
     from sklearn.cluster import KMeans
 
     points = np.random.default_rng(seed).uniform(low, high, (samples, len(low)))

@@ -30,7 +30,7 @@ from services.run import metrics as M
 
 def run_config(task: str, mode: str, slots: int, loops: int, batch_size: int, episode_length: int, seed: int,
                budget: list[str], extra: list[str]):
-    from services.run import config as cfg
+    from services.common import config as cfg
 
     return cfg.resolve("pga-me-td3", [f"pipeline={mode}", f"evaluation.slots={slots}", f"learner.num_loops={loops}",
                                       f"batch_size={batch_size}", f"task.episode_length={episode_length}",

@@ -53,7 +53,7 @@ def settings(args: argparse.Namespace) -> dict:
 
 
 def run_gacqd(s: dict, seed: int) -> list[dict]:
-    from services.run import config as cfg
+    from services.common import config as cfg
     from services.run.run_dir import RunDirectory
     from services.run.session import execute
 

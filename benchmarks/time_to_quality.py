@@ -60,7 +60,7 @@ def pipeline_overrides(spec: str, batch_size: int, loops: int) -> list[str]:
 
 
 def run_config(args, task: str, spec: str, loops: int, seed: int):
-    from services.run import config as cfg
+    from services.common import config as cfg
 
     budget = [f"budget.time_limit={max(args.marks)}s", f"budget.evaluations={args.evaluations}"]
     return cfg.resolve("pga-me-td3", [*pipeline_overrides(spec, args.batch_size, loops),

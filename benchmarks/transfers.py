@@ -47,7 +47,7 @@ def per_evaluation(transfers: dict) -> dict:
 
 
 def one(args, spec: str, root: str) -> dict:
-    from services.run import config as cfg
+    from services.common import config as cfg
     from services.run.run_dir import RunDirectory
     from services.run.session import execute
 

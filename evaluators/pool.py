@@ -17,8 +17,8 @@ import jax
 import numpy as np
 import ray
 
-from evaluators.rollout import BatchEvaluator, Evaluation, EvaluatorConfig, Transitions, build_evaluator, policy_keys
-from learner import transfers
+from evaluators.rollout import Evaluation, EvaluatorConfig, Transitions, build_evaluator, policy_keys
+from learner import actors, transfers
 
 log = logging.getLogger("gacqd.evaluators")
 PLACEMENTS = ("spread", "pack")
@@ -100,29 +100,23 @@ class EvaluatorPool:
     """
 
     def __init__(self, config: EvaluatorConfig, num_workers: int = 1, gpus_per_worker: float | None = None,
-                 cpus_per_worker: float = 1.0, max_restarts: int = 3, placement: str = "spread",
-                 local: BatchEvaluator | None = None):
+                 cpus_per_worker: float = 1.0, max_restarts: int = 3, placement: str = "spread"):
         if num_workers < 1:
             raise ValueError(f"num_workers must be >= 1, got {num_workers}")
         if not ray.is_initialized():
             raise RuntimeError("EvaluatorPool needs a running Ray: call services.run.runtime.start_local_ray() "
                                "or ray.init(address=...) first")
         if gpus_per_worker is None:
-            total_gpus = ray.cluster_resources().get("GPU", 0.0)
-            gpus_per_worker = min(1.0, total_gpus / num_workers) if total_gpus else 0.0
+            gpus_per_worker = actors.gpus_per_worker(num_workers)
         self.config = config
         self.num_workers = num_workers
         self.gpus_per_worker = gpus_per_worker
         self.max_restarts = max_restarts
-        self.evaluator = local or build_evaluator(config)  # local and never compiled: checks batches, tells sizes
-        env_vars = {"XLA_PYTHON_CLIENT_PREALLOCATE": "false"}
-        if gpus_per_worker == 0:
-            env_vars["JAX_PLATFORMS"] = "cpu"
-        actor = ray.remote(EvaluatorWorker).options(
-            num_cpus=cpus_per_worker, num_gpus=gpus_per_worker, max_restarts=max_restarts,
-            max_task_retries=max_restarts, runtime_env={"env_vars": env_vars},
-            scheduling_strategy=scheduling_strategy(placement))
+        actor = ray.remote(EvaluatorWorker).options(**actors.actor_options(
+            gpus_per_worker, num_cpus=cpus_per_worker, max_restarts=max_restarts, max_task_retries=max_restarts,
+            scheduling_strategy=scheduling_strategy(placement)))
         self._workers = [actor.remote(config) for _ in range(num_workers)]
+        self.evaluator = build_evaluator(config)  # here and never compiled (while the workers start): checks batches
         self._where: list[tuple[int, str] | None] = [None] * num_workers  # (pid, node) last seen per worker
 
     @property

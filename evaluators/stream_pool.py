@@ -23,9 +23,9 @@ import numpy as np
 import ray
 
 from evaluators.pool import scheduling_strategy
-from evaluators.rollout import BatchEvaluator, EvaluatorConfig, build_episode, build_evaluator
+from evaluators.rollout import EvaluatorConfig, build_episode, build_evaluator
 from evaluators.streaming import Finished, StreamingEvaluator
-from learner import transfers
+from learner import actors, transfers
 
 log = logging.getLogger("gacqd.evaluators")
 
@@ -84,26 +84,21 @@ class StreamingPool:
 
     def __init__(self, config: EvaluatorConfig, num_workers: int = 1, num_slots: int = 1024, chunk_steps: int = 25,
                  gpus_per_worker: float | None = None, cpus_per_worker: float = 1.0, max_restarts: int = 3,
-                 placement: str = "spread", local: BatchEvaluator | None = None):
+                 placement: str = "spread"):
         if num_workers < 1:
             raise ValueError(f"num_workers must be >= 1, got {num_workers}")
         if not ray.is_initialized():
             raise RuntimeError("StreamingPool needs a running Ray: call services.run.runtime.start_local_ray() first")
         if gpus_per_worker is None:
-            total_gpus = ray.cluster_resources().get("GPU", 0.0)
-            gpus_per_worker = min(1.0, total_gpus / num_workers) if total_gpus else 0.0
-        env_vars = {"XLA_PYTHON_CLIENT_PREALLOCATE": "false"}
-        if gpus_per_worker == 0:
-            env_vars["JAX_PLATFORMS"] = "cpu"
+            gpus_per_worker = actors.gpus_per_worker(num_workers)
         # No task retries: a worker that dies loses its slots, and the pool (which still holds the episodes)
         # gives them to the restarted worker itself.
-        actor = ray.remote(StreamingWorker).options(num_cpus=cpus_per_worker, num_gpus=gpus_per_worker,
-                                                    max_restarts=max_restarts, max_task_retries=0,
-                                                    runtime_env={"env_vars": env_vars},
-                                                    scheduling_strategy=scheduling_strategy(placement))
+        actor = ray.remote(StreamingWorker).options(**actors.actor_options(
+            gpus_per_worker, num_cpus=cpus_per_worker, max_restarts=max_restarts, max_task_retries=0,
+            scheduling_strategy=scheduling_strategy(placement)))
         self.config, self.num_slots, self.chunk_steps = config, num_slots, chunk_steps
-        self.evaluator = local or build_evaluator(config)  # local, never compiled: checks batches, tells sizes
         self._workers = [actor.remote(config, num_slots, chunk_steps) for _ in range(num_workers)]
+        self.evaluator = build_evaluator(config)  # here and never compiled (while the workers start): checks batches
         self._held: list[dict[int, tuple[np.ndarray, np.ndarray]]] = [{} for _ in self._workers]
         self.restarts = 0
 

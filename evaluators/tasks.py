@@ -23,41 +23,18 @@ import importlib.util
 import io
 import logging
 import os
-from typing import Literal, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from evaluators.task_specs import TASKS, TaskSpec
+from evaluators.task_specs import TASKS, SolverSettings, TaskSpec
 
 with contextlib.redirect_stdout(io.StringIO()) as _mjx_import_output:  # its optional Warp backend prints
     from mujoco import mjx  # "Failed to import warp" when Warp is not installed; we use the JAX backend
 logging.getLogger(__name__).debug("mujoco.mjx import: %s", _mjx_import_output.getvalue().strip())
-
-
-@dataclasses.dataclass(frozen=True)
-class SolverSettings:
-    """MJX solver options applied over the model file's; chosen for MJX speed and recorded with results.
-
-    On an H100 halfcheetah with its XML settings (4 iterations / 50 line-search) ran 12x slower than with
-    Newton, 1 iteration, 4 line-search steps and Euler damping off.
-    """
-
-    solver: Literal["newton", "cg"] = "newton"
-    iterations: int = 1
-    ls_iterations: int = 4
-    eulerdamp: bool = False
-
-    def apply(self, model: mujoco.MjModel) -> None:
-        model.opt.solver = {"newton": mujoco.mjtSolver.mjSOL_NEWTON, "cg": mujoco.mjtSolver.mjSOL_CG}[self.solver]
-        model.opt.iterations = self.iterations
-        model.opt.ls_iterations = self.ls_iterations
-        if self.eulerdamp:
-            model.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP)
-        else:
-            model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP)
 
 
 def model_path(model_file: str) -> str:
@@ -105,7 +82,7 @@ class Task:
         solver.apply(self.mj_model)
         self.model = mjx.put_model(self.mj_model)
         self.dt = float(self.mj_model.opt.timestep) * spec.frame_skip
-        self.action_size = int(self.mj_model.nu)
+        self.action_size = spec.action_size
         low, high = np.asarray(self.mj_model.actuator_ctrlrange, np.float32).T
         self._ctrl_offset, self._ctrl_scale = (high + low) / 2, (high - low) / 2
         self.init_qpos = self._init_qpos()
@@ -114,7 +91,11 @@ class Task:
         self._check_feet_collide_with_floor()
         # A planar root's z slider measures height from the torso's rest position, not from the floor.
         self._root_z_offset = float(self.mj_model.body_pos[1, 2]) if spec.planar else 0.0
-        self.obs_size = int(jax.eval_shape(self.observe, mjx.make_data(self.model)).shape[0])
+        self.obs_size = spec.obs_size
+        built = (int(jax.eval_shape(self.observe, mjx.make_data(self.model)).shape[0]), int(self.mj_model.nu))
+        if built != (spec.obs_size, spec.action_size):
+            raise ValueError(f"task {spec.name}: its model gives (obs_size, action_size) = {built}, the task table "
+                             f"({spec.obs_size}, {spec.action_size})")
 
     @property
     def name(self) -> str:
@@ -122,7 +103,7 @@ class Task:
 
     @property
     def descriptor_size(self) -> int:
-        return len(self.spec.feet)
+        return self.spec.descriptor_size
 
     def _geom_id(self, name: str) -> int:
         gid = mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_GEOM, name)

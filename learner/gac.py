@@ -8,7 +8,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 from typing import Any, NamedTuple
 
@@ -17,7 +16,8 @@ import jax.numpy as jnp
 import optax
 from jax.flatten_util import ravel_pytree
 
-from learner.algorithm import ActorCritic, ActorCriticConfig
+from learner.algorithm import ActorCritic
+from learner.config import ActorCriticConfig, LearnerConfig
 from learner.programs import cached_jit
 from learner.replay import Batch, FIFOReplay, ReplayState
 from learner.sac import make_sac
@@ -28,28 +28,6 @@ def make_actor_critic(config: ActorCriticConfig, obs_size: int, action_size: int
     """The actor-critic named by `config.algorithm` (TD3; SAC and DroQ share `make_sac`) for these sizes."""
     make = make_td3 if config.algorithm == "td3" else make_sac
     return make(config, obs_size, action_size)
-
-
-@dataclasses.dataclass(frozen=True)
-class LearnerConfig:
-    """The learner's part of the paper's hyperparameter table; G=150, G_critic=2 recovers PGA-ME's 300."""
-
-    actor_critic: ActorCriticConfig = ActorCriticConfig()
-    num_loops: int = 150  # G
-    critic_steps: int = 2  # G_critic
-    actor_steps: int = 1  # G_actor
-    pg_steps: int = 100  # G_PG
-    pg_lr: float = 1e-3
-    batch_size: int = 256  # transitions per update
-    replay_capacity: int = 1_000_000
-    unroll: int = 5  # unrolling of the critic-step scan (speed only: H100, TD3 ant, 10 steps a loop: 22.4k vs 16.9k/s)
-
-    def __post_init__(self) -> None:
-        for name in ("num_loops", "critic_steps", "actor_steps", "pg_steps"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if self.batch_size < 1 or self.replay_capacity < 1:
-            raise ValueError("batch_size and replay_capacity must be >= 1")
 
 
 class LearnerState(NamedTuple):

@@ -8,7 +8,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 from collections.abc import Callable
-from typing import Literal
 
 import flax.linen as nn
 import jax
@@ -16,37 +15,15 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
+from learner.config import ACTIVATION_NAMES, PolicySpec
+
 ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
     "tanh": jnp.tanh,
     "relu": jax.nn.relu,
     "elu": jax.nn.elu,
 }
+assert tuple(ACTIVATIONS) == ACTIVATION_NAMES
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
-
-
-@dataclasses.dataclass(frozen=True)
-class PolicySpec:
-    """What a client needs to rebuild a policy from a genotype (travels with the archive's metadata)."""
-
-    hidden_sizes: tuple[int, ...] = (64, 64)
-    activation: str = "relu"  # of the hidden layers (QDax's MLP default, the paper's implementation)
-    head: Literal["deterministic", "gaussian"] = "deterministic"
-
-    def __post_init__(self) -> None:
-        if self.activation not in ACTIVATIONS:
-            raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}, got {self.activation!r}")
-        if self.head not in ("deterministic", "gaussian"):
-            raise ValueError(f"head must be 'deterministic' or 'gaussian', got {self.head!r}")
-        if not self.hidden_sizes or any(int(h) <= 0 for h in self.hidden_sizes):
-            raise ValueError(f"hidden_sizes must be positive integers, got {self.hidden_sizes!r}")
-        object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in self.hidden_sizes))
-
-    def to_dict(self) -> dict:
-        return {"hidden_sizes": list(self.hidden_sizes), "activation": self.activation, "head": self.head}
-
-    @classmethod
-    def from_dict(cls, d: dict) -> PolicySpec:
-        return cls(hidden_sizes=tuple(d["hidden_sizes"]), activation=d["activation"], head=d["head"])
 
 
 class PolicyMLP(nn.Module):

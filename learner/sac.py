@@ -19,7 +19,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from learner.algorithm import ActorCritic, ActorCriticConfig
+from learner.algorithm import ActorCritic
+from learner.config import ActorCriticConfig
 from learner.networks import PolicyNetwork, TwinCritic
 from learner.replay import Batch
 

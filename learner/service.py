@@ -12,7 +12,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from learner import transfers
+from learner import actors, transfers
 from learner.gac import Learner, LearnerConfig, LearnerState
 from learner.replay import batch_from_rows, batch_from_transitions
 
@@ -118,11 +118,8 @@ def start_learner(config: LearnerConfig, obs_size: int, action_size: int, seed: 
 
     if num_gpus is None:
         num_gpus = 1.0 if ray.cluster_resources().get("GPU", 0) >= 1 else 0.0
-    env_vars = {"XLA_PYTHON_CLIENT_PREALLOCATE": "false"}
-    if num_gpus == 0:
-        env_vars["JAX_PLATFORMS"] = "cpu"
     # Restarted by Ray if its process or node is lost (fresh, until the run restores a checkpoint); the calls
     # in flight then fail, so the run knows.
-    actor = ray.remote(LearnerService).options(num_cpus=1, num_gpus=num_gpus, max_restarts=3, max_task_retries=0,
-                                               runtime_env={"env_vars": env_vars})
+    actor = ray.remote(LearnerService).options(**actors.actor_options(num_gpus, num_cpus=1, max_restarts=3,
+                                                                      max_task_retries=0))
     return actor.remote(config, obs_size, action_size, seed)

@@ -16,42 +16,15 @@ interface (`reset(key)`, `observe(state)`, `step(state, action) -> (state, out)`
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
+from learner.config import SinglePolicyConfig
 from learner.gac import Learner, LearnerState
 from learner.replay import Batch
 from learner.sac import sample_action
-
-
-@dataclasses.dataclass(frozen=True)
-class SinglePolicyConfig:
-    warmup_steps: int = 100  # env steps (per env) of uniform random actions before learning
-    exploration_noise: float = 0.1  # TD3: Gaussian noise on the deterministic action
-    critic_updates_per_transition: float = 1.0  # the update-to-data ratio (TD3, SAC: 1; DroQ: 20)
-    policy_delay: int = 2  # critic updates per actor update (TD3: 2; SAC: 1; DroQ: 20, one per transition)
-
-    def __post_init__(self) -> None:
-        if self.warmup_steps < 0:
-            raise ValueError(f"warmup_steps must be >= 0, got {self.warmup_steps}")
-        if self.policy_delay < 1:
-            raise ValueError(f"policy_delay must be >= 1, got {self.policy_delay}")
-        if not self.critic_updates_per_transition > 0:
-            raise ValueError(f"critic_updates_per_transition must be > 0, got {self.critic_updates_per_transition}")
-
-    def loops_per_env_step(self, num_envs: int) -> int:
-        """G of the `train()` after each step of `num_envs` environments (a ValueError if not whole)."""
-        critic_updates = self.critic_updates_per_transition * num_envs
-        loops = critic_updates / self.policy_delay
-        if critic_updates != round(critic_updates) or loops != round(loops) or loops < 1:
-            raise ValueError(
-                f"critic_updates_per_transition x environments = {self.critic_updates_per_transition:g} x {num_envs} "
-                f"= {critic_updates:g} critic updates per env step, which must be a whole, non-zero multiple of "
-                f"policy_delay ({self.policy_delay})")
-        return int(round(loops))
 
 
 class TrainerState(NamedTuple):

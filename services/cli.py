@@ -12,9 +12,9 @@ import importlib
 import sys
 
 from evaluators.task_specs import TASKS
-from services.arguments import CommandError, add_archive_access, floats, ints, positive_int
+from services.common.arguments import CommandError, add_archive_access, add_listen_arguments, floats, ints, positive_int
+from services.common.config import DEFAULT_PRESET, RunConfig
 
-DEFAULT_PRESET = "pga-me-td3"
 EXAMPLES = """examples:
   gacqd run --preset pga-me-td3 --task ant_uni --generations 30 --set task.episode_length=100
   gacqd resume runs/RUN_DIR --generations 60          continue a run, here with a larger budget
@@ -44,8 +44,9 @@ def _parser(sub, name: str, help_text: str, handler: str, description: str | Non
     return p
 
 
-def _config_arguments(p: argparse.ArgumentParser, preset_default: str | None) -> None:
-    p.add_argument("--preset", default=preset_default, help="a preset (see `gacqd run --list-presets`)")
+def _config_arguments(p: argparse.ArgumentParser, preset_default: str | None,
+                      preset_help: str = "a preset (see `gacqd run --list-presets`)") -> None:
+    p.add_argument("--preset", default=preset_default, help=preset_help)
     p.add_argument("--task", default=None, choices=list(TASKS), help="task.name (default: the preset's, ant_uni)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config field by its dotted name, e.g. task.episode_length=10 (repeatable)")
@@ -63,17 +64,6 @@ def _service_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray on loopback)")
     add_archive_access(p, what="a running archive service (default: one embedded in the run directory)")
     p.add_argument("--quiet", action="store_true", help="plain log lines instead of the live progress line")
-
-
-def _listen_arguments(p: argparse.ArgumentParser, port: int, token: str, token_help: str, tls_help: str,
-                      insecure_help: str) -> None:
-    """Where a server listens, and what guards it beyond loopback (a token, TLS, or --insecure)."""
-    p.add_argument("--host", default="127.0.0.1", help=f"address to listen on (beyond loopback: {token} or TLS)")
-    p.add_argument("--port", type=int, default=port, help="port (0: any free one)")
-    p.add_argument(token, default=None, help=token_help)
-    p.add_argument("--tls-cert", default=None, help=f"PEM certificate (with --tls-key: {tls_help})")
-    p.add_argument("--tls-key", default=None)
-    p.add_argument("--insecure", action="store_true", help=insecure_help)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -139,10 +129,11 @@ def build_parser() -> argparse.ArgumentParser:
     sampling = p.add_mutually_exclusive_group()
     sampling.add_argument("--stochastic", dest="stochastic", action="store_true", default=None,
                           help="sample actions (Gaussian-head policies; default: as the archive evaluated them)")
-    sampling.add_argument("--deterministic", dest="stochastic", action="store_false", help="take the mean action")
+    sampling.add_argument("--deterministic", dest="stochastic", action="store_false", default=None,
+                          help="take the mean action")
     p.add_argument("--video", default=None, metavar="PATH.gif", help="render the episode to this GIF")
-    p.add_argument("--width", type=positive_int, default=320)
-    p.add_argument("--height", type=positive_int, default=240)
+    p.add_argument("--width", type=positive_int, default=320, help="GIF width in pixels")
+    p.add_argument("--height", type=positive_int, default=240, help="GIF height in pixels")
     p.add_argument("--fps", type=float, default=None, help="GIF frame rate (default: real time)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
@@ -157,7 +148,7 @@ def build_parser() -> argparse.ArgumentParser:
                        "  ssh -L 8050:127.0.0.1:8050 head   # then, on the head: gacqd view /data/runs/RUN_DIR")
     p.add_argument("run_dir", nargs="?", default=None, metavar="RUN_DIR", help="a run directory (live or finished)")
     add_archive_access(p, what="an archive service (with a RUN_DIR: the one the run used)")
-    _listen_arguments(p, 8050, "--view-token", "a token the page asks for (open it as /?token=TOKEN)",
+    add_listen_arguments(p, 8050, "--view-token", "a token the page asks for (open it as /?token=TOKEN)",
                       "serve the page over HTTPS", "allow a non-loopback --host with neither --view-token nor TLS")
 
     archive = sub.add_parser("archive", help="the archive service: serve it, or read one",
@@ -169,17 +160,23 @@ def build_parser() -> argparse.ArgumentParser:
                 "policy definition, action sampling and start state), so that `gacqd run` of that config can use "
                 "it with --archive; an existing DIR is recovered as it is (and checked against a config given).")
     p.add_argument("--dir", required=True, help="archive directory (created, or recovered if it exists)")
-    _config_arguments(p, preset_default=None)
-    p.add_argument("--seed", type=int, default=None, help="the runs' seed, which draws their start state")
-    _listen_arguments(p, 50051, "--token", "bearer token clients must send", "serve TLS",
+    _config_arguments(p, preset_default=None,
+                      preset_help=f"the preset of the runs it is for (default: {DEFAULT_PRESET}; an existing DIR is "
+                                  "checked against it only if a preset, --task, --seed, --set or --episode-length is "
+                                  "given)")
+    p.add_argument("--seed", type=int, default=None,
+                   help=f"the runs' seed, which draws their start state (default: the preset's, {RunConfig.seed})")
+    add_listen_arguments(p, 50051, "--token", "bearer token clients must send", "serve TLS",
                       "allow a non-loopback --host with neither --token nor TLS (anyone who can reach it may write)")
     p.add_argument("--max-streams", type=int, default=None,
                    help="open Watch streams at most (default: half the 16 worker threads, so unary calls are served)")
     shape = p.add_mutually_exclusive_group()
     shape.add_argument("--grid", default=None, help="archive.grid: cells per dimension, e.g. 10x10x10x10 (or 10)")
     shape.add_argument("--cvt", type=positive_int, default=None, help="archive.cvt_cells (default: 1024)")
-    p.add_argument("--cvt-seed", type=int, default=None, help="archive.cvt_seed: seed of the CVT's k-means")
-    p.add_argument("--episode-length", type=positive_int, default=None, help="task.episode_length (T)")
+    p.add_argument("--cvt-seed", type=int, default=None, help="archive.cvt_seed: seed of the CVT's k-means "
+                   f"(default: the preset's, {RunConfig().archive.cvt_seed})")
+    p.add_argument("--episode-length", type=positive_int, default=None,
+                   help=f"task.episode_length, T (default: the preset's, {RunConfig().task.episode_length})")
     for name, help_text in (("info", "the archive's task, sizes, tessellation, policy definition and start"),
                             ("metrics", "QD-score, coverage, max and mean fitness, number of elites"),
                             ("query", "elites by cells, nearest to a descriptor, top-k or in a box (JSON)"),
@@ -219,15 +216,20 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _expected_errors() -> tuple[type[BaseException], ...]:
-    """The errors a user can act on, said in one line (importing their modules only once a command ran)."""
-    import grpc
-
-    from services.archive.server import PortUnavailable
-    from services.run.config import ConfigError
+def _expected_errors() -> tuple[tuple[type[BaseException], ...], tuple[type[BaseException], ...]]:
+    """The errors a user can act on, said in one line: (refusals of what was asked, exit code 2; failures of
+    a service, exit code 1). Their modules are imported only once a command ran, gRPC's only if it did."""
+    from services.common.config import ConfigError
     from services.run.run_dir import RunDirectoryError
 
-    return CommandError, ConfigError, RunDirectoryError, PortUnavailable, grpc.RpcError
+    failures: tuple[type[BaseException], ...] = ()
+    if "grpc" in sys.modules:
+        import grpc
+
+        from services.archive.server import PortUnavailable
+
+        failures = (PortUnavailable, grpc.RpcError)
+    return (ConfigError, RunDirectoryError), failures
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -242,14 +244,15 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         return 130
     except Exception as err:
-        if not isinstance(err, _expected_errors()):
+        refusals, failures = _expected_errors()
+        if not isinstance(err, (CommandError, *refusals, *failures)):
             raise
         if hasattr(err, "code") and callable(err.code):  # a remote service's answer
             message = f"{getattr(args, 'archive', '')}: {err.code().name}: {err.details()}"
         else:
             message = str(err)
         print(f"{name}: {message}", file=sys.stderr)
-        return getattr(err, "code", 1) if isinstance(err, CommandError) else 1
+        return err.code if isinstance(err, CommandError) else 2 if isinstance(err, refusals) else 1
 
 
 if __name__ == "__main__":

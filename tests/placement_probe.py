@@ -7,11 +7,11 @@ import json
 import sys
 import tempfile
 
-from services.run import config as cfg
-from services.run.pipelines import loop_class
+from services.common import config as cfg
+from services.run.pipelines import pipeline_of
+from services.run.processes import Services
 from services.run.run_dir import RunDirectory
 from services.run.runtime import start_local_ray
-from services.run.session import Services
 
 gpus, workers = float(sys.argv[1]), int(sys.argv[2])
 start_local_ray(num_cpus=workers + 2, num_gpus=gpus, log_to_driver=False)
@@ -20,7 +20,7 @@ config = cfg.resolve("pga-me-td3", ["task.episode_length=10", "batch_size=8", "a
 with tempfile.TemporaryDirectory() as folder:
     run = RunDirectory(folder)
     run.create(config)
-    services = Services(config, run, loop_class(config))
+    services = Services(config, run, pipeline_of(config))
     try:
         import ray
 

@@ -29,7 +29,8 @@ from archive_store.serialization import pack
 from archive_store.store import ArchiveStore, RequestIdReused
 from archive_store.tessellation import CVT, Tessellation
 from services.archive.client import ArchiveClient
-from services.archive.server import SERVICE, ArchiveServer, create_store
+from services.archive.server import SERVICE, ArchiveServer
+from services.archive.stores import create_store
 
 UNLIMITED = (resource.RLIM_INFINITY, resource.RLIM_INFINITY)
 

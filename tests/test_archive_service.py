@@ -22,7 +22,8 @@ from archive_store.archive import Archive, Status
 from archive_store.serialization import pack, unpack_trusted
 from archive_store.tessellation import CVT, Tessellation
 from services.archive.client import ArchiveClient
-from services.archive.server import SERVICE, ArchiveServer, create_store
+from services.archive.server import SERVICE, ArchiveServer
+from services.archive.stores import create_store
 
 CELLS = 64
 

@@ -23,11 +23,10 @@ from archive_store.store import ArchiveStore
 from evaluators.rollout import EvaluatorConfig, build_evaluator
 from evaluators.stream_pool import StreamingPool
 from services.archive.client import ArchiveClient
-from services.run import config as cfg
+from services.common import config as cfg
 from services.run.profile import profile
 from services.run.run_dir import RunDirectory
 from services.run.session import execute
-from services.run.state import start_key
 
 # walker2d: random policies fall at different steps (slots are recycled), and its episodes are not chaotic
 # enough over T steps for the streamed results to drift from the fixed rollout's beyond float rounding
@@ -95,7 +94,7 @@ def test_every_offspring_is_inserted_once_with_its_own_episode(recorded_run):
     # compiled program (a chunk of 8 slots) rounds differently, and contacts amplify it: most episodes agree
     # to ~1e-3, a few diverge further (a foot at the contact threshold, a fall one step later). A result
     # given to another episode misses by O(1), for nearly every row.
-    evaluator = build_evaluator(EvaluatorConfig(TASK, T, config.policy_spec, start_key=start_key(config)))
+    evaluator = build_evaluator(EvaluatorConfig(TASK, T, config.policy_spec, start_key=config.start_key))
     lengths, fitness_ok, descriptors_ok = [], [], []
     for i, row in zip(inserts, rows):
         fixed, _ = jax.device_get(evaluator(i["genotypes"], i["keys"].astype(np.uint32)))
@@ -239,12 +238,13 @@ def test_a_lost_learner_rewinds_the_train_calls_its_offspring_count_from(ray_ses
     count their learner staleness from that checkpoint's train() calls, not from those sent before the loss,
     and (without a replay checkpoint) it varies nothing until its replay holds a training batch again."""
     from services.run.async_loop import AsyncLoop
-    from services.run.session import Services
+    from services.run.pipelines import PIPELINES
+    from services.run.processes import Services
     from services.run.state import RunState
 
     config = cfg.resolve("pga-me-td3", SETTINGS + ["budget.generations=3"])
     run = RunDirectory(execute(config, str(tmp_path / "run"), quiet=True)["run_dir"])
-    services = Services(config, run, AsyncLoop)
+    services = Services(config, run, PIPELINES["async"])
     try:
         state = RunState(config, run, run.open()[1], services.archive, services.learner)
         assert state.restore() == 3

@@ -84,7 +84,7 @@ def test_archive_serve_beyond_loopback_needs_a_token_or_tls(host, tmp_path, caps
 
 
 def test_which_hosts_need_a_token_or_tls():
-    from services.archive.server import exposure_problem
+    from services.common.arguments import exposure_problem
 
     assert exposure_problem("127.0.0.1", False, False, False) is None
     assert exposure_problem("::1", False, False, False) is None
@@ -102,3 +102,60 @@ def test_run_and_resume_take_the_archive_clients_tls_options():
         args = build_parser().parse_args([*command, "--archive", "h:1", "--tls-ca", "ca.pem"])
         assert args.tls_ca == "ca.pem" and not args.tls
         assert build_parser().parse_args([*command, "--tls"]).tls
+
+
+def test_archive_query_names_the_origins_as_export_does(tmp_path, capsys):
+    """`archive query` printed origins as codes (`[1]`) where `archive export` writes names (`ga`)."""
+    import csv
+
+    from archive_store.tessellation import Grid
+    from services.archive.client import ArchiveClient
+    from services.archive.server import ArchiveServer
+    from services.archive.stores import create_store
+
+    store = create_store(str(tmp_path / "archive"), "ant_uni", Grid([2, 2, 2, 2]), episode_length=10)
+    server = ArchiveServer(store)
+    try:
+        with ArchiveClient(server.address) as client:
+            genotypes = np.zeros((2, client.info()["genotype_size"]), np.float32)
+            client.insert(genotypes, np.array([1.0, 2.0], np.float32), np.array([[0.1] * 4, [0.9] * 4], np.float32),
+                          origin=["ga", "pg"])
+        assert main(["archive", "query", "--archive", server.address, "--top", "2"]) == 0
+        assert json.loads(capsys.readouterr().out)["origin"] == ["pg", "ga"]
+        assert main(["archive", "export", "--archive", server.address, "--out", str(tmp_path / "e.csv")]) == 0
+        with open(tmp_path / "e.csv") as f:
+            assert sorted(row["origin"] for row in csv.DictReader(f)) == ["ga", "pg"]
+    finally:
+        server.stop()
+
+
+def test_the_view_beyond_loopback_is_refused_for_what_it_shows(tmp_path, capsys):
+    """The view only reads: its refusal said anyone could "read and write the archive"."""
+    assert main(["view", str(tmp_path), "--host", "0.0.0.0"]) == 2
+    err = capsys.readouterr().err
+    assert "--view-token" in err and "see the run and its archive" in err and "write" not in err
+
+
+def _help(*command: str) -> str:
+    """The `--help` of `gacqd COMMAND`, its whitespace collapsed (argparse wraps lines)."""
+    import contextlib
+    import io
+
+    from services.cli import build_parser
+
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out), pytest.raises(SystemExit):
+        build_parser().parse_args([*command, "--help"])
+    return re.sub(r"\s+", " ", out.getvalue())
+
+
+def test_help_shows_every_default_once():
+    """`archive serve --help` names the preset's values of the options it leaves to the preset (it showed none);
+    `playback --help` shows no `(default: True)` beside --deterministic, and the GIF's size."""
+    serve = _help("archive", "serve")
+    for text in ("(default: pga-me-td3;", "start state (default: the preset's, 0)",
+                 "k-means (default: the preset's, 0)", "T (default: the preset's, 1000)"):
+        assert text in serve, text
+    playback = _help("playback")
+    assert "GIF width in pixels (default: 320)" in playback and "GIF height in pixels (default: 240)" in playback
+    assert "(default: True)" not in playback

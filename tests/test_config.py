@@ -8,10 +8,10 @@ import tomllib
 
 import pytest
 
-from services.run import config as cfg
+from services.common import config as cfg
 from services.run.compare import compare
 from services.run.offspring import batch_split
-from services.run.session import placement
+from services.run.processes import placement
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 COMMITTED_RUNS = sorted(glob.glob(os.path.join(REPO, "benchmarks", "results", "runs", "**", "config.toml"),
@@ -193,12 +193,12 @@ def test_batch_split_and_placement():
 def test_progress_leaves_the_first_generation_of_a_session_out_of_the_pace():
     import io
 
-    from services.run.session import Progress
+    from services.run.progress import Progress
 
     stream = io.StringIO()
     progress = Progress(cfg.resolve("pga-me-td3", ["budget.generations=50", "budget.evaluations=0"]), stream=stream)
     row = {"evaluations": 128, "time": 0.0, "qd_score": 1.0, "coverage": 1.0, "max_fitness": 1.0,
-           "env_steps_per_s": 1.0}
+           "env_steps_per_s": 1.0, "offspring_pg": 64}
     progress({**row, "generation": 0, "time_generation": 134.0})  # compiling: no pace yet
     progress({**row, "generation": 1, "time_generation": 2.0})
     progress({**row, "generation": 2, "time_generation": 4.0})
@@ -206,8 +206,39 @@ def test_progress_leaves_the_first_generation_of_a_session_out_of_the_pace():
     assert [line.rsplit("ETA ", 1)[1] for line in lines] == ["-", "1m36s", "2m21s"]  # 48 x 2 s, 47 x 3 s
 
 
+def test_the_eta_is_taken_from_the_generations_with_pg_variation():
+    """The GA-only generations before the replay holds a batch skip the learner's work: the ETA is the pace of
+    those after them (it was the GA-only pace: `ETA 59s` where six minutes remained)."""
+    import io
+
+    from services.run.progress import Progress
+
+    stream = io.StringIO()
+    progress = Progress(cfg.resolve("pga-me-td3", ["budget.generations=50", "budget.evaluations=0"]), stream=stream)
+    row = {"evaluations": 128, "time": 0.0, "qd_score": 1.0, "coverage": 1.0, "max_fitness": 1.0,
+           "env_steps_per_s": 1.0}
+    progress({**row, "generation": 0, "time_generation": 30.0, "offspring_init": 128})  # random genotypes
+    for g in (1, 2, 3):
+        progress({**row, "generation": g, "time_generation": 0.5, "offspring_ga": 128})  # the replay fills
+    progress({**row, "generation": 4, "time_generation": 8.0, "offspring_ga": 64, "offspring_pg": 63,
+              "offspring_actor": 1})
+    etas = [line.rsplit("ETA ", 1)[1] for line in stream.getvalue().splitlines()]
+    assert etas == ["-", "-", "-", "-", "6m00s"]  # 45 generations x 8 s
+    ga_only = Progress(cfg.resolve("map-elites", ["budget.generations=50", "budget.evaluations=0"]), io.StringIO())
+    assert not ga_only._ga_only({**row, "offspring_ga": 128})  # no learner: GA is its whole cost
+
+
+def test_the_generation_cost_says_which_generations_are_ga_only():
+    from services.run.progress import generation_cost
+
+    cost = generation_cost(cfg.resolve("pga-me-td3", ["batch_size=8", "task.episode_length=10"]))  # 80 a generation
+    assert "Generation 1 is random and generations 2-4 are GA-only" in cost  # 256 transitions: 4 generations
+    assert "replay to hold a training batch (256 transitions)" in cost
+    assert generation_cost(cfg.resolve("pga-me-td3")).endswith("Generation 1 is random")  # 128 x 1000 steps
+
+
 def test_eta_is_the_first_budget_limit_at_the_recent_pace():
-    from services.run.state import eta_seconds
+    from services.run.budget import eta_seconds
 
     row = {"generation": 9, "evaluations": 1280, "time": 60.0}
     by_generations = cfg.resolve("pga-me-td3", ["budget.generations=50", "budget.evaluations=0"])
@@ -217,3 +248,17 @@ def test_eta_is_the_first_budget_limit_at_the_recent_pace():
     by_time = cfg.resolve("pga-me-td3", ["budget.evaluations=0", "budget.time_limit=90s"])
     assert eta_seconds(by_time, row, 2.0) == 30.0
     assert eta_seconds(cfg.resolve("pga-me-td3", ["budget.evaluations=0"]), row, 2.0) is None
+
+
+def test_the_start_key_is_jax_randoms_without_jax():
+    """A run's start key, computed without JAX (`gacqd archive serve` records it), is jax.random's."""
+    import jax
+    import numpy as np
+
+    from services.common import random_keys
+
+    for seed in (0, 1, 42, -1, -7, 2**31 - 1, 2**31, 2**32 + 5, 2**40 + 3):
+        expected = np.asarray(jax.random.fold_in(jax.random.PRNGKey(seed), cfg.START_STREAM), np.uint32)
+        assert random_keys.fold_in(random_keys.seed_key(seed), cfg.START_STREAM) == tuple(expected.tolist()), seed
+        assert cfg.resolve("map-elites", [f"seed={seed}"]).start_key == tuple(expected.tolist())
+    assert cfg.resolve("map-elites", ["task.start=random"]).start_key is None

@@ -18,7 +18,7 @@ import pytest
 from processes import gacqd, kill_tree, wait_for_rows
 from test_run import TINY, B
 
-from services.run import config as cfg
+from services.common import config as cfg
 from services.run.run_dir import RunDirectory
 
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
@@ -116,7 +116,7 @@ def test_sigterm_to_the_process_group_checkpoints_and_resume_takes_a_larger_budg
 def test_the_progress_line_counts_generations_of_the_budget():
     import io
 
-    from services.run.session import Progress
+    from services.run.progress import Progress
 
     stream = io.StringIO()
     progress = Progress(cfg.resolve("pga-me-td3", ["budget.generations=50"]), stream=stream)

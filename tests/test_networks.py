@@ -37,7 +37,7 @@ def test_actions_in_bounds_and_gaussian_head_samples():
 @pytest.mark.parametrize("head", ["deterministic", "gaussian"])
 def test_hidden_layers_are_relu_by_default_for_the_policies_of_every_preset(head):
     """QDax's MLP (the paper's implementation) has relu hidden layers; tanh stays an option."""
-    from services.run import config as cfg
+    from services.common import config as cfg
 
     assert {cfg.load_preset(p).policy_spec.activation for p in cfg.preset_names()} == {"relu"}
     net = PolicyNetwork(PolicySpec(head=head), 11, 3)
@@ -60,3 +60,12 @@ def test_hidden_layers_are_relu_by_default_for_the_policies_of_every_preset(head
 def test_policy_spec_rejects_bad_values(kwargs, message):
     with pytest.raises(ValueError, match=message):
         PolicySpec(**kwargs)
+
+
+@pytest.mark.parametrize("spec", [PolicySpec(), PolicySpec((32, 16), "tanh", "gaussian"), PolicySpec((8,))])
+def test_the_genotype_size_by_arithmetic_is_the_networks(spec):
+    """`learner.config.genotype_size` (the archive service's, without JAX) counts what Flax builds."""
+    from learner.config import genotype_size
+
+    for obs_size, action_size in ((27, 8), (276, 17), (11, 3)):
+        assert genotype_size(spec, obs_size, action_size) == PolicyNetwork(spec, obs_size, action_size).genotype_size

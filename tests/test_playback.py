@@ -17,7 +17,8 @@ from archive_store.store import ArchiveStore
 from archive_store.tessellation import Grid
 from evaluators.rollout import EvaluatorConfig, policy_keys
 from services.archive.client import ArchiveClient
-from services.archive.server import ArchiveServer, create_store
+from services.archive.server import ArchiveServer
+from services.archive.stores import create_store
 from services.cli import build_parser, main
 from services.run import playback as R
 from services.run import render

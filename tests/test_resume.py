@@ -17,7 +17,7 @@ from processes import gacqd, kill_tree, wait_for_rows
 from test_run import TINY, B, T
 
 from archive_store.store import ArchiveStore
-from services.run import config as cfg
+from services.common import config as cfg
 from services.run.run_dir import RunDirectory
 from services.run.session import execute
 
@@ -161,7 +161,8 @@ def test_checkpoint_then_restore_brings_the_learner_back_bit_for_bit(ray_session
     import ray
 
     from learner.service import start_learner
-    from services.run.session import Services
+    from services.run.pipelines import PIPELINES
+    from services.run.processes import Services
     from services.run.state import RunState
     from services.run.sync_loop import SyncLoop
 
@@ -170,7 +171,7 @@ def test_checkpoint_then_restore_brings_the_learner_back_bit_for_bit(ray_session
     assert config.checkpoint.replay_every == (replay_every or 0)
     run = RunDirectory(str(tmp_path / "run"))
     info = run.create(config)
-    services = Services(config, run, SyncLoop)
+    services = Services(config, run, PIPELINES["sync"])
     try:
         loop = SyncLoop(RunState(config, run, info, services.archive, services.learner), services.pool,
                         services.learner)

@@ -25,7 +25,8 @@ from sockets import assert_loopback_only, listening_sockets
 from archive_store.archive import ORIGINS
 from archive_store.store import ArchiveStore
 from evaluators.task_specs import TASKS
-from services.run import config as cfg
+from services.common import config as cfg
+from services.common.arguments import CommandError
 from services.run.compare import compare
 from services.run.offspring import batch_split
 from services.run.run_dir import RunDirectory, RunDirectoryError
@@ -197,11 +198,10 @@ def test_a_genotype_evaluated_in_two_generations_of_a_td3_run_scores_the_same(ru
     elite of generation 1 gives its stored fitness and descriptor, to float rounding."""
     from archive_store.store import read_store
     from services.run import playback
-    from services.run.state import start_key
 
     config, summary, _ = runs["pga-me-td3", "ant_uni"]
     archive, info, _ = read_store(os.path.join(summary["run_dir"], "archive"))
-    assert info["start_key"] == list(start_key(config))
+    assert info["start_key"] == list(config.start_key)
     filled = archive.filled_cells
     first, later = filled[archive.generation[filled] == 0][0], filled[archive.generation[filled] >= 1][0]
     elite = playback.find_elite(summary["run_dir"], cell=int(first))
@@ -210,8 +210,8 @@ def test_a_genotype_evaluated_in_two_generations_of_a_td3_run_scores_the_same(ru
     again = playback.play(dataclasses.replace(elite, eval_key=other.eval_key, eval_slot=other.eval_slot))
     assert again["return"] == pytest.approx(elite.fitness, rel=1e-4, abs=1e-4)
     np.testing.assert_allclose(again["descriptor"], elite.descriptor, atol=1e-6)
-    assert start_key(dataclasses.replace(config, seed=1)) != start_key(config)
-    assert start_key(cfg.resolve("pga-me-td3", ["task.start=random"])) is None  # a fresh start per evaluation
+    assert dataclasses.replace(config, seed=1).start_key != config.start_key
+    assert cfg.resolve("pga-me-td3", ["task.start=random"]).start_key is None  # a fresh start per evaluation
 
 
 def test_sync_runs_are_reproducible_for_a_seed(runs):
@@ -259,8 +259,8 @@ def test_a_run_dir_holding_a_run_or_other_files_is_refused(runs, tmp_path):
 
 def test_run_against_a_remote_archive_service(runs, tmp_path):
     from archive_store.tessellation import CVT
-    from services.archive.server import ArchiveServer, create_store
-    from services.run.state import start_key
+    from services.archive.server import ArchiveServer
+    from services.archive.stores import create_store
 
     cert, key = tmp_path / "cert.pem", tmp_path / "key.pem"  # over TLS, as `gacqd run --archive --tls-ca` does
     subprocess.run(["openssl", "req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1",
@@ -268,20 +268,20 @@ def test_run_against_a_remote_archive_service(runs, tmp_path):
                     "-addext", "subjectAltName=DNS:localhost,IP:127.0.0.1"], check=True, capture_output=True)
     config = cfg.resolve("map-elites", TINY)
     store = create_store(str(tmp_path / "served"), "ant_uni", CVT(32, 4, seed=0), T, config.policy_spec.to_dict(),
-                         start_key=start_key(config))
+                         start_key=config.start_key)
     server = ArchiveServer(store, token="secret", tls=(cert.read_bytes(), key.read_bytes()))
     try:
-        with pytest.raises(Exception, match="UNAVAILABLE"):  # a plaintext client is refused at once
+        with pytest.raises(CommandError, match="no archive service answers"):  # a plaintext client: refused at once
             execute(config, str(tmp_path / "plain"), archive=server.address, token="secret", quiet=True)
         summary = execute(config, str(tmp_path / "run"), archive=server.address, token="secret", tls=str(cert),
                           quiet=True)
         assert store.archive.num_elites == RunDirectory(summary["run_dir"]).rows()[-1]["num_elites"] > 0
         assert not os.path.exists(os.path.join(summary["run_dir"], "archive"))  # nothing embedded
         sac = cfg.resolve("pga-me-sac", TINY)  # Gaussian-head policies: not this archive's
-        with pytest.raises(ValueError, match="holds policy="):
+        with pytest.raises(CommandError, match="holds policy="):
             execute(sac, str(tmp_path / "mismatch"), archive=server.address, token="secret", tls=str(cert), quiet=True)
         assert not os.path.exists(tmp_path / "mismatch")  # a run that failed to start leaves no run directory
-        with pytest.raises(ValueError, match="holds start_key="):  # another seed: another start state
+        with pytest.raises(CommandError, match="holds start_key="):  # another seed: another start state
             execute(cfg.resolve("map-elites", TINY + ["seed=1"]), str(tmp_path / "seed1"), archive=server.address,
                     token="secret", tls=str(cert), quiet=True)
     finally:
@@ -302,9 +302,9 @@ def test_archive_serve_makes_the_archive_a_preset_needs(runs, tmp_path):
         sac = cfg.resolve("pga-me-sac", TINY)
         summary = execute(sac, str(tmp_path / "sac"), archive=address, token="secret", quiet=True)
         assert summary["evaluations"] == GENERATIONS * B and summary["coverage"] > 0
-        with pytest.raises(ValueError, match="holds policy="):
+        with pytest.raises(CommandError, match="holds policy="):
             execute(cfg.resolve("pga-me-td3", TINY), str(tmp_path / "td3"), archive=address, token="secret", quiet=True)
-        with pytest.raises(ValueError, match="holds stochastic=True, this run needs False"):
+        with pytest.raises(CommandError, match="holds stochastic=True, this run needs False"):
             execute(cfg.resolve("pga-me-sac", TINY + ["evaluation.stochastic=false"]), str(tmp_path / "mean"),
                     archive=address, token="secret", quiet=True)
     finally:

@@ -410,3 +410,14 @@ def test_episodes_start_where_brax_starts_them(name):
         low, high = m.jnt_range[limited].T
         start = task.init_qpos[m.jnt_qposadr[limited]]
         assert len(limited) == 8 and np.all((low <= start) & (start <= high))  # qpos0 broke the ankles' limits
+
+
+def test_the_task_tables_sizes_are_the_models():
+    """The sizes the archive service and the checks before a run read from the table (without MuJoCo) are
+    checked against the model whenever a task loads."""
+    from evaluators.tasks import Task
+
+    wrong = dataclasses.replace(TASKS["hopper_uni"], obs_size=12)
+    with pytest.raises(ValueError, match=r"hopper_uni: its model gives \(obs_size, action_size\) = \(11, 3\), "
+                                         r"the task table \(12, 3\)"):
+        Task(wrong)

@@ -30,7 +30,7 @@ from learner.algorithm import ActorCriticConfig
 from learner.emitters import Emitters, batch_split
 from learner.gac import Learner, LearnerConfig
 from services.archive.client import ArchiveClient
-from services.run import config as cfg
+from services.common import config as cfg
 from services.run import tick_loop
 from services.run.run_dir import RunDirectory
 from services.run.session import execute

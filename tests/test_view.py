@@ -23,8 +23,9 @@ from test_run import TINY, T
 from archive_store.store import read_store
 from archive_store.tessellation import Grid
 from services.archive.client import ArchiveClient
-from services.archive.server import ArchiveServer, create_store
-from services.run import config as cfg
+from services.archive.server import ArchiveServer
+from services.archive.stores import create_store
+from services.common import config as cfg
 from services.run import tensorboard
 from services.run.run_dir import RunDirectory
 from services.run.session import execute

@@ -12,7 +12,7 @@ import time
 import numpy as np
 from processes import gacqd, kill_tree
 
-from services.run import config as cfg
+from services.common import config as cfg
 from services.run import metrics as M
 from services.run.run_dir import RunDirectory
 from services.view import server as V

@@ -246,3 +246,10 @@ class ArchiveClient:
         for message in rpc(encode({"metrics_every_s": metrics_every_s}), timeout=timeout,
                            metadata=self._metadata):
             yield unpack_trusted(message)
+
+
+def client_from_args(args) -> ArchiveClient:
+    """An `ArchiveClient` for the archive-access flags (`services.common.arguments.add_archive_access`)."""
+    from services.common.arguments import tls_from_args
+
+    return ArchiveClient(args.archive, token=args.token, tls=tls_from_args(args))

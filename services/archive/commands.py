@@ -8,9 +8,9 @@ import argparse
 import json
 import sys
 
-from services.arguments import CommandError, client_from_args, config_overrides
-
-DEFAULT_PRESET = "pga-me-td3"
+from archive_store.serialization import jsonable
+from services.archive.client import client_from_args
+from services.common.arguments import CommandError, check_listen, config_overrides, log_to_stderr
 
 
 def _log(message: str) -> None:
@@ -18,37 +18,31 @@ def _log(message: str) -> None:
 
 
 def serve(args: argparse.Namespace) -> int:
-    """Bind the port first, then open (recover or create) the store, so a port in use leaves nothing behind."""
-    import logging
+    """Bind the port first, then open (recover or create) the store, so a port in use leaves nothing behind.
+    Loads no JAX or MuJoCo (`services.archive.stores`): it listens within a second."""
     import os
 
     os.environ.setdefault("GRPC_VERBOSITY", "NONE")  # gRPC's core would log a refused bind again, unasked
 
     from archive_store.store import ArchiveStore
-    from services.archive.server import ArchiveServer, exposure_problem, serve_forever
-    from services.run import config as cfg
-    from services.run.session import open_archive_store
+    from services.archive import stores
+    from services.archive.server import ArchiveServer, serve_forever
+    from services.common import config as cfg
 
-    if args.token == "":
-        raise CommandError("--token must not be empty (leave it out to serve without a token)", code=2)
-    problem = exposure_problem(args.host, bool(args.token), bool(args.tls_cert or args.tls_key), args.insecure)
-    if problem:
-        raise CommandError(problem, code=2)
-    if bool(args.tls_cert) != bool(args.tls_key):
-        raise CommandError("--tls-cert and --tls-key go together", code=2)
-    config = cfg.resolve(args.preset or DEFAULT_PRESET, config_overrides(args), task=args.task)
+    check_listen(args, "--token", "read and write the archive")
+    config = cfg.resolve(args.preset or cfg.DEFAULT_PRESET, config_overrides(args), task=args.task)
     described = bool(args.preset or args.task or args.set or args.episode_length or args.seed is not None)
     existed = ArchiveStore.exists(args.dir)
     tls = None
     if args.tls_cert:
         with open(args.tls_cert, "rb") as c, open(args.tls_key, "rb") as k:
             tls = (c.read(), k.read())
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    log_to_stderr("%(asctime)s %(name)s %(message)s")
     try:
-        server = ArchiveServer(lambda: open_archive_store(config, args.dir, check=described), args.host, args.port,
+        server = ArchiveServer(lambda: stores.open_store(config, args.dir, check=described), args.host, args.port,
                                token=args.token, tls=tls, max_streams=args.max_streams)
     except ValueError as err:  # the existing archive does not suit the config given
-        raise CommandError(str(err)) from None
+        raise CommandError(str(err), code=2) from None
     store = server.service.store
     if existed:
         if args.grid or args.cvt:
@@ -68,20 +62,6 @@ def serve(args: argparse.Namespace) -> int:
     return 0
 
 
-def _jsonable(obj):
-    import numpy as np
-
-    if isinstance(obj, dict):
-        return {k: _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, float) and obj != obj:
-        return None
-    return obj
-
-
 def read(args: argparse.Namespace) -> int:
     """`gacqd archive info | metrics | query | export | plot` of a running service."""
     with client_from_args(args) as client:
@@ -90,14 +70,18 @@ def read(args: argparse.Namespace) -> int:
             if not args.full and info["tessellation"]["kind"] == "cvt":
                 info["tessellation"] = {**info["tessellation"], "centroids": f"[{info['num_cells']} x "
                                         f"{info['descriptor_size']}] (--full to print)"}
-            print(json.dumps(_jsonable(info), indent=2))
+            print(json.dumps(jsonable(info), indent=2))
         elif args.archive_command == "metrics":
             print(json.dumps(client.metrics(), indent=2))
         elif args.archive_command == "query":
             box = (args.box_low, args.box_high) if args.box_low is not None else None
             rows = client.query(cells=args.cells, nearest=args.nearest, k=args.k, top=args.top, box=box,
                                 genotypes=args.genotypes, limit=args.limit)
-            print(json.dumps(_jsonable(rows)))
+            if "origin" in rows:
+                from archive_store.archive import origin_names
+
+                rows = {**rows, "origin": origin_names(rows["origin"])}  # as `archive export` writes them
+            print(json.dumps(jsonable(rows)))
         elif args.archive_command == "export":
             info = client.info()
             rows = client.query(box=tuple(info["descriptor_bounds"]), limit=info["num_cells"])

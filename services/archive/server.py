@@ -23,7 +23,6 @@ import numpy as np
 
 from archive_store.archive import ORIGINS, Status
 from archive_store.store import ArchiveStore, JournalWriteError, RequestIdReused
-from archive_store.tessellation import Tessellation
 from services.archive.wire import DEFAULT_MAX_MESSAGE_BYTES, HEALTH_SERVICE, SERVICE, Message, WireError, decode, encode
 
 MAX_SELECT = 65_536
@@ -48,36 +47,6 @@ def _offer(events: queue.Queue, item) -> None:
                 events.get_nowait()
             except queue.Empty:
                 pass
-
-
-def create_store(directory: str, task: str, tessellation: Tessellation, episode_length: int = 1000,
-                 policy: dict | None = None, stochastic: bool = False,
-                 start_key: tuple[int, int] | None = None) -> ArchiveStore:
-    """A new store for `task`: genotype size from the task's policy network, QD offset from its rewards.
-
-    Its info records what a client needs to run an elite again as it was evaluated: the task, episode
-    length, policy definition, whether actions were sampled (`stochastic`), the key of the one start state
-    of every evaluation (`start_key`; None where each started from its own key's) and the physics settings.
-    """
-    import dataclasses
-
-    from evaluators.tasks import make_task
-    from learner.networks import PolicyNetwork, PolicySpec
-
-    spec = PolicySpec.from_dict(policy) if policy else PolicySpec()
-    if stochastic and spec.head != "gaussian":
-        raise ValueError(f"stochastic evaluation samples Gaussian-head actions; this policy's head is {spec.head!r}")
-    t = make_task(task)
-    network = PolicyNetwork(spec, t.obs_size, t.action_size)
-    if tessellation.descriptor_size != t.descriptor_size:
-        raise ValueError(f"task {task} has {t.descriptor_size} descriptor dimensions, the tessellation "
-                         f"{tessellation.descriptor_size}")
-    info = {"task": task, "episode_length": episode_length, "policy": spec.to_dict(), "obs_size": t.obs_size,
-            "action_size": t.action_size, "reward_offset": t.spec.reward_offset, "stochastic": bool(stochastic),
-            "start_key": None if start_key is None else [int(k) for k in start_key],
-            "solver": dataclasses.asdict(t.solver)}
-    return ArchiveStore.create(directory, tessellation, network.genotype_size,
-                               qd_offset=t.spec.reward_offset * episode_length, info=info)
 
 
 class ArchiveService:
@@ -353,20 +322,6 @@ def _protobuf_string_field_1(body: bytes) -> str | None:
 
 class PortUnavailable(OSError):
     """The address could not be bound (a port in use, a host not of this machine)."""
-
-
-def exposure_problem(host: str, token: bool, tls: bool, insecure: bool) -> str | None:
-    """Why serving on `host` would be unsafe, or None: beyond loopback a token or TLS is needed, or `insecure`."""
-    import ipaddress
-
-    try:
-        loopback = host == "localhost" or ipaddress.ip_address(host).is_loopback
-    except ValueError:  # a host name: it may resolve beyond loopback
-        loopback = False
-    if loopback or token or tls or insecure:
-        return None
-    return (f"--host {host} is reachable beyond this machine, and with neither --token nor --tls-cert/--tls-key "
-            "anyone who can reach it may read and write the archive: give a token or TLS, or --insecure")
 
 
 class ArchiveServer:

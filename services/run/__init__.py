@@ -1,2 +1,2 @@
-"""The run application: config and presets, the run state and its loops (sync, async, single-policy), run
+"""The run application: the run state and its loops (sync, async, single-policy), run
 sessions, compare, profile, playback."""

@@ -79,7 +79,6 @@ class AsyncLoop:
     """Runs a run's generations as blocks of B streamed evaluations (see the module docstring), over a
     streaming pool, the archive service and a learner (None for MAP-Elites)."""
 
-    streaming, trainer, in_process = True, False, False  # the services it needs (services.run.pipelines)
 
     def __init__(self, state: RunState, pool, learner=None):
         self.state, self.pool, self.learner = state, pool, learner

@@ -8,24 +8,12 @@ import json
 import sys
 import time
 
-from services.arguments import CommandError, client_from_args, config_overrides, tls_from_args
+from services.common.arguments import CommandError, config_overrides, log_to_stderr, tls_from_args
 from services.run import metrics as M
 
 
 def _log(message: str) -> None:
     print(message, file=sys.stderr, flush=True)
-
-
-def _service_logging() -> None:
-    """The run's own messages (placement, resume point, checkpoints) on stderr, Ray's left as they are."""
-    import logging
-
-    handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(logging.Formatter("gacqd: %(message)s"))
-    logger = logging.getLogger("gacqd")
-    logger.addHandler(handler)
-    logger.setLevel(logging.INFO)
-    logger.propagate = False
 
 
 def _report(summary: dict) -> int:
@@ -39,7 +27,7 @@ def _report(summary: dict) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    from services.run import config as cfg
+    from services.common import config as cfg
 
     if args.list_presets:
         for name in cfg.preset_names():
@@ -49,38 +37,40 @@ def run(args: argparse.Namespace) -> int:
     if args.show_config:
         print(cfg.to_toml(config), end="")
         return 0
-    from services.run.session import default_run_dir, execute
+    from services.run.run_dir import default_run_dir
+    from services.run.session import Session
 
     run_dir = args.run_dir or default_run_dir(config)
-    _service_logging()
+    session = Session(config, run_dir, address=args.address, archive=args.archive, token=args.token,
+                      tls=tls_from_args(args), quiet=args.quiet)
+    log_to_stderr()
     _log(f"gacqd run: {config.preset} on {config.task.name} (T={config.task.episode_length}, B={config.batch_size})"
          f" -> {run_dir}")
-    return _report(execute(config, run_dir, address=args.address, archive=args.archive, token=args.token,
-                           tls=tls_from_args(args), quiet=args.quiet))
+    return _report(session.execute())
 
 
 def resume(args: argparse.Namespace) -> int:
-    from services.run import config as cfg
-    from services.run.run_dir import RunDirectory
-    from services.run.session import execute, resume_problem
+    from services.common import config as cfg
+    from services.run.run_dir import RunDirectory, RunDirectoryError
+    from services.run.session import Session
 
     run = RunDirectory(args.run_dir)
-    config, _ = run.open()
+    try:
+        config, _ = run.open()
+    except RunDirectoryError as err:
+        raise CommandError(str(err), code=2) from None
     budget = config_overrides(args, only=("generations", "evaluations", "time_limit"))
-    if budget:
-        for item in budget:
-            key, _, value = item.partition("=")
-            config = cfg.override(config, key, value)
-    problem = resume_problem(run, config)
-    if problem:
-        raise CommandError(problem)
+    for item in budget:
+        key, _, value = item.partition("=")
+        config = cfg.override(config, key, value)
+    session = Session(config, args.run_dir, resume=True, address=args.address, archive=args.archive,
+                      token=args.token, tls=tls_from_args(args), quiet=args.quiet)
     if budget:
         run.write_config(config)
         _log(f"gacqd resume: the budget is now {', '.join(budget)}")
-    _service_logging()
+    log_to_stderr()
     _log(f"gacqd resume: {config.preset} on {config.task.name} <- {args.run_dir}")
-    return _report(execute(config, args.run_dir, resume=True, address=args.address, archive=args.archive,
-                           token=args.token, tls=tls_from_args(args), quiet=args.quiet))
+    return _report(session.execute())
 
 
 def tasks(args: argparse.Namespace) -> int:
@@ -170,6 +160,8 @@ def playback(args: argparse.Namespace) -> int:
 
     if (args.run_dir is None) == (args.archive is None):
         raise CommandError("give exactly one source: a RUN_DIR or --archive HOST:PORT", code=2)
+    from services.archive.client import client_from_args
+
     client = client_from_args(args) if args.archive is not None else None
     try:
         elite = find_elite(client or args.run_dir, cell=args.cell, best=args.best, near=args.near)

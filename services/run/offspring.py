@@ -23,8 +23,8 @@ from archive_store.store import RequestIdReused
 from learner import emitters, transfers
 from learner.emitters import Split
 from learner.networks import PolicyNetwork
+from services.common.config import RunConfig
 from services.run import metrics as M
-from services.run.config import RunConfig
 from services.run.state import RunState
 
 log = logging.getLogger("gacqd.run")

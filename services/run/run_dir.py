@@ -29,16 +29,20 @@ import tomllib
 import uuid
 from typing import Any
 
-import jax
-
 from archive_store.journal import atomic_write
 from archive_store.serialization import pack, unpack_trusted
-from services.run.config import RunConfig, load_toml, to_toml
+from services.common.config import RunConfig, load_toml, to_toml
 from services.run.metrics import COLUMNS
 
 CHECKPOINT = "checkpoint.msgpack"
 ARCHIVE_ADDRESS = "archive.address"  # HOST:PORT of the run's embedded archive service while the run runs
 BUFFER_PREFIX = "replay_buffer-"  # replay_buffer-GENERATION.msgpack: the learner's replay buffer
+
+
+def default_run_dir(config: RunConfig) -> str:
+    """runs/PRESET_TASK_sSEED_STAMP: where a run goes without --run-dir."""
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    return os.path.join("runs", f"{config.preset}_{config.task.name}_s{config.seed}_{stamp}")
 
 
 class RunDirectoryError(Exception):
@@ -68,8 +72,9 @@ class RunDirectory:
     def is_run(self) -> bool:
         return os.path.exists(os.path.join(self.path, "config.toml"))
 
-    def create(self, config: RunConfig) -> dict:
-        """Make the run's folders and first files. Refuses a folder that holds a run or any other file."""
+    def check_new(self) -> None:
+        """RunDirectoryError unless a new run can be made here (a new or empty folder where this user may
+        write), writing nothing."""
         if self.is_run:
             raise RunDirectoryError(f"{self.path} already holds a run: resume it with `gacqd resume {self.path}` "
                                     "or choose another --run-dir")
@@ -78,6 +83,14 @@ class RunDirectory:
                                     "--run-dir (a run writes several files and folders there)")
         if os.path.exists(self.path) and not os.path.isdir(self.path):
             raise RunDirectoryError(f"{self.path} is a file, not a folder: give a new or empty folder as --run-dir")
+        missing = self._topmost_missing()
+        parent = os.path.dirname(missing) if missing else self.path
+        if not os.path.isdir(parent) or not os.access(parent, os.W_OK | os.X_OK):
+            raise RunDirectoryError(f"cannot write in {parent}: give a --run-dir where this user can make folders")
+
+    def create(self, config: RunConfig) -> dict:
+        """Make the run's folders and first files. Refuses a folder that holds a run or any other file."""
+        self.check_new()
         self._created, self._made_root = True, self._topmost_missing()
         for d in (self.path, self.checkpoints, self.plots):
             os.makedirs(d, exist_ok=True)
@@ -240,7 +253,7 @@ class RunDirectory:
         generation = checkpoint["generation"]
         if replay_buffer is not None:
             atomic_write(self._buffer_path(generation),
-                         pack({"generation": generation, "leaves": jax.tree.leaves(replay_buffer)}))
+                         pack({"generation": generation, "leaves": _leaves(replay_buffer)}))
         atomic_write(os.path.join(self.checkpoints, CHECKPOINT), pack(checkpoint))
         kept = self._buffer_generation(generation)
         for g in self._buffer_generations():
@@ -269,3 +282,9 @@ class RunDirectory:
 
     def _buffer_generation(self, at: int) -> int | None:
         return max((g for g in self._buffer_generations() if g <= at), default=None)
+
+
+def _leaves(tree) -> list:
+    import jax  # here: the run directory is read (by the checks before a run, by compare) without JAX
+
+    return jax.tree.leaves(tree)

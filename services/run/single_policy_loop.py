@@ -19,7 +19,6 @@ from services.run.sync_loop import Phases, SyncLoop
 class SinglePolicyLoop(SyncLoop):
     """Generations of a single-policy trainer, its greedy actor evaluated on the pool."""
 
-    streaming, trainer, in_process = False, True, False  # the services it needs (services.run.pipelines)
 
     def __init__(self, state: RunState, pool, trainer):
         self.state, self.pool, self.trainer = state, pool, trainer

@@ -15,7 +15,7 @@ from jax.flatten_util import ravel_pytree
 from evaluators.tasks import make_task
 from learner.gac import Learner
 from learner.single_policy import SinglePolicyTrainer
-from services.run.config import RunConfig
+from services.common.config import RunConfig
 
 
 class SinglePolicyService:

@@ -4,14 +4,13 @@ A loop (`services.run.pipelines`) runs generations and, for each, hands `close_g
 measured; the run state adds the counters, the archive's metrics and the timings, writes the row and, every
 `checkpoint.every` generations (or `checkpoint.every_seconds`), a checkpoint. Randomness is a pure function
 of (seed, generation), so a resumed run needs no RNG state: `keys(g)`, `rng(g)` and the run's one start state
-`start_key(config)`. Transitions handed to the learner are counted (`replay_rows`): PG variation waits until
+`config.start_key`. Transitions handed to the learner are counted (`replay_rows`): PG variation waits until
 its replay holds a training batch.
 """
 
 from __future__ import annotations
 
 import logging
-import math
 import time
 from collections.abc import Callable
 from typing import NamedTuple
@@ -22,22 +21,13 @@ import ray
 
 from learner.replay import Batch, ReplayState
 from services.archive.client import ArchiveClient
+from services.common.config import RunConfig
 from services.run import metrics as M
-from services.run.config import RunConfig
+from services.run.budget import budget_reached
 from services.run.run_dir import RunDirectory
 
 log = logging.getLogger("gacqd.run")
-START_STREAM = 2**32 - 1  # fold_in stream of a run's start key; generations use streams 0, 1, 2, ...
 REPLAY_TREE = jax.tree.structure(ReplayState(Batch(*[0] * 5), 0, 0))
-
-
-def start_key(config: RunConfig) -> tuple[int, int] | None:
-    """The raw key of the run's one start state (`task.start = "fixed"`), drawn from its seed; None for a
-    fresh random start per evaluation."""
-    if config.task.start == "random":
-        return None
-    key = np.asarray(jax.random.fold_in(jax.random.PRNGKey(config.seed), START_STREAM), np.uint32)
-    return int(key[0]), int(key[1])
 
 
 class LearnerRestart(NamedTuple):
@@ -237,36 +227,3 @@ def saved_learner_state(checkpoint: dict, replay_buffer: dict | None, template):
         return state
     log.info("replay buffer restored from generation %d", replay_buffer["generation"])
     return state._replace(replay=jax.tree.unflatten(REPLAY_TREE, replay_buffer["leaves"]))
-
-
-def budget_reached(config: RunConfig, generations: int, evaluations: int, elapsed: float) -> str | None:
-    """Which budget limit `generations`, `evaluations` and `elapsed` seconds reach (as the run would say it)."""
-    b = config.budget
-    if b.generations and generations >= b.generations:
-        return f"the generation budget ({b.generations:,})"
-    if b.evaluations and evaluations >= b.evaluations:
-        return f"the evaluation budget ({b.evaluations:,})"
-    if elapsed >= b.seconds:
-        return f"the time limit ({b.time_limit})"
-    return None
-
-
-def generations_planned(config: RunConfig) -> int | None:
-    """The generations the budget allows (None with a time limit only)."""
-    b = config.budget
-    counts = ([b.generations] if b.generations else []) + ([math.ceil(b.evaluations / config.batch_size)]
-                                                             if b.evaluations else [])
-    return min(counts) if counts else None
-
-
-def eta_seconds(config: RunConfig, row: dict, seconds_per_generation: float) -> float | None:
-    """Seconds until the first budget limit at `seconds_per_generation` (the recent pace)."""
-    b = config.budget
-    left = []
-    if b.generations:
-        left.append((b.generations - row[M.GENERATION] - 1) * seconds_per_generation)
-    if b.evaluations:
-        left.append(-(-(b.evaluations - row[M.EVALUATIONS]) // config.batch_size) * seconds_per_generation)
-    if math.isfinite(b.seconds):
-        left.append(b.seconds - row[M.TIME])
-    return max(0.0, min(left)) if left else None

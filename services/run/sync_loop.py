@@ -41,7 +41,6 @@ class Phases:
 class SyncLoop:
     """Generations over an evaluator pool, the archive service and a learner (None for MAP-Elites)."""
 
-    streaming, trainer, in_process = False, False, False  # the services it needs (services.run.pipelines)
 
     def __init__(self, state: RunState, pool, learner=None):
         self.state, self.pool, self.learner = state, pool, learner

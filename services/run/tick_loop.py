@@ -43,7 +43,7 @@ from learner.emitters import Emitters
 from learner.gac import Learner
 from services.run import metrics as M
 from services.run.offspring import batch_split
-from services.run.state import RunState, saved_learner_state, start_key
+from services.run.state import RunState, saved_learner_state
 
 log = logging.getLogger("gacqd.run")
 EVAL_STREAM, MAKE_STREAM = 2**32 - 2, 2**32 - 3  # fold_in streams of the run's seed (START_STREAM is 2**32 - 1)
@@ -116,13 +116,12 @@ class TickLoop:
     """The `tick` pipeline over the archive service (`state.archive`); it builds its own episode, learner and
     programs (module docstring)."""
 
-    streaming, trainer, in_process = False, False, True  # the services it needs (services.run.pipelines)
 
     def __init__(self, state: RunState, pool=None, learner=None):
         self.state, self.config = state, state.config
         config, e = state.config, state.config.evaluation
         evaluator = EvaluatorConfig(config.task.name, config.task.episode_length, config.policy_spec,
-                                    stochastic=config.stochastic_evaluation, start_key=start_key(config))
+                                    stochastic=config.stochastic_evaluation, start_key=config.start_key)
         episode = build_episode(evaluator)
         self.learner = (Learner(config.learner, episode.policy.obs_size, episode.policy.action_size)
                         if config.needs_learner else None)

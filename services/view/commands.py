@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from services.arguments import CommandError, client_from_args
+from services.common.arguments import CommandError, check_listen
 
 
 def playback_command(args: argparse.Namespace) -> str:
@@ -16,19 +16,13 @@ def playback_command(args: argparse.Namespace) -> str:
 
 
 def view(args: argparse.Namespace) -> int:
-    from services.archive.server import exposure_problem
+    from services.archive.client import client_from_args
     from services.run.run_dir import RunDirectory
     from services.view.server import RunSource, ServiceSource, serve
 
     if args.run_dir is None and args.archive is None:
         raise CommandError("give a RUN_DIR, an --archive HOST:PORT, or both (a run and the service it used)", code=2)
-    if args.view_token == "":
-        raise CommandError("--view-token must not be empty (leave it out on loopback)", code=2)
-    problem = exposure_problem(args.host, bool(args.view_token), bool(args.tls_cert), args.insecure)
-    if problem:
-        raise CommandError(problem.replace("--token", "--view-token"), code=2)
-    if bool(args.tls_cert) != bool(args.tls_key):
-        raise CommandError("--tls-cert and --tls-key go together", code=2)
+    check_listen(args, "--view-token", "see the run and its archive")
     ssl_context = None
     if args.tls_cert:
         import ssl

@@ -5,7 +5,7 @@ dataclasses are nested as they are (no field copying), so every key is a dotted 
 
     batch_size=8   task.episode_length=10   learner.critic_steps=20   learner.actor_critic.algorithm=sac
 
-Presets (`services/run/presets/*.toml`) set the fields where an algorithm of the paper differs from the
+Presets (`services/common/presets/*.toml`) set the fields where an algorithm of the paper differs from the
 defaults, which are the paper's hyperparameter table; the PGA-ME presets train at the paper's main-comparison
 budget (G = 5,000), `pga-me-original` at the original PGA-ME's (G = 150).
 """
@@ -22,8 +22,11 @@ import typing
 from typing import Any, Literal
 
 from evaluators.task_specs import TASKS
-from learner.gac import LearnerConfig
-from learner.single_policy import SinglePolicyConfig
+from learner.config import LearnerConfig, SinglePolicyConfig
+from services.common import random_keys
+
+DEFAULT_PRESET = "pga-me-td3"  # what `gacqd run` and `gacqd archive serve` take without --preset
+START_STREAM = 2**32 - 1  # fold_in stream of a run's start key; generations use streams 0, 1, 2, ...
 
 
 class ConfigError(ValueError):
@@ -192,11 +195,19 @@ class RunConfig:
         """Whether offspring are evaluated by sampling their actions (Gaussian heads with `stochastic`)."""
         return self.evaluation.stochastic and self.policy_spec.head == "gaussian"
 
+    @property
+    def start_key(self) -> tuple[int, int] | None:
+        """The raw key of the run's one start state (`task.start = "fixed"`), drawn from its seed; None for a
+        fresh random start per evaluation."""
+        if self.task.start == "random":
+            return None
+        return random_keys.fold_in(random_keys.seed_key(self.seed), START_STREAM)
+
 
 # ---- presets -------------------------------------------------------------------------------------
 
 def preset_names() -> list[str]:
-    return sorted(p.name[:-5] for p in importlib.resources.files("services.run.presets").iterdir()
+    return sorted(p.name[:-5] for p in importlib.resources.files("services.common.presets").iterdir()
                   if p.name.endswith(".toml"))
 
 
@@ -205,7 +216,7 @@ def load_preset(name: str) -> RunConfig:
     names = preset_names()
     if name not in names:
         raise ConfigError(f"unknown preset {name!r}; presets: {', '.join(names)}")
-    text = importlib.resources.files("services.run.presets").joinpath(f"{name}.toml").read_text()
+    text = importlib.resources.files("services.common.presets").joinpath(f"{name}.toml").read_text()
     return from_dict(RunConfig, {**tomllib.loads(text), "preset": name})
 
 

@@ -1,0 +1,88 @@
+"""The checks a run makes before it starts anything: the pipeline against `--address`, the run directory,
+the archive's address, token and TLS, and the archive's settings against the run's (one `Info` call, or
+the embedded archive's metadata on a resume). Each refusal is one line and exit code 2 (`CommandError`),
+in about a second: this module imports no JAX, MuJoCo or Ray (tests/test_cli.py times it)."""
+
+from __future__ import annotations
+
+import os
+
+from archive_store.store import ArchiveStore
+from services.archive import stores
+from services.common.arguments import CommandError
+from services.common.config import RunConfig
+from services.run import metrics as M
+from services.run.budget import budget_reached
+from services.run.pipelines import pipeline_of
+from services.run.run_dir import RunDirectory
+
+INFO_TIMEOUT_S = 5.0  # the one Info call's deadline: an archive that answers answers in milliseconds
+
+
+def check(config: RunConfig, run: RunDirectory, resume: bool = False, address: str | None = None,
+          archive: str | None = None, token: str | None = None, tls: bool | str | None = None) -> None:
+    """CommandError (code 2) or RunDirectoryError for the first thing that would stop this run once started,
+    else None."""
+    if pipeline_of(config).in_process and address:
+        _refuse(f"pipeline {config.pipeline!r} runs in this process on its one device and uses no Ray cluster: "
+                "leave out --address, or choose pipeline=sync or async to spread a run over one")
+    if resume:  # a RunDirectoryError where the folder is not a run (exit code 2 too)
+        run.open()
+        problem = resume_problem(run, config)
+        if problem:
+            _refuse(problem)
+    else:
+        run.check_new()
+    if archive:
+        _check_served(config, archive, token, tls)
+    elif resume and ArchiveStore.exists(run.archive):
+        problem = stores.mismatch(ArchiveStore.read_info(run.archive), config)
+        if problem:
+            _refuse(f"the archive in {run.archive} {problem}")
+    elif token is not None or tls:
+        _refuse("--token and --tls go with --archive HOST:PORT (a run without it serves its own archive)")
+
+
+def resume_problem(run: RunDirectory, config: RunConfig) -> str | None:
+    """Why resuming `run` with `config` would do nothing (its budget is used up), or None; read from its
+    files alone, before any service starts."""
+    rows = run.rows()
+    if not rows:
+        return None
+    last = rows[-1]
+    reason = budget_reached(config, last[M.GENERATION] + 1, last[M.EVALUATIONS], last[M.TIME])
+    if reason is None:
+        return None
+    return (f"{run.path} has finished: {reason} is reached ({last[M.GENERATION] + 1:,} generations, "
+            f"{last[M.EVALUATIONS]:,} evaluations). Give a larger budget to go on: gacqd resume {run.path} "
+            "--generations N (or --evaluations N, --time-limit T)")
+
+
+def _check_served(config: RunConfig, address: str, token: str | None, tls: bool | str | None) -> None:
+    """The served archive answers `Info` to this token over this transport, and suits the run."""
+    import grpc
+
+    from services.archive.client import ArchiveClient
+
+    if token == "":
+        _refuse("--token must not be empty (leave it out for an archive service without a token)")
+    if isinstance(tls, str) and not os.path.isfile(tls):
+        _refuse(f"--tls-ca {tls}: no such file (the PEM certificate the archive service's is signed by)")
+    try:
+        with ArchiveClient(address, token=token, tls=tls, timeout=INFO_TIMEOUT_S, retries=0) as client:
+            info = client.info()
+    except grpc.RpcError as err:
+        code, details = err.code(), err.details()
+        if code in (grpc.StatusCode.UNAUTHENTICATED, grpc.StatusCode.PERMISSION_DENIED):
+            _refuse(f"the archive service at {address} refused this run's token ({details}): give its --token")
+        if code in (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED):
+            _refuse(f"no archive service answers at {address} ({details}); start one with `gacqd archive serve`, "
+                    "or check --archive (and --tls / --tls-ca, where it serves TLS)")
+        _refuse(f"the archive service at {address} answered {code.name}: {details}")
+    problem = stores.mismatch(info, config)
+    if problem:
+        _refuse(f"the archive at {address} {problem}: give an archive made for this config, or a new one")
+
+
+def _refuse(message: str):
+    raise CommandError(message, code=2)
