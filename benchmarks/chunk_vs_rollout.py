@@ -36,8 +36,9 @@ def _tick(evaluator, genotypes: np.ndarray, n: int, chunk: int, start_key):
     from archive_store import mirror as mirrors
     from archive_store.tessellation import Grid
     from evaluators.tick import Tick, TickSpec
+    from learner.config import LearnerConfig
     from learner.emitters import Emitters, Split
-    from learner.gac import Learner, LearnerConfig
+    from learner.gac import Learner
 
     policy, episode = evaluator.policy, evaluator.episode
     learner = Learner(LearnerConfig(num_loops=0), policy.obs_size, policy.action_size)

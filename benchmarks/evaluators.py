@@ -90,7 +90,7 @@ def main() -> int:
     args = parser.parse_args()
 
     from evaluators.rollout import EvaluatorConfig
-    from evaluators.tasks import SolverSettings
+    from evaluators.task_specs import SolverSettings
     from services.run.runtime import use_compilation_cache
 
     use_compilation_cache()

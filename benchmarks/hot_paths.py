@@ -66,8 +66,8 @@ def chunk(repeats: int) -> float:
 
 
 def train(repeats: int) -> float:
-    from learner.algorithm import ActorCriticConfig
-    from learner.gac import Learner, LearnerConfig
+    from learner.config import ActorCriticConfig, LearnerConfig
+    from learner.gac import Learner
     from learner.replay import Batch
 
     learner = Learner(LearnerConfig(ActorCriticConfig("td3"), num_loops=50, replay_capacity=100_000), 27, 8)

@@ -23,8 +23,8 @@ import jax
 import numpy as np
 
 from benchmarks.common import card_name, median_seconds, versions, write_records
-from learner.algorithm import ActorCriticConfig
-from learner.gac import Learner, LearnerConfig
+from learner.config import ActorCriticConfig, LearnerConfig
+from learner.gac import Learner
 from learner.replay import Batch
 from services.run.runtime import use_compilation_cache
 

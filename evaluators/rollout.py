@@ -11,9 +11,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from evaluators.episode import Episode, check_start_key
-from evaluators.tasks import TASKS, SolverSettings, Task, make_task
+from evaluators.task_specs import TASKS, SolverSettings
+from evaluators.tasks import Task, make_task
 from learner import transfers
-from learner.networks import PolicyNetwork, PolicySpec
+from learner.config import PolicySpec
+from learner.networks import PolicyNetwork
 from learner.programs import cached_jit
 
 

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from learner import emitters
-from learner.algorithm import ActorCriticConfig
+from learner.config import ActorCriticConfig, LearnerConfig
 from learner.emitters import ACTOR, GA, PG, Emitters, Split, batch_split
-from learner.gac import Learner, LearnerConfig
+from learner.gac import Learner
 
 
 def test_the_split_is_qdaxs_and_the_actor_takes_a_pg_slot():

@@ -28,11 +28,11 @@ import optax
 import pytest
 from point_env import PointReach
 
-from learner.algorithm import ActorCriticConfig
-from learner.gac import Learner, LearnerConfig, make_actor_critic
+from learner.config import ActorCriticConfig, LearnerConfig, SinglePolicyConfig
+from learner.gac import Learner, make_actor_critic
 from learner.networks import CriticMLP, TwinCritic
 from learner.replay import Batch, FIFOReplay
-from learner.single_policy import SinglePolicyConfig, SinglePolicyTrainer
+from learner.single_policy import SinglePolicyTrainer
 
 OBS, ACT, N = 3, 2, 16
 SMALL = dict(critic_hidden=(8, 8), policy_hidden=(5,))

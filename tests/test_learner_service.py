@@ -9,8 +9,8 @@ import pytest
 
 from evaluators.pool import EvaluatorPool, gather_transitions
 from evaluators.rollout import EvaluatorConfig
-from learner.algorithm import ActorCriticConfig
-from learner.gac import Learner, LearnerConfig
+from learner.config import ActorCriticConfig, LearnerConfig
+from learner.gac import Learner
 from learner.replay import batch_from_transitions
 from learner.service import start_learner
 

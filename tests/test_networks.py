@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 from jax.flatten_util import ravel_pytree
 
-from learner.networks import PolicyNetwork, PolicySpec
+from learner.config import PolicySpec
+from learner.networks import PolicyNetwork
 
 
 def test_genotype_round_trip_and_size():

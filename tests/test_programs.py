@@ -15,8 +15,8 @@ import numpy as np
 from evaluators.rollout import EvaluatorConfig, build_episode, build_evaluator, policy_keys
 from evaluators.streaming import StreamingEvaluator
 from learner import programs
-from learner.algorithm import ActorCriticConfig
-from learner.gac import Learner, LearnerConfig
+from learner.config import ActorCriticConfig, LearnerConfig
+from learner.gac import Learner
 from learner.replay import Batch
 
 CONFIG = EvaluatorConfig("ant_uni", episode_length=10, start_key=(0, 1))

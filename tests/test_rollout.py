@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from evaluators.rollout import BatchEvaluator, EvaluatorConfig, build_evaluator, policy_keys
-from learner.networks import PolicySpec
+from learner.config import PolicySpec
 from learner.replay import batch_from_transitions
 
 T = 12

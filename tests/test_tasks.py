@@ -12,7 +12,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from evaluators.tasks import TASKS, make_task, mjx, task_names
+from evaluators.task_specs import TASKS
+from evaluators.tasks import make_task, mjx, task_names
 
 
 @dataclasses.dataclass(frozen=True)

@@ -26,9 +26,9 @@ from archive_store.tessellation import CVT
 from evaluators.rollout import EvaluatorConfig, build_episode, build_evaluator
 from evaluators.tick import Tick, TickSpec
 from learner import transfers
-from learner.algorithm import ActorCriticConfig
+from learner.config import ActorCriticConfig, LearnerConfig
 from learner.emitters import Emitters, batch_split
-from learner.gac import Learner, LearnerConfig
+from learner.gac import Learner
 from services.archive.client import ArchiveClient
 from services.common import config as cfg
 from services.run import tick_loop

@@ -119,7 +119,7 @@ def evaluate(args: argparse.Namespace) -> int:
 
     from evaluators.pool import EvaluatorPool
     from evaluators.rollout import EvaluatorConfig
-    from learner.networks import PolicySpec
+    from learner.config import PolicySpec
 
     config = EvaluatorConfig(task=args.task, episode_length=args.episode_length,
                              policy=PolicySpec(head=args.policy_head), stochastic=args.stochastic)

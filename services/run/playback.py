@@ -182,8 +182,8 @@ def evaluator_config(elite: Elite, playback: Playback, episode_length: int | Non
     """The evaluator config that plays `playback` of `elite`: the archive's start for its own evaluation, the
     key's own random start for another episode."""
     from evaluators.rollout import EvaluatorConfig
-    from evaluators.tasks import SolverSettings
-    from learner.networks import PolicySpec
+    from evaluators.task_specs import SolverSettings
+    from learner.config import PolicySpec
 
     spec = PolicySpec.from_dict(elite.policy)
     stochastic = elite.stochastic if stochastic is None else bool(stochastic)
