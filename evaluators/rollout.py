@@ -41,6 +41,15 @@ class Transitions(NamedTuple):
     valid: np.ndarray  # [B, T] bool: the step happened (no termination before it)
     qpos: np.ndarray | None = None  # [B, T + 1, nq] with `record_qpos`: the start, then after each step
 
+    @staticmethod
+    def shapes(batch_size: int, episode_length: int, obs_size: int, action_size: int) -> Transitions:
+        """The `jax.ShapeDtypeStruct`s of a rollout's transitions (no `qpos`): what a learner compiles its
+        `add_episodes` for ahead of the first batch."""
+        b, t, s = batch_size, episode_length, jax.ShapeDtypeStruct
+        return Transitions(obs=s((b, t + 1, obs_size), jnp.float32), actions=s((b, t, action_size), jnp.float32),
+                           rewards=s((b, t), jnp.float32), terminations=s((b, t), jnp.bool_),
+                           truncations=s((b, t), jnp.bool_), valid=s((b, t), jnp.bool_))
+
 
 RolloutFn = Callable[[jax.Array, jax.Array, jax.Array | None], tuple[Evaluation, Transitions]]
 

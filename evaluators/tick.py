@@ -4,10 +4,11 @@ The state (`TickState`) holds everything a generation used to move between proce
 ring of R offspring (made, queued, running, finished, inserted), the archive's device mirror
 (`archive_store.mirror`), the learner's state with its replay, and the loop's counters. A tick:
 
-    make     while at most L offspring are in flight (made, not yet finished), the ring has room and the budget
-             allows: a batch of B from the emitters (`learner.emitters`: GA on pairs drawn uniformly from the
-             mirror's filled cells, PG variation and the greedy actor from the learner as it is), into free
-             ring entries, queued in making order (so a batch waits for the L live slots as they free). L is
+    make     while a batch more keeps the offspring in flight (made, not yet finished) within L, the ring has room
+             and the budget allows: a batch of B from the emitters (`learner.emitters`: GA on pairs drawn
+             uniformly from the mirror's filled cells, PG variation and the greedy actor from the learner as it
+             is), into free ring entries, queued in making order (so a batch waits for the L live slots as they
+             free). L is
              clamp(floor(rho x evaluations done), B, N): a young archive is selected from fresh, and slots
              open as the run grows, so the offspring in flight stay about a fraction rho of the run
     advance  C env steps of the live slots: at each step a free slot takes the next queued offspring by its
@@ -26,9 +27,11 @@ ring of R offspring (made, queued, running, finished, inserted), the archive's d
 The host dispatches tick k + 1 before it reads tick k's report (`services.run.tick_loop`), so the device never
 waits for it. Staleness: an offspring made when the mirror held E_sel evaluations and inserted when it held
 E_ins is E_ins - E_sel evaluations stale. Summed over the offspring, that is the sum over ticks of (those
-inserted in the tick) x (those made before it and inserted after it), and the latter are at most the L + B in
-flight after the tick's making: the mean staleness of a run's offspring is at most the mean of L + B over its
-insertions (Little's law), so at most B + max(B, rho x the run's evaluations).
+inserted in the tick) x (those made before it and inserted after it), and the latter are at most the L in flight
+after the tick's making: the mean staleness of a run's offspring is at most the mean of L over its insertions
+(Little's law), so at most max(B, rho x the run's evaluations). While L = B (a young run, or N = B) a batch is
+made once the one before has finished, learned from and entered the mirror: the paper's order, its
+offspring of the archive and learner of their generation.
 """
 
 from __future__ import annotations
@@ -279,7 +282,7 @@ class Tick:
 
         def may_make(carry) -> jax.Array:
             c = carry[2]  # the first batch of random policies alone: the next are made from all its elites
-            return ((c.made < c.make_limit) & (c.made - c.finished <= live) & (r - (c.made - c.reported) >= b)
+            return ((c.made < c.make_limit) & (c.made - c.finished + b <= live) & (r - (c.made - c.reported) >= b)
                     & ((filled & (c.finished >= b)) | (c.made == c.finished)))
 
         def make(carry):  # the loop carries what a batch changes (not the mirror, the learner or the slots)

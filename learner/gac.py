@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 import functools
+from collections.abc import Sequence
 from typing import Any, NamedTuple
 
 import jax
@@ -19,7 +20,7 @@ from jax.flatten_util import ravel_pytree
 from learner.algorithm import ActorCritic
 from learner.config import ActorCriticConfig, LearnerConfig
 from learner.programs import cached_jit
-from learner.replay import Batch, FIFOReplay, ReplayState
+from learner.replay import Batch, FIFOReplay, ReplayState, batch_from_transitions
 from learner.sac import make_sac
 from learner.td3 import make_td3
 
@@ -49,6 +50,8 @@ class Learner:
         self._identity = f"learner {config!r} obs {obs_size} actions {action_size}"
         self.init = cached_jit(self.initial_state, f"{self._identity} init")
         self.add = cached_jit(self.add_transitions, f"{self._identity} add", donate_argnums=(0,))
+        self.add_episodes = cached_jit(self.add_episode_transitions, f"{self._identity} add_episodes",
+                                       donate_argnums=(0,))
         self._compiled: dict[tuple, Any] = {}
 
     def train(self, state: LearnerState, num_loops: jax.Array | int | None = None, critic_steps: int | None = None,
@@ -60,10 +63,13 @@ class Learner:
         """`pg_offspring` compiled: offspring genotypes [P, G] of the parents [P, G]."""
         return self._program("vary", pg_steps=pg_steps)(state, parents, key)
 
-    def compile(self, state: LearnerState, *num_parents: int) -> None:
-        """Compile train() and vary() of each number of parents without running them (or load them from the
-        caches)."""
+    def compile(self, state: LearnerState, *num_parents: int, episodes: Sequence = ()) -> None:
+        """Compile train() and vary() of each number of parents, and `add_episodes` of each batch of
+        `episodes` (`jax.ShapeDtypeStruct`s of a rollout's transitions), without running them (or load them
+        from the caches)."""
         self._program("train", critic_steps=None, actor_steps=None).lower(state, None).compile()
+        for transitions in episodes:
+            self.add_episodes.lower(state, transitions).compile()
         for n in sorted(set(num_parents) - {0}):
             parents = jax.ShapeDtypeStruct((n, self.policy.genotype_size), jnp.float32)
             self._program("vary", pg_steps=None).lower(state, parents, jax.ShapeDtypeStruct((2,), jnp.uint32)).compile()
@@ -86,6 +92,11 @@ class Learner:
     def add_transitions(self, state: LearnerState, batch: Batch, valid: jax.Array) -> LearnerState:
         """The rows of `batch` where `valid` into the replay (the pure function `add` compiles)."""
         return state._replace(replay=self.replay.add(state.replay, batch, valid))
+
+    def add_episode_transitions(self, state: LearnerState, transitions) -> LearnerState:
+        """A fixed rollout's batch-major episodes ([B, T] steps) into the replay, their valid steps' rows
+        (`replay.batch_from_transitions`): the pure function `add_episodes` compiles, one program."""
+        return self.add_transitions(state, *batch_from_transitions(transitions))
 
     def _sample(self, replay: ReplayState, key: jax.Array) -> Batch:
         return self.replay.sample(replay, key, self.config.batch_size)

@@ -7,6 +7,7 @@ references, so they go from the object store to the learner's device without pas
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from typing import Any
 
 import jax
@@ -14,7 +15,7 @@ import numpy as np
 
 from learner import actors, transfers
 from learner.gac import Learner, LearnerConfig, LearnerState
-from learner.replay import batch_from_rows, batch_from_transitions
+from learner.replay import batch_from_rows
 
 
 class LearnerService:
@@ -29,21 +30,20 @@ class LearnerService:
     def add_episodes(self, transitions: list[Any]) -> int:
         """Add the fixed rollout's `Transitions` ([B, T] steps of whole episodes), objects or Ray object
         references; returns the valid rows added."""
-        return self._add(transitions, batch_from_transitions)
+        return self._add(transitions, self.learner.add_episodes)
 
     def add_rows(self, rows: list[Any]) -> int:
         """Add the streaming evaluators' `StreamRows` (flat rows of episodes' steps, padding where not valid),
         objects or Ray object references; returns the valid rows added."""
-        return self._add(rows, batch_from_rows)
+        return self._add(rows, lambda state, part: self.learner.add(state, *batch_from_rows(part)))
 
-    def _add(self, parts: list[Any], to_batch) -> int:
+    def _add(self, parts: list[Any], add) -> int:
         import ray
 
         added = 0
         for part in (ray.get(p) if isinstance(p, ray.ObjectRef) else p for p in parts):
             transfers.count(transfers.FROM_PROCESS, part)
-            batch, valid = to_batch(transfers.to_device(part))
-            self._state = self.learner.add(self._state, batch, valid)
+            self._state = add(self._state, transfers.to_device(part))
             added += int(np.sum(part.valid))
         self.transitions_added += added
         return added
@@ -59,11 +59,12 @@ class LearnerService:
         metrics["train_seconds"] = time.perf_counter() - start
         return metrics
 
-    def compile(self, *num_parents: int) -> float:
-        """Compile `train()` and `vary()` of each number of parents (or load them from the persistent cache)
-        without running them, so the first generation starts at full speed; returns the seconds taken."""
+    def compile(self, *num_parents: int, episodes: Sequence = ()) -> float:
+        """Compile `train()` and `vary()` of each number of parents and `add_episodes` of each batch of
+        `episodes` (shapes of a rollout's transitions) without running them (or load them from the
+        persistent cache), so the first generation starts at full speed; returns the seconds taken."""
         start = time.perf_counter()
-        self.learner.compile(self._state, *num_parents)
+        self.learner.compile(self._state, *num_parents, episodes=episodes)
         return time.perf_counter() - start
 
     def vary(self, parents: np.ndarray, key: np.ndarray) -> np.ndarray:

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from evaluators.rollout import BatchEvaluator, EvaluatorConfig, build_evaluator, policy_keys
+from evaluators.rollout import BatchEvaluator, EvaluatorConfig, Transitions, build_evaluator, policy_keys
 from learner.config import PolicySpec
 from learner.replay import batch_from_transitions
 
@@ -128,6 +128,8 @@ def test_transitions_layout_and_replay_rows(mixed_walker):
     assert tr.obs.shape == (n, horizon + 1, task.obs_size) and tr.obs.dtype == np.float32
     assert tr.actions.shape == (n, horizon, task.action_size) and np.abs(tr.actions).max() <= 1
     assert tr.rewards.shape == tr.valid.shape == tr.terminations.shape == tr.truncations.shape == (n, horizon)
+    shapes = Transitions.shapes(n, horizon, task.obs_size, task.action_size)  # what a learner compiles ahead
+    assert [(x.shape, x.dtype) for x in tr[:6]] == [(s.shape, s.dtype) for s in shapes[:6]] and shapes.qpos is None
     batch, valid = batch_from_transitions(tr)  # the rows the learner's replay buffer takes
     valid = np.asarray(valid)
     assert all(len(v) == n * horizon for v in batch) and valid.sum() == tr.valid.sum()

@@ -242,7 +242,7 @@ def test_profile_adds_up_the_phases_of_the_metrics_rows(runs, capsys, preset, tm
     assert result["staleness"] == {"archive": {"p50": 0.0, "max": 0.0}, "learner": {"p50": 0.0, "max": 0.0}}
     assert main(["profile", summary["run_dir"]]) == 0
     assert f"sync: {GENERATIONS} generations, {GENERATIONS * B} evaluations" in capsys.readouterr().out
-    assert main(["profile", str(tmp_path)]) == 1 and "not a run directory" in capsys.readouterr().err
+    assert main(["profile", str(tmp_path)]) == 2 and "not a run directory" in capsys.readouterr().err
 
 
 def test_a_run_dir_holding_a_run_or_other_files_is_refused(runs, tmp_path):

@@ -89,6 +89,7 @@ def test_resume_of_a_finished_run_answers_at_once(tmp_path):
     run = RunDirectory(str(tmp_path / "run"))
     run.create(config)
     run.write_rows([{M.GENERATION: g, M.EVALUATIONS: 8 * (g + 1), M.TIME: 1.0 + g} for g in range(2)])
+    run.save_checkpoint({"generation": 2, "evaluations": 16, "elapsed": 2.0}, None)
     result, heavy, cpu = _started("resume", run.path)
     assert result.returncode == 2 and "has finished: the generation budget (2) is reached" in result.stderr
     assert len(result.stderr.splitlines()) == 1 and heavy == [] and cpu < 2.0, (result.stderr, heavy, cpu)

@@ -105,12 +105,15 @@ def test_every_offspring_is_evaluated_once_as_the_fixed_rollout_evaluates_it(tic
 
 def test_staleness_stays_within_the_live_slots_and_a_batch(ticked):
     """Summed over the offspring, staleness is at most the sum over ticks of (inserted) x (in flight after the
-    tick's making, at most L + B): the mean is at most the insertions' mean of L + B (Little's law)."""
+    tick's making, at most L): the mean is at most the insertions' mean of L (Little's law; it was L + B, a batch
+    being made while L were in flight)."""
     spec, _, results = ticked
     inserted = np.array([int(np.sum(r.report.present)) for r in results])
     live = np.array([int(r.live_slots) for r in results])
     staleness = _rows(results)["staleness"]
-    bound = np.sum(inserted * (live + B)) / np.sum(inserted)
+    in_flight = np.array([int(r.counters.made) - int(r.counters.finished) for r in results])
+    assert np.all(in_flight <= live), (in_flight, live)  # within L at every tick (a batch past it before)
+    bound = np.sum(inserted * live) / np.sum(inserted)
     assert np.mean(staleness) <= bound, (np.mean(staleness), bound)
     assert live[0] == B < live.max() <= N  # L = clamp(0.25 x evaluations, B, N) grows with the run
     assert staleness.max() > 0
@@ -190,7 +193,7 @@ def test_a_run_counts_every_evaluation_once_in_rows_of_b(tick_run):
     assert rows[0]["offspring_init"] == B and all("offspring_init" not in r for r in rows[1:])
     assert rows[-1]["live_slots"] > B and all(0 < r["slot_occupancy"] <= 1 for r in rows if r["ticks"])
     assert sum(r["time_generation"] for r in rows) == pytest.approx(rows[-1]["time"])
-    bound = max(r["live_slots"] for r in rows) + B  # evaluations; the rows give generations
+    bound = max(r["live_slots"] for r in rows)  # evaluations; the rows give generations
     assert all(r["staleness_mean"] * B <= bound for r in rows)
 
 

@@ -11,7 +11,6 @@ from archive_store.store import ArchiveStore
 from services.archive import stores
 from services.common.arguments import CommandError
 from services.common.config import RunConfig
-from services.run import metrics as M
 from services.run.budget import budget_reached
 from services.run.pipelines import pipeline_of
 from services.run.run_dir import RunDirectory
@@ -44,17 +43,14 @@ def check(config: RunConfig, run: RunDirectory, resume: bool = False, address: s
 
 
 def resume_problem(run: RunDirectory, config: RunConfig) -> str | None:
-    """Why resuming `run` with `config` would do nothing (its budget is used up), or None; read from its
-    files alone, before any service starts."""
-    rows = run.rows()
-    if not rows:
+    """Why resuming `run` with `config` would do nothing (its budget is used up at the checkpoint it would
+    continue from), or None; read from its files alone, before any service starts."""
+    at = run.checkpoint_counters()
+    reason = at and budget_reached(config, at["generation"], at["evaluations"], at["elapsed"])
+    if not reason:
         return None
-    last = rows[-1]
-    reason = budget_reached(config, last[M.GENERATION] + 1, last[M.EVALUATIONS], last[M.TIME])
-    if reason is None:
-        return None
-    return (f"{run.path} has finished: {reason} is reached ({last[M.GENERATION] + 1:,} generations, "
-            f"{last[M.EVALUATIONS]:,} evaluations). Give a larger budget to go on: gacqd resume {run.path} "
+    return (f"{run.path} has finished: {reason} is reached ({at['generation']:,} generations, "
+            f"{at['evaluations']:,} evaluations). Give a larger budget to go on: gacqd resume {run.path} "
             "--generations N (or --evaluations N, --time-limit T)")
 
 

@@ -260,6 +260,16 @@ class RunDirectory:
             if g != kept:
                 os.remove(self._buffer_path(g))
 
+    def checkpoint_counters(self) -> dict | None:
+        """The last checkpoint's generations, evaluations and elapsed seconds (where a resume continues from),
+        read without its networks' arrays being used; None without a checkpoint."""
+        path = os.path.join(self.checkpoints, CHECKPOINT)
+        if not os.path.exists(path):
+            return None
+        with open(path, "rb") as f:
+            checkpoint = unpack_trusted(f.read())
+        return {k: checkpoint[k] for k in ("generation", "evaluations", "elapsed")}
+
     def load_checkpoint(self) -> tuple[dict | None, dict | None]:
         """The last checkpoint and the newest replay buffer saved at or before it (None for either missing)."""
         def read(path):

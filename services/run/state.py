@@ -184,6 +184,10 @@ class RunState:
         state = saved_learner_state(checkpoint, replay_buffer, template["state"])
         if replay_buffer is not None:
             self.replay_rows = int(state.replay.size)
+        else:
+            log.info("the checkpoint holds no replay buffer (checkpoint.replay_every): the learner's replay starts "
+                     "empty, and generations are GA-only until it holds a training batch (%d transitions) again",
+                     self.config.learner.batch_size)
         ray.get(self.learner.restore.remote({**checkpoint["learner"], "state": state}))
 
     def learner_lost(self, err: Exception) -> LearnerRestart:

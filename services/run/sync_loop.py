@@ -16,6 +16,7 @@ import time
 import numpy as np
 import ray
 
+from evaluators.rollout import Transitions
 from services.run import metrics as M
 from services.run.offspring import batch_split, insert_offspring, make_offspring
 from services.run.state import RunState
@@ -55,8 +56,11 @@ class SyncLoop:
     def compile(self) -> dict[str, float]:
         """Compile a generation's programs (or load them from the persistent cache) before the first one: the
         rollout on every worker and, concurrently, the learner's updates. Seconds per part."""
-        learner = self.learner.compile.remote(batch_split(self.state.config).pg) if self.learner else None
-        seconds = {"rollout": max(self.pool.warmup(self.state.config.batch_size))}
+        c, policy = self.state.config, self.policy
+        episodes = [Transitions.shapes(b, c.task.episode_length, policy.obs_size, policy.action_size)
+                    for b in sorted(set(self.pool.split(c.batch_size)))]  # each worker's share
+        learner = self.learner.compile.remote(batch_split(c).pg, episodes=episodes) if self.learner else None
+        seconds = {"rollout": max(self.pool.warmup(c.batch_size))}
         if learner is not None:
             seconds["learner"] = ray.get(learner)
         return seconds
