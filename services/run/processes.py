@@ -37,9 +37,10 @@ class Services:
             if not pipeline.in_process:  # Ray's processes start before this one serves gRPC (they fork)
                 with _importing(_DRIVER_MODULES + (pipeline.loop.partition(":")[0],)):  # meanwhile
                     self._start_ray(address)
+                self._start_actors(config, pipeline)  # their processes start while the archive opens
             self._open_archive(config, run, archive, token, tls)
             if not pipeline.in_process:
-                self._start_actors(config, pipeline)
+                self._log_placement()
         except BaseException:
             self.close()
             raise
@@ -73,7 +74,8 @@ class Services:
             start_local_ray(log_to_driver=False)
 
     def _start_actors(self, config: RunConfig, pipeline: Pipeline) -> None:
-        """The learner (or trainer) and the evaluator pool the pipeline asks for, on the Ray cluster."""
+        """The learner (or trainer) and the evaluator pool the pipeline asks for, on the Ray cluster (asked
+        for: their processes start meanwhile)."""
         import ray
 
         from evaluators.rollout import EvaluatorConfig
@@ -104,8 +106,15 @@ class Services:
             from evaluators.pool import EvaluatorPool
 
             self.pool = EvaluatorPool(evaluator, e.num_workers, worker_gpus, placement=e.placement)
-        log.info("placement: learner %.2f GPU, %d evaluator workers x %.2f GPU (cluster: %.1f GPUs, %d nodes)",
-                 learner_gpus, e.num_workers, worker_gpus, cluster_gpus, sum(node["Alive"] for node in ray.nodes()))
+        self._placement = (f"placement: learner {learner_gpus:.2f} GPU, {e.num_workers} evaluator workers x "
+                           f"{worker_gpus:.2f} GPU (cluster: {cluster_gpus:.1f} GPUs, "
+                           f"{sum(node['Alive'] for node in ray.nodes())} nodes)")
+
+    def _log_placement(self) -> None:
+        """Where the actors run, once they have started (each answers when its process is up)."""
+        import ray
+
+        log.info(self._placement)
         for w, (pid, node) in enumerate(self.pool.placement()):
             log.info("evaluator worker %d: pid %d on node %s", w, pid, node)
         if self.learner is not None:
