@@ -196,3 +196,14 @@ def test_the_readmes_layout_names_every_module():
              for p in (ROOT / package).rglob("*.py") if p.name != "__init__.py"]
     missing = [str(p.relative_to(ROOT)) for p in files if p.name not in layout]
     assert missing == []
+
+
+def test_the_run_layer_loads_jax_only_once_its_checks_passed():
+    """The session, its checks, the budget, the progress line and the pipelines' table import nothing heavy
+    (session.py held the progress line, the services, GPU placement, archive opening and the resume check, and
+    imported JAX, MJX and Ray with them); the loops and the processes load them."""
+    probe = ("import sys; import services.run.session, services.run.preflight, services.run.progress, "
+             "services.run.budget, services.run.pipelines, services.run.commands, services.archive.commands; "
+             f"print(sorted(m for m in {HEAVY!r} if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", probe], check=True, capture_output=True, text=True, timeout=120)
+    assert out.stdout.strip() == "[]", out.stdout
