@@ -3,7 +3,7 @@
     python deploy/wait_for_cluster.py --gpus 8 --timeout 1800 -- gacqd run ... --address auto
 
 `gacqd run` reads `ray.cluster_resources()` once, at start, to place the learner and the evaluator
-workers (services.run.session.placement). On a cluster whose worker nodes are still joining (`ray up`
+workers (services.run.processes.placement). On a cluster whose worker nodes are still joining (`ray up`
 returns once the head is up; KubeRay can submit a job before every worker Pod has joined) it would
 see too few GPUs and size the placement for those. Run through this instead.
 

@@ -95,7 +95,7 @@ class VariationConfig:
 class EvaluationConfig:
     num_workers: int = 1  # evaluator actors; a generation's batch is split over them
     stochastic: bool = True  # Gaussian-head (SAC, DroQ) policies sample actions, as in the paper
-    gpus_per_worker: float = -1.0  # -1: placed automatically (see services.run.session.placement)
+    gpus_per_worker: float = -1.0  # -1: placed automatically (see services.run.processes.placement)
     placement: Literal["spread", "pack"] = "spread"  # evaluator workers over a cluster's nodes
     # the streaming pipelines' episode slots (async: evaluators.streaming; tick: evaluators.tick):
     slots: int = 1024  # N: episode slots (async: per worker), advanced together
