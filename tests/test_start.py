@@ -95,6 +95,19 @@ def test_resume_of_a_finished_run_answers_at_once(tmp_path):
     assert len(result.stderr.splitlines()) == 1 and heavy == [] and cpu < 2.0, (result.stderr, heavy, cpu)
 
 
+def test_a_run_that_used_a_remote_archive_resumes_only_with_it(tmp_path):
+    """Resumed without --archive, a run whose elites are in a remote service would have gone on with an empty
+    embedded archive of its own: refused, naming the address."""
+    config = cfg.resolve("map-elites", [f"task.episode_length={T}", "budget.generations=5"])
+    run = RunDirectory(str(tmp_path / "run"))
+    run.create(config)
+    run.record_archive("127.0.0.1:5")
+    result, heavy, cpu = _started("resume", run.path)
+    assert result.returncode == 2 and heavy == [], (result.stderr, heavy)
+    assert "used the archive service at 127.0.0.1:5: resume it with --archive 127.0.0.1:5" in result.stderr
+    assert len(result.stderr.splitlines()) == 1 and not os.path.exists(run.archive)
+
+
 def test_archive_serve_listens_without_jax_or_mujoco(tmp_path):
     """A new archive (its CVT cached) and an existing one: listening at once, nothing of JAX, MuJoCo, SciPy or
     scikit-learn imported, and nothing on stderr but the archive's own lines (it took 9.8 s to load JAX and

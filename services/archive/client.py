@@ -140,7 +140,7 @@ class ArchiveClient:
         # the archive's own decision against the elites last seen here: the candidates that may be added
         status, cells = plan_insert(self._tessellation, fitness, descriptors, self._thresholds, self._cell_ids,
                                     valid=np.all(np.isfinite(genotypes), axis=1))
-        send = np.flatnonzero(status <= Status.IMPROVED)
+        send = np.flatnonzero(np.isin(status, (Status.NEW, Status.IMPROVED)))
         status[send] = Status.NOT_ADDED  # until the service answers
         ids = np.full(b, -1, np.int64)
         if len(send):

@@ -34,6 +34,9 @@ def check(config: RunConfig, run: RunDirectory, resume: bool = False, address: s
         run.check_new()
     if archive:
         _check_served(config, archive, token, tls)
+    elif resume and run.remote_archive:  # its elites are there: an embedded archive would start empty
+        _refuse(f"{run.path} used the archive service at {run.remote_archive}: resume it with --archive "
+                f"{run.remote_archive} (and that service's --token / --tls)")
     elif resume and ArchiveStore.exists(run.archive):
         problem = stores.mismatch(ArchiveStore.read_info(run.archive), config)
         if problem:
