@@ -37,6 +37,9 @@ class Tessellation:
     def clip(self, descriptors: np.ndarray) -> np.ndarray:
         return np.clip(descriptors, self.low, self.high)
 
+    def prepare(self) -> None:
+        """Build now what the first lookup (`cells`) would build: nothing here, a CVT's k-d tree."""
+
     def cells(self, descriptors: np.ndarray) -> np.ndarray:
         raise NotImplementedError
 
@@ -130,6 +133,9 @@ class CVT(Tessellation):
         from scipy.spatial import cKDTree
 
         return cKDTree(self.centroids)
+
+    def prepare(self) -> None:
+        self._tree  # noqa: B018 (built and cached)
 
     def cells(self, descriptors: np.ndarray) -> np.ndarray:
         return self._tree.query(self.clip(descriptors))[1].astype(np.int64)

@@ -19,6 +19,7 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
+from evaluators.evaluation import check_genotypes
 from evaluators.tasks import StepOutput, Task
 from learner.networks import PolicyNetwork
 
@@ -80,15 +81,7 @@ class Episode:
 
     def check_genotypes(self, genotypes) -> None:
         """Raise ValueError unless `genotypes` is a [B, genotype_size] float32 array with B >= 1."""
-        expected = self.policy.genotype_size
-        dtype = getattr(genotypes, "dtype", None)
-        shape = tuple(getattr(genotypes, "shape", ()))
-        if dtype != np.float32:
-            raise ValueError(f"genotypes must be float32 of shape [B, {expected}], got dtype {dtype}")
-        if len(shape) != 2 or shape[1] != expected or shape[0] < 1:
-            raise ValueError(
-                f"genotypes must have shape [B, {expected}] (genotype length {expected} for task "
-                f"{self.task.name} and policy {list(self.policy.spec.hidden_sizes)}), got {list(shape)}")
+        check_genotypes(genotypes, self.policy.genotype_size, self.task.name, self.policy.spec)
 
     @staticmethod
     def check_keys(keys, n: int) -> None:
@@ -96,11 +89,3 @@ class Episode:
         if tuple(np.shape(keys)) != (n, 2) or getattr(keys, "dtype", None) != np.uint32:
             raise ValueError(f"keys must be uint32 of shape [{n}, 2], got {getattr(keys, 'dtype', type(keys))} "
                              f"{list(np.shape(keys))}")
-
-
-def check_start_key(start_key) -> np.ndarray:
-    """`start_key` as a raw [2] uint32 key, or a ValueError naming what it is instead."""
-    key = np.asarray(start_key)
-    if key.shape != (2,) or not np.issubdtype(key.dtype, np.integer) or key.min() < 0 or key.max() >= 2**32:
-        raise ValueError(f"start_key must be 2 unsigned 32-bit integers (a raw PRNGKey), got {start_key!r}")
-    return key.astype(np.uint32)

@@ -17,8 +17,9 @@ import jax
 import numpy as np
 import ray
 
-from evaluators.rollout import Evaluation, EvaluatorConfig, Transitions, build_evaluator, policy_keys
+from evaluators.evaluation import Evaluation, EvaluatorConfig, Transitions, policy_keys
 from learner import actors, transfers
+from learner.networks import PolicyNetwork
 
 log = logging.getLogger("gacqd.evaluators")
 PLACEMENTS = ("spread", "pack")
@@ -37,6 +38,8 @@ class EvaluatorWorker:
     """One evaluator process: builds the rollout once and compiles it once per batch shape."""
 
     def __init__(self, config: EvaluatorConfig):
+        from evaluators.rollout import build_evaluator  # MJX: loaded in the worker's process, never the driver's
+
         self.config = config
         self.evaluator = build_evaluator(config)
 
@@ -116,12 +119,12 @@ class EvaluatorPool:
             gpus_per_worker, num_cpus=cpus_per_worker, max_restarts=max_restarts, max_task_retries=max_restarts,
             scheduling_strategy=scheduling_strategy(placement)))
         self._workers = [actor.remote(config) for _ in range(num_workers)]
-        self.evaluator = build_evaluator(config)  # here and never compiled (while the workers start): checks batches
+        self.policy = PolicyNetwork(config.policy, config.task_spec.obs_size, config.task_spec.action_size)
         self._where: list[tuple[int, str] | None] = [None] * num_workers  # (pid, node) last seen per worker
 
     @property
     def genotype_size(self) -> int:
-        return self.evaluator.genotype_size
+        return self.config.genotype_size
 
     def split(self, batch_size: int) -> list[int]:
         """Share sizes: as even as possible, empty shares dropped."""
@@ -129,7 +132,7 @@ class EvaluatorPool:
 
     def evaluate(self, genotypes: np.ndarray, key: jax.Array) -> PoolResult:
         """Evaluate a [B, genotype_size] float32 batch; the same `key` gives the same result."""
-        self.evaluator.check_genotypes(genotypes)
+        self.config.check_genotypes(genotypes)
         keys = policy_keys(key, len(genotypes))
         shares = self.split(len(genotypes))
         bounds = np.cumsum([0] + shares)

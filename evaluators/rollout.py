@@ -2,54 +2,18 @@
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evaluators.episode import Episode, check_start_key
-from evaluators.task_specs import TASKS, SolverSettings
+from evaluators.episode import Episode
+from evaluators.evaluation import Evaluation, EvaluatorConfig, Transitions, check_start_key, policy_keys
 from evaluators.tasks import Task, make_task
 from learner import transfers
-from learner.config import PolicySpec
 from learner.networks import PolicyNetwork
 from learner.programs import cached_jit
-
-
-class Evaluation(NamedTuple):
-    """Fitness (sum of rewards up to termination) and descriptor (feet-contact fractions) per policy."""
-
-    fitness: np.ndarray  # [B] float32
-    descriptors: np.ndarray  # [B, D] float32 in [0, 1]
-    episode_lengths: np.ndarray  # [B] int32: the steps taken (T, or fewer after a fall)
-
-
-class Transitions(NamedTuple):
-    """A batch of episodes, batch-major and compact: `obs[:, t + 1]` is the next observation of step t.
-
-    Steps after a termination are padding: `valid` is False there and their entries are zero.
-    """
-
-    obs: np.ndarray  # [B, T + 1, O] float32
-    actions: np.ndarray  # [B, T, A] float32, in [-1, 1]
-    rewards: np.ndarray  # [B, T] float32
-    terminations: np.ndarray  # [B, T] bool: the robot fell at this step
-    truncations: np.ndarray  # [B, T] bool: the episode was cut at T while alive
-    valid: np.ndarray  # [B, T] bool: the step happened (no termination before it)
-    qpos: np.ndarray | None = None  # [B, T + 1, nq] with `record_qpos`: the start, then after each step
-
-    @staticmethod
-    def shapes(batch_size: int, episode_length: int, obs_size: int, action_size: int) -> Transitions:
-        """The `jax.ShapeDtypeStruct`s of a rollout's transitions (no `qpos`): what a learner compiles its
-        `add_episodes` for ahead of the first batch."""
-        b, t, s = batch_size, episode_length, jax.ShapeDtypeStruct
-        return Transitions(obs=s((b, t + 1, obs_size), jnp.float32), actions=s((b, t, action_size), jnp.float32),
-                           rewards=s((b, t), jnp.float32), terminations=s((b, t), jnp.bool_),
-                           truncations=s((b, t), jnp.bool_), valid=s((b, t), jnp.bool_))
-
 
 RolloutFn = Callable[[jax.Array, jax.Array, jax.Array | None], tuple[Evaluation, Transitions]]
 
@@ -142,37 +106,6 @@ class BatchEvaluator:
     def evaluate(self, genotypes, key: jax.Array) -> tuple[Evaluation, Transitions]:
         """Evaluate with per-policy keys split from one key; returns host (numpy) arrays."""
         return jax.device_get(self(genotypes, policy_keys(key, len(genotypes))))
-
-
-def policy_keys(key: jax.Array, n: int) -> np.ndarray:
-    """The [n, 2] uint32 per-policy keys of a batch (the pool splits these, so results match)."""
-    return np.asarray(jax.random.split(key, n), dtype=np.uint32)
-
-
-@dataclasses.dataclass(frozen=True)
-class EvaluatorConfig:
-    """Everything that fixes a compiled rollout but the batch size."""
-
-    task: str
-    episode_length: int = 1000
-    policy: PolicySpec = PolicySpec()
-    stochastic: bool = False
-    solver: SolverSettings = SolverSettings()
-    # The key every episode's start state is drawn from (the paper's one start state per run); None: each
-    # episode's own key draws its start (a fresh random start per evaluation).
-    start_key: tuple[int, int] | None = None
-    record_qpos: bool = False  # the rollout also returns the joint positions (for rendering)
-    # Physics sub-steps per compiled loop iteration (speed vs compile time; the same results). None: all of
-    # an env step's on a GPU (ant_uni B=128 on an H100: 1.64 s vs 1.79 s), one on a CPU (half the compile).
-    substep_unroll: int | None = None
-
-    def __post_init__(self) -> None:
-        if self.task not in TASKS:
-            raise ValueError(f"task must be one of {list(TASKS)}, got {self.task!r}")
-        if int(self.episode_length) < 1:
-            raise ValueError(f"episode_length must be >= 1, got {self.episode_length}")
-        if self.start_key is not None:
-            object.__setattr__(self, "start_key", tuple(int(k) for k in check_start_key(self.start_key)))
 
 
 def build_episode(config: EvaluatorConfig) -> Episode:

@@ -22,10 +22,10 @@ from typing import NamedTuple
 import numpy as np
 import ray
 
+from evaluators.evaluation import EvaluatorConfig, Finished
 from evaluators.pool import scheduling_strategy
-from evaluators.rollout import EvaluatorConfig, build_episode, build_evaluator
-from evaluators.streaming import Finished, StreamingEvaluator
 from learner import actors, transfers
+from learner.networks import PolicyNetwork
 
 log = logging.getLogger("gacqd.evaluators")
 
@@ -45,6 +45,10 @@ class StreamingWorker:
     """One evaluator process with a `StreamingEvaluator` of N slots (Ray actor)."""
 
     def __init__(self, config: EvaluatorConfig, num_slots: int, chunk_steps: int):
+        # MJX: loaded in the worker's process, never the driver's
+        from evaluators.rollout import build_episode
+        from evaluators.streaming import StreamingEvaluator
+
         self.stream = StreamingEvaluator(build_episode(config), num_slots, chunk_steps, config.start_key)
 
     def compile(self) -> float:
@@ -98,7 +102,7 @@ class StreamingPool:
             scheduling_strategy=scheduling_strategy(placement)))
         self.config, self.num_slots, self.chunk_steps = config, num_slots, chunk_steps
         self._workers = [actor.remote(config, num_slots, chunk_steps) for _ in range(num_workers)]
-        self.evaluator = build_evaluator(config)  # here and never compiled (while the workers start): checks batches
+        self.policy = PolicyNetwork(config.policy, config.task_spec.obs_size, config.task_spec.action_size)
         self._held: list[dict[int, tuple[np.ndarray, np.ndarray]]] = [{} for _ in self._workers]
         self.restarts = 0
 
@@ -113,7 +117,7 @@ class StreamingPool:
 
     def submit(self, ids, genotypes: np.ndarray, keys: np.ndarray) -> None:
         """Queue episodes under int `ids` (unique among the outstanding ones), spread over the workers."""
-        self.evaluator.check_genotypes(genotypes)
+        self.config.check_genotypes(genotypes)
         ids = np.asarray(ids, np.int64)
         keys = np.asarray(keys, np.uint32)
         if ids.shape != (len(genotypes),) or keys.shape != (len(genotypes), 2):
@@ -163,7 +167,7 @@ class StreamingPool:
             finished.append(done)
             rows.append(rows_ref)
         if not finished:
-            d = self.evaluator.task.descriptor_size
+            d = self.config.task_spec.descriptor_size
             return Finished(np.zeros(0, np.int64), np.zeros(0, np.float32), np.zeros((0, d), np.float32),
                             np.zeros(0, np.int32)), rows
         return Finished(*(np.concatenate(field) for field in zip(*finished))), rows

@@ -25,8 +25,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evaluators.episode import Episode, check_start_key, episode_keys
-from evaluators.rollout import Evaluation
+from evaluators.episode import Episode, episode_keys
+from evaluators.evaluation import Evaluation, Finished, check_start_key
 from learner import transfers
 from learner.programs import cached_jit
 
@@ -186,15 +186,6 @@ def make_chunk(episode: Episode, chunk_steps: int, queue_size: int):
         return slots, queue, result._replace(head=queue.head), rows
 
     return init, enqueue, cached_jit(chunk, identity, donate_argnums=(0, 1))
-
-
-class Finished(NamedTuple):
-    """The episodes a chunk finished, by the ids they were submitted under (host arrays, [K] each)."""
-
-    ids: np.ndarray  # [K] int64
-    fitness: np.ndarray  # [K] float32
-    descriptors: np.ndarray  # [K, F] float32
-    episode_lengths: np.ndarray  # [K] int32
 
 
 class StreamedEpisodes(NamedTuple):

@@ -49,7 +49,8 @@ from jax.flatten_util import ravel_pytree
 from archive_store import mirror as mirrors
 from archive_store.archive import Status
 from archive_store.mirror import DeviceCells, Mirror
-from evaluators.episode import Episode, check_start_key, episode_keys
+from evaluators.episode import Episode, episode_keys
+from evaluators.evaluation import check_start_key
 from learner.emitters import ACTOR, INIT, Emitters
 from learner.gac import Learner, LearnerState
 from learner.replay import Batch

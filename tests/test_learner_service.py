@@ -32,12 +32,12 @@ def _assert_trees_equal(a, b) -> None:
 
 def test_learner_service_is_the_learner_behind_ray(pool, ray_session):
     ray = ray_session
-    task = pool.evaluator.task
+    task = pool.config.task_spec
     service = start_learner(CONFIG, task.obs_size, task.action_size, seed=0)
     try:
         local = Learner(CONFIG, task.obs_size, task.action_size)  # the same learner, seed and inputs, here
         state = local.init(jax.random.PRNGKey(0))
-        genotypes = np.asarray(pool.evaluator.policy.init_genotypes(jax.random.PRNGKey(0), 8))
+        genotypes = np.asarray(pool.policy.init_genotypes(jax.random.PRNGKey(0), 8))
         result = pool.evaluate(genotypes, jax.random.PRNGKey(1))
         # object references, never fetched by the caller
         added = ray.get(service.add_episodes.remote(result.transitions))

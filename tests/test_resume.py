@@ -179,7 +179,7 @@ def test_checkpoint_then_restore_brings_the_learner_back_bit_for_bit(ray_session
         loop.step()  # each step ends with its checkpoint (checkpoint.every = 1)
         saved = ray.get(services.learner.state.remote())
         ray.kill(services.learner)  # as a resumed run's, the learner is a new process
-        policy = services.pool.evaluator.policy
+        policy = services.pool.policy
         fresh = services.learner = start_learner(config.learner, policy.obs_size, policy.action_size, seed=99)
         empty_replay = ray.get(fresh.state.remote())["state"].replay
         again = RunState(config, run, info, services.archive, fresh)

@@ -47,9 +47,9 @@ import numpy as np
 import ray
 
 from archive_store.archive import ORIGINS
-from evaluators.rollout import Evaluation, policy_keys
+from evaluators.evaluation import Evaluation, policy_keys
 from services.run import metrics as M
-from services.run.offspring import Offspring, batch_split, insert_offspring, make_offspring
+from services.run.offspring import Offspring, batch_split, compile_random_policies, insert_offspring, make_offspring
 from services.run.state import RunState
 
 log = logging.getLogger("gacqd.run")
@@ -82,7 +82,7 @@ class AsyncLoop:
 
     def __init__(self, state: RunState, pool, learner=None):
         self.state, self.pool, self.learner = state, pool, learner
-        self.config, self.policy = state.config, pool.evaluator.policy
+        self.config, self.policy = state.config, pool.policy
         self.batch_size = self.config.batch_size
         self.chunks = self.config.evaluation.chunks_per_poll
         self.episodes: dict[int, InFlight] = {}  # in the pool, by episode id
@@ -122,7 +122,7 @@ class AsyncLoop:
         batch shapes (with and without the greedy actor's slot)."""
         splits = (batch_split(self.config).pg, batch_split(self.config, with_actor=False).pg)
         learner = self.learner.compile.remote(*splits) if self.learner else None
-        seconds = {"rollout": self.pool.compile()}
+        seconds = {"driver": compile_random_policies(self.state, self.policy), "rollout": self.pool.compile()}
         if learner is not None:
             seconds["learner"] = ray.get(learner)
         return seconds

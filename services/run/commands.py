@@ -117,15 +117,16 @@ def evaluate(args: argparse.Namespace) -> int:
     import jax
     import numpy as np
 
+    from evaluators.evaluation import EvaluatorConfig
     from evaluators.pool import EvaluatorPool
-    from evaluators.rollout import EvaluatorConfig
+    from evaluators.tasks import make_task
     from learner.config import PolicySpec
 
     config = EvaluatorConfig(task=args.task, episode_length=args.episode_length,
                              policy=PolicySpec(head=args.policy_head), stochastic=args.stochastic)
     pool = EvaluatorPool(config, num_workers=args.workers)
     genotypes_key, eval_key = jax.random.split(jax.random.PRNGKey(args.seed))
-    genotypes = np.asarray(pool.evaluator.policy.init_genotypes(genotypes_key, args.batch_size))
+    genotypes = np.asarray(pool.policy.init_genotypes(genotypes_key, args.batch_size))
     _log(f"compiling the {args.task} rollout for {args.batch_size} policies x {args.episode_length} steps "
          f"on {args.workers} worker(s) (cached after the first time)...")
     compile_s = max(pool.warmup(args.batch_size))
@@ -137,7 +138,7 @@ def evaluate(args: argparse.Namespace) -> int:
               "fitness": result.evaluation.fitness.tolist(), "descriptors": result.evaluation.descriptors.tolist(),
               "seconds": seconds, "compile_seconds": compile_s,
               "env_steps_per_s": args.batch_size * args.episode_length / seconds,
-              "solver": pool.evaluator.task.solver_settings()}
+              "solver": make_task(config.task, config.solver).solver_settings()}
     pool.shutdown()
     if args.json:
         print(json.dumps(report))

@@ -24,7 +24,6 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import stats
 
 from archive_store.serialization import jsonable
 from services.run import metrics as M
@@ -202,6 +201,8 @@ def pairwise_tests(groups: Groups, metrics: Sequence[str] = DEFAULT_METRICS) -> 
     `statistic` > 0 means `a` tends higher than `b`. `p_bonferroni` is `p` times `comparisons` (the number of
     pairs of that task, T and metric), capped at 1.
     """
+    from scipy import stats  # here: a run's plots (`plot_curves`) import this module and need no SciPy
+
     rows = []
     for (task, episode_length), members in _by_setting(groups).items():
         pairs = list(itertools.combinations(members, 2))

@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import logging
+import time
 from typing import Any
 
 import jax
@@ -57,6 +58,15 @@ class Offspring:
                 transfers.count(transfers.FROM_PROCESS, genotypes)
                 self.groups[origin] = genotypes[None] if origin == "actor" else genotypes
         return self.groups, self.parent_ids
+
+
+def compile_random_policies(state: RunState, policy: PolicyNetwork) -> float:
+    """Compile the driver's programs of a first generation (its keys, the random policies) by running them
+    once, while the actors start (a resumed run has none to run); returns the seconds taken."""
+    start = time.perf_counter()
+    if state.generation == 0:
+        jax.block_until_ready(policy.init_genotypes(state.keys(0)[0], state.config.batch_size))
+    return time.perf_counter() - start
 
 
 def make_offspring(state: RunState, policy: PolicyNetwork, learner, index: int, with_actor: bool = True) -> Offspring:

@@ -181,7 +181,7 @@ def evaluator_config(elite: Elite, playback: Playback, episode_length: int | Non
                      stochastic: bool | None = None, record_qpos: bool = False):
     """The evaluator config that plays `playback` of `elite`: the archive's start for its own evaluation, the
     key's own random start for another episode."""
-    from evaluators.rollout import EvaluatorConfig
+    from evaluators.evaluation import EvaluatorConfig
     from evaluators.task_specs import SolverSettings
     from learner.config import PolicySpec
 

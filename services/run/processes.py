@@ -16,9 +16,9 @@ from services.run.pipelines import Pipeline
 from services.run.run_dir import RunDirectory
 
 log = logging.getLogger("gacqd.run")
-# what the driver of a Ray run imports (JAX, MJX, the loops: seconds), imported while Ray starts
-_DRIVER_MODULES = ("jax", "evaluators.rollout", "evaluators.pool", "evaluators.stream_pool", "learner.service",
-                   "services.run.state")
+# what the driver of a Ray run imports (JAX, Flax, the loops: seconds; MJX loads in the evaluators only), imported
+# while Ray and the actors start
+_DRIVER_MODULES = ("jax", "evaluators.pool", "evaluators.stream_pool", "learner.service", "services.run.state")
 ARCHIVE_RECONNECT_S = 120.0  # how long a run waits for a remote archive service that stopped answering
 
 
@@ -28,19 +28,22 @@ class Services:
 
     def __init__(self, config: RunConfig, run: RunDirectory, pipeline: Pipeline, address: str | None = None,
                  archive: str | None = None, token: str | None = None, tls: bool | str | None = None):
-        from learner import transfers
-
         self.server = self.archive = self.pool = self.learner = self.run_with_address = None
         self.started_ray = False
-        self.driver_counts = transfers.counts()  # this process's counts go on over runs: the run's are the rest
         try:
-            if not pipeline.in_process:  # Ray's processes start before this one serves gRPC (they fork)
-                with _importing(_DRIVER_MODULES + (pipeline.loop.partition(":")[0],)):  # meanwhile
+            if pipeline.in_process:
+                self._open_archive(config, run, archive, token, tls)
+            else:
+                # The driver's modules import on a thread meanwhile. Ray's processes start before this one serves
+                # gRPC (they fork); the actors' processes start while the archive opens.
+                with _importing(_DRIVER_MODULES + (pipeline.loop.partition(":")[0],)):
                     self._start_ray(address)
-                self._start_actors(config, pipeline)  # their processes start while the archive opens
-            self._open_archive(config, run, archive, token, tls)
-            if not pipeline.in_process:
-                self._log_placement()
+                    self._start_actors(config, pipeline)
+                    self._open_archive(config, run, archive, token, tls)
+                log.info(self._placement)
+            from learner import transfers  # JAX: imported by now
+
+            self.driver_counts = transfers.counts()  # this process's counts go on over runs: the run's are the rest
         except BaseException:
             self.close()
             raise
@@ -78,7 +81,7 @@ class Services:
         for: their processes start meanwhile)."""
         import ray
 
-        from evaluators.rollout import EvaluatorConfig
+        from evaluators.evaluation import EvaluatorConfig
         from evaluators.task_specs import TASKS
 
         cluster_gpus = ray.cluster_resources().get("GPU", 0.0)
@@ -110,11 +113,12 @@ class Services:
                            f"{worker_gpus:.2f} GPU (cluster: {cluster_gpus:.1f} GPUs, "
                            f"{sum(node['Alive'] for node in ray.nodes())} nodes)")
 
-    def _log_placement(self) -> None:
-        """Where the actors run, once they have started (each answers when its process is up)."""
+    def log_placement(self) -> None:
+        """Where the actors run (asked once they have started: each answers when its process is up)."""
         import ray
 
-        log.info(self._placement)
+        if self.pool is None:
+            return
         for w, (pid, node) in enumerate(self.pool.placement()):
             log.info("evaluator worker %d: pid %d on node %s", w, pid, node)
         if self.learner is not None:
@@ -125,7 +129,9 @@ class Services:
     def _embedded_archive(config: RunConfig, run: RunDirectory):
         from services.archive.server import ArchiveServer
 
-        return ArchiveServer(stores.open_store(config, run.archive), host="127.0.0.1", port=0)
+        store = stores.open_store(config, run.archive)
+        store.archive.tessellation.prepare()  # while the actors start, not in the first insert
+        return ArchiveServer(store, host="127.0.0.1", port=0)
 
     @staticmethod
     def _single_policy_trainer(config: RunConfig, num_gpus: float):
@@ -152,23 +158,31 @@ class Services:
             processes.append({"process": "learner", **ray.get(self.learner.transfers.remote())})
         return processes
 
-    def close(self) -> None:
+    def stop_actors(self) -> None:
+        """Stop the evaluator pool, the learner and the Ray this run started (the archive stays open)."""
         if self.pool is not None:
             self.pool.shutdown()
+            self.pool = None
         if self.learner is not None:
             import ray
 
             ray.kill(self.learner)
+            self.learner = None
+        if self.started_ray:
+            import ray
+
+            ray.shutdown()
+            self.started_ray = False
+
+    def close(self) -> None:
+        """Stop everything: the actors, then the archive (and its embedded server)."""
+        self.stop_actors()
         if self.archive is not None:
             self.archive.close()
         if self.run_with_address is not None:
             self.run_with_address.remove_archive_address()
         if self.server is not None:
             self.server.stop()
-        if self.started_ray:
-            import ray
-
-            ray.shutdown()
 
 
 def placement(cluster_gpus: float, num_workers: int) -> tuple[float, float]:

@@ -8,6 +8,7 @@ once the checks before a run have passed (`Session`).
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import logging
 import os
@@ -79,7 +80,9 @@ class Session:
                 state.on_generation = on_generation
                 loop = loop_cls(state, services.pool, services.learner)
                 with _sigterm_as_interrupt():
-                    compile_ahead(loop, config, services.learner is not None and not pipeline.trainer)
+                    compile_ahead(loop, config, services.learner is not None and not pipeline.trainer,
+                                  with_actors=not pipeline.in_process)
+                    services.log_placement()
                     started = True
                     try:
                         evaluations_before = state.evaluations
@@ -92,11 +95,10 @@ class Session:
                               f"({state.evaluations:,} evaluations); continue with `gacqd resume {run.path}`")
                         raise
                 progress.close()
-                try:
-                    plots = write_plots(run, config, services.archive)
-                except ImportError as err:  # a partial install; `gacqd compare RUN_DIR` can draw them later
-                    log.warning("plots skipped: %s", err)
-                    plots = []
+                with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="gacqd-plots") as drawing:
+                    plots = drawing.submit(write_plots, run, config, services.archive)
+                    services.stop_actors()  # meanwhile
+                    plots = plots.result()
             finally:
                 if scalars is not None:
                     scalars.close()
@@ -118,16 +120,17 @@ def execute(config: RunConfig, run_dir: str, resume: bool = False, address: str 
     return Session(config, run_dir, resume, address, archive, token, quiet, tls).execute()
 
 
-def compile_ahead(loop: Loop, config: RunConfig, with_learner: bool) -> None:
+def compile_ahead(loop: Loop, config: RunConfig, with_learner: bool, with_actors: bool) -> None:
     """Compile a generation's programs before the first one, saying what compiles and where it is cached,
-    and what a generation will cost."""
+    and what a generation will cost. `with_actors`: the time includes the Ray actors' start (the driver
+    compiles its own programs meanwhile)."""
     what = loop.describe(config) + (" and the learner's train() and vary()" if with_learner else "")
     cache = os.environ.get("JAX_COMPILATION_CACHE_DIR")
     log.info("compiling %s%s", what, f"; cached in {cache}, so later runs of these shapes load them in seconds"
              if cache else " (no persistent compilation cache)")
     start = time.perf_counter()
     parts = loop.compile()
-    log.info("compiled in %.1f s (%s)", time.perf_counter() - start,
+    log.info("compiled in %.1f s%s (%s)", time.perf_counter() - start, ", the actors' start included" * with_actors,
              ", ".join(f"{name} {seconds:.1f} s" for name, seconds in parts.items()))
     log.info("each generation: %s", generation_cost(config))
 
@@ -153,9 +156,13 @@ def _sigterm_as_interrupt():
 
 def write_plots(run: RunDirectory, config: RunConfig, archive) -> list[str]:
     """Progress curves (QD-score, coverage, max fitness vs evaluations and wall-clock) and the archive
-    (every elite)."""
-    from services.archive.plot import plot_served_archive
-    from services.run.compare import group_runs, load_run, plot_curves
+    (every elite); none, with a warning, where matplotlib is missing (`gacqd compare RUN_DIR` draws them later)."""
+    try:
+        from services.archive.plot import plot_served_archive
+        from services.run.compare import group_runs, load_run, plot_curves
+    except ImportError as err:
+        log.warning("plots skipped: %s", err)
+        return []
 
     os.makedirs(run.plots, exist_ok=True)
     paths = plot_curves(group_runs([load_run(run.path)]), run.plots, M.CURVES)

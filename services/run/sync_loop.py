@@ -16,9 +16,9 @@ import time
 import numpy as np
 import ray
 
-from evaluators.rollout import Transitions
+from evaluators.evaluation import Transitions
 from services.run import metrics as M
-from services.run.offspring import batch_split, insert_offspring, make_offspring
+from services.run.offspring import batch_split, compile_random_policies, insert_offspring, make_offspring
 from services.run.state import RunState
 
 
@@ -45,7 +45,7 @@ class SyncLoop:
 
     def __init__(self, state: RunState, pool, learner=None):
         self.state, self.pool, self.learner = state, pool, learner
-        self.policy = pool.evaluator.policy
+        self.policy = pool.policy
 
     @staticmethod
     def describe(config) -> str:
@@ -60,7 +60,8 @@ class SyncLoop:
         episodes = [Transitions.shapes(b, c.task.episode_length, policy.obs_size, policy.action_size)
                     for b in sorted(set(self.pool.split(c.batch_size)))]  # each worker's share
         learner = self.learner.compile.remote(batch_split(c).pg, episodes=episodes) if self.learner else None
-        seconds = {"rollout": max(self.pool.warmup(c.batch_size))}
+        seconds = {"driver": compile_random_policies(self.state, self.policy),
+                   "rollout": max(self.pool.warmup(c.batch_size))}
         if learner is not None:
             seconds["learner"] = ray.get(learner)
         return seconds

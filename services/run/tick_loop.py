@@ -36,7 +36,8 @@ from archive_store.archive import ORIGINS, Status
 from archive_store.journal import Journal, read_records
 from archive_store.serialization import pack, unpack_trusted
 from archive_store.tessellation import Tessellation
-from evaluators.rollout import EvaluatorConfig, build_episode
+from evaluators.evaluation import EvaluatorConfig
+from evaluators.rollout import build_episode
 from evaluators.tick import Tick, TickSpec
 from learner import transfers
 from learner.emitters import Emitters
