@@ -47,14 +47,28 @@ def genotype_size(spec: PolicySpec, obs_size: int, action_size: int) -> int:
     return torso + heads * (sizes[-1] * action_size + action_size)
 
 
-ALGORITHMS = ("td3", "sac", "droq")
+@dataclasses.dataclass(frozen=True)
+class Algorithm:
+    """What the configs know of an actor-critic module (its code is registered in `learner.gac.MODULES`): its
+    actor's policy head and the fields of `ActorCriticConfig` that it reads and some other module does not."""
+
+    policy_head: Literal["deterministic", "gaussian"]
+    own_fields: tuple[str, ...] = ()
+
+
+# The registry of actor-critic modules, by the name `learner.actor_critic.algorithm` takes.
+ALGORITHMS: dict[str, Algorithm] = {
+    "td3": Algorithm("deterministic", ("tau", "policy_noise", "noise_clip")),
+    "sac": Algorithm("gaussian", ("tau", "alpha_init", "alpha_lr")),
+    "droq": Algorithm("gaussian", ("tau", "alpha_init", "alpha_lr", "dropout")),
+}
 
 
 @dataclasses.dataclass(frozen=True)
 class ActorCriticConfig:
-    """The paper's hyperparameter table (PGA-ME with TD3 / SAC / DroQ)."""
+    """The paper's hyperparameter table (PGA-ME with TD3 / SAC / DroQ), and each module's own settings."""
 
-    algorithm: Literal["td3", "sac", "droq"] = "td3"
+    algorithm: str = "td3"  # a key of ALGORITHMS
     discount: float = 0.99
     tau: float = 0.005
     critic_hidden: tuple[int, ...] = (256, 256)
@@ -80,9 +94,15 @@ class ActorCriticConfig:
 
     @property
     def policy_spec(self) -> PolicySpec:
-        """TD3 actors are deterministic (tanh head); SAC and DroQ actors are squashed Gaussians."""
-        return PolicySpec(self.policy_hidden, self.policy_activation,
-                          "deterministic" if self.algorithm == "td3" else "gaussian")
+        """The policies' definition, with the algorithm's head: deterministic (tanh) for TD3, a squashed
+        Gaussian for SAC and DroQ."""
+        return PolicySpec(self.policy_hidden, self.policy_activation, ALGORITHMS[self.algorithm].policy_head)
+
+    @property
+    def unused_fields(self) -> frozenset[str]:
+        """The fields only other algorithms read."""
+        others = {f for name, a in ALGORITHMS.items() if name != self.algorithm for f in a.own_fields}
+        return frozenset(others - set(ALGORITHMS[self.algorithm].own_fields))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -9,7 +9,7 @@
 from __future__ import annotations
 
 import functools
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
 import jax
@@ -25,10 +25,17 @@ from learner.sac import make_sac
 from learner.td3 import make_td3
 
 
+# The actor-critic modules' code by name (their configs' side is `learner.config.ALGORITHMS`).
+MODULES: dict[str, Callable[[ActorCriticConfig, int, int], ActorCritic]] = {
+    "td3": make_td3,
+    "sac": make_sac,
+    "droq": make_sac,  # SAC with dropout and layer-normalised critics
+}
+
+
 def make_actor_critic(config: ActorCriticConfig, obs_size: int, action_size: int) -> ActorCritic:
-    """The actor-critic named by `config.algorithm` (TD3; SAC and DroQ share `make_sac`) for these sizes."""
-    make = make_td3 if config.algorithm == "td3" else make_sac
-    return make(config, obs_size, action_size)
+    """The actor-critic named by `config.algorithm` for these sizes."""
+    return MODULES[config.algorithm](config, obs_size, action_size)
 
 
 class LearnerState(NamedTuple):

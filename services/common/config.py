@@ -358,10 +358,7 @@ def to_dict(config, skip: frozenset[str] = frozenset(), prefix: str = "") -> dic
 def unused_keys(config: RunConfig) -> frozenset[str]:
     """The keys and sections a run of `config` never reads (another algorithm's, mode's or pipeline's): its
     TOML leaves them out where they hold their defaults."""
-    ac = "learner.actor_critic."
-    unused = {"td3": {ac + "alpha_init", ac + "alpha_lr", ac + "dropout"},
-              "sac": {ac + "policy_noise", ac + "noise_clip", ac + "dropout"},
-              "droq": {ac + "policy_noise", ac + "noise_clip"}}[config.learner.actor_critic.algorithm]
+    unused = {"learner.actor_critic." + name for name in config.learner.actor_critic.unused_fields}
     if config.mode == "single-policy":
         unused |= {"variation", "learner.num_loops", "learner.critic_steps", "learner.actor_steps", "learner.pg_steps",
                    "learner.pg_lr"}
