@@ -15,6 +15,7 @@ from services.run.compare import (
     curve,
     format_table,
     group_runs,
+    holm,
     load_run,
     pairwise_tests,
     plot_curves,
@@ -127,6 +128,14 @@ def test_summary_matches_numpy_on_the_known_finals(run_dirs):
     assert (hopper_td3["q1"], hopper_td3["median"], hopper_td3["q3"]) == pytest.approx((11.5, 13.0, 18.0))
 
 
+def test_holm_bonferroni_by_hand():
+    """p = (0.01, 0.04, 0.03): sorted 0.01 x 3 = 0.03, 0.03 x 2 = 0.06, 0.04 x 1 = 0.04 -> max(0.06, 0.04); a NaN
+    stays NaN and counts in m; the cap is 1."""
+    assert holm([0.01, 0.04, 0.03]) == pytest.approx([0.03, 0.06, 0.06])
+    adjusted = holm([0.2, float("nan"), 0.6])
+    assert adjusted[0] == pytest.approx(0.6) and np.isnan(adjusted[1]) and adjusted[2] == pytest.approx(1.0)
+
+
 def test_pairwise_tests_are_ranksums_with_bonferroni_per_task(run_dirs):
     metrics = ("qd_score", "coverage")
     rows = pairwise_tests(group_runs(map(load_run, run_dirs)), metrics)
@@ -144,6 +153,7 @@ def test_pairwise_tests_are_ranksums_with_bonferroni_per_task(run_dirs):
         assert row["statistic"] == pytest.approx(expected.statistic)
         assert row["p"] == pytest.approx(expected.pvalue)
         assert row["p_bonferroni"] == pytest.approx(min(1.0, comparisons * expected.pvalue))
+        assert row["p"] <= row["p_holm"] <= row["p_bonferroni"] and (comparisons > 1 or row["p_holm"] == row["p"])
         capped += comparisons * expected.pvalue > 1
     assert capped  # the coverage finals overlap: some corrected p hits the cap
     td3_sac = next(r for r in rows if r["task"] == "ant_uni" and r["metric"] == "qd_score"
@@ -212,7 +222,7 @@ def test_format_table_is_fixed_width_with_the_values(run_dirs):
                                  format(np.median(BATCH * GENERATIONS + np.arange(4)), ".0f")]
     td3_sac = next(line for line in blocks[1].splitlines() if "ant_uni" in line and "pga-me-td3" in line
                    and "pga-me-sac" in line)
-    assert td3_sac.split()[-2:] == ["0.0495", "0.149"]
+    assert td3_sac.split()[-3:] == ["0.0495", "0.149", "0.149"]  # p, p_holm (the smallest of 3: x 3), p_bonf
 
 
 @pytest.mark.parametrize("breakage, message", [

@@ -6,9 +6,10 @@ problems and are never compared with each other. Runs of one preset whose config
 sweep: `learner.num_loops`) are split, each group named by the preset and the keys that set it apart,
 `pga-me-td3 (learner.num_loops=500)`; the seed, budget and checkpoint keys never split a group. As in Lim,
 Flageat and Cully, *Understanding the Synergies between Quality-Diversity and Deep Reinforcement Learning*:
-medians and interquartile ranges over seeds, and Wilcoxon rank-sum tests on the final values with a
-Bonferroni correction; and its variation-utility table (the share of each operator's offspring that entered
-the archive, from the rows' `offspring_ORIGIN` and `added_ORIGIN`).
+medians and interquartile ranges over seeds, and Wilcoxon rank-sum tests on the final values with the
+Holm-Bonferroni correction (and the plain Bonferroni one beside it); and its variation-utility table (the
+share of each operator's offspring that entered the archive, from the rows' `offspring_ORIGIN` and
+`added_ORIGIN`).
 """
 
 from __future__ import annotations
@@ -198,8 +199,9 @@ def summary(groups: Groups, metrics: Sequence[str] = DEFAULT_METRICS) -> list[di
 def pairwise_tests(groups: Groups, metrics: Sequence[str] = DEFAULT_METRICS) -> list[dict]:
     """Wilcoxon rank-sum tests of the final values for every pair of presets of a task and T, per metric.
 
-    `statistic` > 0 means `a` tends higher than `b`. `p_bonferroni` is `p` times `comparisons` (the number of
-    pairs of that task, T and metric), capped at 1.
+    `statistic` > 0 means `a` tends higher than `b`. Each (task, T, metric) is a family of `comparisons` tests
+    (its pairs): `p_holm` is the Holm-Bonferroni adjusted p (`holm`), `p_bonferroni` is `p` times
+    `comparisons`, capped at 1.
     """
     from scipy import stats  # here: a run's plots (`plot_curves`) import this module and need no SciPy
 
@@ -207,6 +209,7 @@ def pairwise_tests(groups: Groups, metrics: Sequence[str] = DEFAULT_METRICS) -> 
     for (task, episode_length), members in _by_setting(groups).items():
         pairs = list(itertools.combinations(members, 2))
         for metric in metrics:
+            family = len(rows)
             for (a, runs_a), (b, runs_b) in pairs:
                 x, y = _finals(runs_a, metric), _finals(runs_b, metric)
                 result = stats.ranksums(x, y)
@@ -216,7 +219,22 @@ def pairwise_tests(groups: Groups, metrics: Sequence[str] = DEFAULT_METRICS) -> 
                              "median_a": float(np.median(x)), "median_b": float(np.median(y)),
                              "statistic": float(result.statistic), "p": p, "comparisons": len(pairs),
                              "p_bonferroni": float(np.minimum(1.0, p * len(pairs)))})  # NaN stays NaN
+            for row, adjusted in zip(rows[family:], holm([r["p"] for r in rows[family:]])):
+                row["p_holm"] = adjusted
     return rows
+
+
+def holm(p_values: Sequence[float]) -> list[float]:
+    """Holm-Bonferroni adjusted p-values of one family of m tests, in their order: the k-th smallest p times
+    (m - k + 1), made non-decreasing in that order, capped at 1. NaN stays NaN (and counts in m)."""
+    m = len(p_values)
+    adjusted = [math.nan] * m
+    running = 0.0
+    ranked = sorted((p, i) for i, p in enumerate(p_values) if not math.isnan(p))
+    for k, (p, i) in enumerate(ranked):
+        running = max(running, min(1.0, (m - k) * p))
+        adjusted[i] = running
+    return adjusted
 
 
 def variation_utility(groups: Groups) -> list[dict]:
@@ -317,11 +335,12 @@ def format_table(summary_rows: list[dict], test_rows: list[dict], utility_rows: 
           _number(r["q1"], ".2f"),
           _number(r["q3"], ".2f"), _number(r["evaluations_median"], ".0f")] for r in summary_rows], 4)
     if test_rows:
-        text += ("\n\nWilcoxon rank-sum tests on final values (z > 0: a higher; p_bonf = p x pairs of the task)\n"
-                 + _fixed_width(["task", "T", "metric", "a", "b", "n_a", "n_b", "z", "p", "p_bonf"],
+        text += ("\n\nWilcoxon rank-sum tests on final values (z > 0: a higher; p_holm: Holm-Bonferroni over the pairs "
+                 "of the task and metric; p_bonf = p x those pairs)\n"
+                 + _fixed_width(["task", "T", "metric", "a", "b", "n_a", "n_b", "z", "p", "p_holm", "p_bonf"],
                                 [[r["task"], str(r["episode_length"]), r["metric"], r["a"], r["b"], str(r["n_a"]),
                                   str(r["n_b"]),
-                                  _number(r["statistic"], "+.3f"), _number(r["p"], ".3g"),
+                                  _number(r["statistic"], "+.3f"), _number(r["p"], ".3g"), _number(r["p_holm"], ".3g"),
                                   _number(r["p_bonferroni"], ".3g")] for r in test_rows], 5))
     if utility_rows:
         text += ("\n\nVariation utility: % of an operator's offspring added to the archive, and additions per "
