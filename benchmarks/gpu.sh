@@ -28,7 +28,12 @@
 #                       learner_tick.json, tick_TASK.json, tick_TASK_sync1024.json; runs that would end past
 #                       DEADLINE are left out (the tick and sync:128 of both tasks go first)
 #   runs                the PGA-ME presets on ant_uni, GENERATIONS each: runs.tar.gz
-#   reproduce           one call of a reproduction study (STUDY: baselines, main or g_sweep): reproduce/
+#   crossq              PGA-ME (CrossQ) beside PGA-ME (TD3) at the paper's sizes (ant_uni, T = 1000, CrossQ's
+#                       2048-wide critics, 300 critic steps a generation, EVALUATIONS each (default 1,280: ten
+#                       generations), seeds 0-2: the `crossq` study), after the two learners' critic steps/s on
+#                       ant: learner_crossq.json, reproduce.tar.gz
+#   reproduce           one call of a reproduction study (STUDY: baselines, main, g_sweep, crossq or
+#                       crossq_baselines): reproduce.tar.gz (earlier exports in benchmarks/results/reproduce/ skipped)
 set -u
 cd "$(dirname "$0")/.."
 OUT=${OUT:-$PWD/gpu-out}
@@ -115,6 +120,12 @@ job_learner() {
     --out "$OUT/learner.json"
 }
 
+job_crossq() {
+  timeout "$(left)" python3 -m benchmarks.learner --repeats 2 --critic-loops 300 --algorithms td3 crossq \
+    --tasks ant_uni --out "$OUT/learner_crossq.json"
+  STUDY=crossq EVALUATIONS=${EVALUATIONS:-1280} SECONDS_PER_RUN=${SECONDS_PER_RUN:-150} job_reproduce
+}
+
 job_learner_variants() {
   variant() {  # label, then benchmark arguments
     local label=$1; shift
@@ -149,8 +160,10 @@ job_runs() {
 job_reproduce() {
   mkdir -p "$OUT/reproduce"
   cp -r benchmarks/results/reproduce/. "$OUT/reproduce/" 2>/dev/null || true
-  python3 benchmarks/reproduce/studies.py "${STUDY:?set STUDY to baselines, main or g_sweep}" --root /tmp/reproduce \
+  PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH} python3 benchmarks/reproduce/studies.py "${STUDY:?set STUDY to baselines, main, g_sweep, crossq or crossq_baselines}" --root /tmp/reproduce \
     --export "$OUT/reproduce" --deadline "$(left)" --seconds-per-run "${SECONDS_PER_RUN:-420}" ${ONLY:+--only "$ONLY"}
+  # one file back: the runs are folders two levels down, deeper than the device tool returns
+  tar -czf "$OUT/reproduce.tar.gz" -C "$OUT" reproduce && rm -r "$OUT/reproduce"
 }
 
 status=0

@@ -2,8 +2,9 @@
 
     python -m benchmarks.learner --out benchmarks/results/learner.json
 
-Per algorithm (td3, sac, droq) and task (ant_uni, humanoid_uni observation and action sizes): critics
-[256, 256], policy [64, 64], transition batch 256, a 1e6-row replay buffer holding 200k random rows.
+Per algorithm (td3, sac, droq, crossq) and task (ant_uni, humanoid_uni observation and action sizes): critics
+[256, 256] (CrossQ's [2048, 2048], its preset's), policy [64, 64], transition batch 256, a 1e6-row replay
+buffer holding 200k random rows.
 Every timed call is the program a run compiles: G, G_critic and G_actor static (a learner of that config's
 `train()`, as `LearnerService.train` calls it), not a run-time loop count.
 `critic_steps_per_s`: critic updates alone (G loops of G_critic = 10, G_actor = 0). `vary_64x100_ms`: 64
@@ -29,15 +30,18 @@ from learner.replay import Batch
 from services.run.runtime import use_compilation_cache
 
 SIZES = {"ant_uni": (27, 8), "humanoid_uni": (276, 17)}
+CRITIC_HIDDEN = {"crossq": (2048, 2048)}  # the paper's widths: CrossQ's own, the others' 256
 
 
 
 def bench(algorithm: str, task: str, unroll: int, rows: int, repeats: int, loops: int = 500,
           critic_only: bool = False) -> dict:
     obs_size, action_size = SIZES[task]
+    critic_hidden = CRITIC_HIDDEN.get(algorithm, (256, 256))
 
     def learner(num_loops: int, critic_steps: int = 2, actor_steps: int = 1) -> Learner:
-        return Learner(LearnerConfig(ActorCriticConfig(algorithm), num_loops=num_loops, critic_steps=critic_steps,
+        ac = ActorCriticConfig(algorithm, critic_hidden=critic_hidden)
+        return Learner(LearnerConfig(ac, num_loops=num_loops, critic_steps=critic_steps,
                                      actor_steps=actor_steps, unroll=unroll), obs_size, action_size)
 
     base = learner(150)
@@ -57,7 +61,7 @@ def bench(algorithm: str, task: str, unroll: int, rows: int, repeats: int, loops
     common = {"algorithm": algorithm, "task": task, "card": card_name(), "critic_steps_per_s": loops * 10 / critic_s,
               "unroll": unroll, "presample": True, "static_G": True, "batch_size": 256,
               "prng": jax.config.jax_default_prng_impl,
-              "xla_flags": os.environ.get("XLA_FLAGS", ""), "critic_hidden": [256, 256], "replay_rows": rows,
+              "xla_flags": os.environ.get("XLA_FLAGS", ""), "critic_hidden": list(critic_hidden), "replay_rows": rows,
               "versions": versions(), "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     if critic_only:
         return common
@@ -73,7 +77,7 @@ def bench(algorithm: str, task: str, unroll: int, rows: int, repeats: int, loops
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--algorithms", nargs="+", default=["td3", "sac", "droq"])
+    parser.add_argument("--algorithms", nargs="+", default=["td3", "sac", "droq", "crossq"])
     parser.add_argument("--tasks", nargs="+", default=list(SIZES), choices=list(SIZES))
     parser.add_argument("--unroll", type=int, default=LearnerConfig.unroll, help="unrolling of the critic-step scan")
     parser.add_argument("--rows", type=int, default=200_000, help="random transitions in the replay buffer")

@@ -56,12 +56,50 @@ class Algorithm:
     own_fields: tuple[str, ...] = ()
 
 
-# The registry of actor-critic modules, by the name `learner.actor_critic.algorithm` takes.
+# The registry of actor-critic modules, by the name `learner.actor_critic.algorithm` takes (docs/extending.md).
 ALGORITHMS: dict[str, Algorithm] = {
     "td3": Algorithm("deterministic", ("tau", "policy_noise", "noise_clip")),
     "sac": Algorithm("gaussian", ("tau", "alpha_init", "alpha_lr")),
     "droq": Algorithm("gaussian", ("tau", "alpha_init", "alpha_lr", "dropout")),
+    "crossq": Algorithm("deterministic", ("policy_noise", "noise_clip", "crossq")),  # no target networks: no tau
 }
+
+
+@dataclasses.dataclass(frozen=True)
+class BatchRenormConfig:
+    """Batch renormalization (Ioffe 2017) as CrossQ's critics use it: the running statistics' momentum, the
+    training calls of plain batch normalization before renormalising (`warmup_steps`), the bounds of the
+    correction (r in [1/r_max, r_max], d in [-d_max, d_max]) and the variance's epsilon."""
+
+    momentum: float = 0.99
+    warmup_steps: int = 100_000
+    r_max: float = 3.0
+    d_max: float = 5.0
+    epsilon: float = 1e-3
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.momentum < 1.0:
+            raise ValueError(f"momentum must be in [0, 1), got {self.momentum}")
+        if self.warmup_steps < 0:
+            raise ValueError(f"warmup_steps must be >= 0, got {self.warmup_steps}")
+        if self.r_max < 1.0 or self.d_max < 0.0 or self.epsilon <= 0.0:
+            raise ValueError(f"r_max must be >= 1, d_max >= 0 and epsilon > 0, got {self.r_max}, {self.d_max}, "
+                             f"{self.epsilon}")
+
+
+@dataclasses.dataclass(frozen=True)
+class CrossQConfig:
+    """CrossQ's own settings (`learner/crossq.py`): its critics' batch renormalization and its Adam betas (the
+    paper's b1 = 0.5 for the actor and the critics; its learning rates and critic width are the preset's)."""
+
+    renorm: BatchRenormConfig = BatchRenormConfig()
+    adam_b1: float = 0.5
+    adam_b2: float = 0.999
+
+    def __post_init__(self) -> None:
+        for name in ("adam_b1", "adam_b2"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                raise ValueError(f"{name} must be in [0, 1), got {getattr(self, name)}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,6 +119,7 @@ class ActorCriticConfig:
     dropout: float = 0.01  # DroQ critics
     policy_hidden: tuple[int, ...] = (64, 64)
     policy_activation: str = "relu"  # hidden layers of the policies (tanh: the option for other studies)
+    crossq: CrossQConfig = CrossQConfig()
 
     def __post_init__(self) -> None:
         if self.algorithm not in ALGORITHMS:
@@ -94,8 +133,8 @@ class ActorCriticConfig:
 
     @property
     def policy_spec(self) -> PolicySpec:
-        """The policies' definition, with the algorithm's head: deterministic (tanh) for TD3, a squashed
-        Gaussian for SAC and DroQ."""
+        """The policies' definition, with the algorithm's head: deterministic (tanh) for TD3 and CrossQ, a
+        squashed Gaussian for SAC and DroQ."""
         return PolicySpec(self.policy_hidden, self.policy_activation, ALGORITHMS[self.algorithm].policy_head)
 
     @property

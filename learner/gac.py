@@ -19,17 +19,18 @@ from jax.flatten_util import ravel_pytree
 
 from learner.algorithm import ActorCritic
 from learner.config import ActorCriticConfig, LearnerConfig
+from learner.crossq import make_crossq
 from learner.programs import cached_jit
 from learner.replay import Batch, FIFOReplay, ReplayState, batch_from_transitions
 from learner.sac import make_sac
 from learner.td3 import make_td3
 
-
-# The actor-critic modules' code by name (their configs' side is `learner.config.ALGORITHMS`).
+# The actor-critic modules' code by name (their configs' side is `learner.config.ALGORITHMS`; docs/extending.md).
 MODULES: dict[str, Callable[[ActorCriticConfig, int, int], ActorCritic]] = {
     "td3": make_td3,
     "sac": make_sac,
     "droq": make_sac,  # SAC with dropout and layer-normalised critics
+    "crossq": make_crossq,
 }
 
 

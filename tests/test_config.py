@@ -19,8 +19,8 @@ COMMITTED_RUNS = sorted(glob.glob(os.path.join(REPO, "benchmarks", "results", "r
 
 
 def test_presets_are_the_papers_algorithms_with_its_defaults():
-    assert cfg.preset_names() == ["droq", "map-elites", "pga-me-droq-reg", "pga-me-droq-reg-cutd", "pga-me-original",
-                                  "pga-me-sac", "pga-me-td3", "sac", "td3"]
+    assert cfg.preset_names() == ["crossq", "droq", "map-elites", "pga-me-crossq", "pga-me-droq-reg",
+                                  "pga-me-droq-reg-cutd", "pga-me-original", "pga-me-sac", "pga-me-td3", "sac", "td3"]
     td3 = cfg.load_preset("pga-me-td3")
     assert (td3.batch_size, td3.variation.iso_sigma, td3.variation.line_sigma, td3.variation.p_pg) == (128, 0.01, 0.1,
                                                                                                        0.5)
@@ -31,8 +31,8 @@ def test_presets_are_the_papers_algorithms_with_its_defaults():
         100, 1e-3, 10**6, 256)
     me = cfg.load_preset("map-elites")
     assert me.variation.p_pg == 0 and not me.needs_learner
-    assert {n: cfg.load_preset(n).mode for n in ("td3", "sac", "droq")} == dict.fromkeys(("td3", "sac", "droq"),
-                                                                                          "single-policy")
+    single = ("td3", "sac", "droq", "crossq")
+    assert {n: cfg.load_preset(n).mode for n in single} == dict.fromkeys(single, "single-policy")
     assert cfg.load_preset("pga-me-sac").evaluation.stochastic  # SAC policies sample, as in the paper
     assert cfg.load_preset("pga-me-sac").policy_spec.head == "gaussian" and td3.policy_spec.head == "deterministic"
 
@@ -42,7 +42,7 @@ def test_pga_me_presets_train_at_the_papers_budget():
     the paper's main comparison at G = 5,000, and the original PGA-ME's 300 critic steps."""
     expected = {"pga-me-td3": ("td3", 5000, 2, 1, 10_000), "pga-me-sac": ("sac", 5000, 1, 1, 5_000),
                 "pga-me-droq-reg": ("droq", 5000, 1, 1, 5_000), "pga-me-droq-reg-cutd": ("droq", 5000, 20, 1, 100_000),
-                "pga-me-original": ("td3", 150, 2, 1, 300)}
+                "pga-me-original": ("td3", 150, 2, 1, 300), "pga-me-crossq": ("crossq", 5000, 2, 1, 10_000)}
     for name, want in expected.items():
         learner = cfg.load_preset(name).learner
         assert (learner.actor_critic.algorithm, learner.num_loops, learner.critic_steps, learner.actor_steps,
@@ -50,13 +50,14 @@ def test_pga_me_presets_train_at_the_papers_budget():
 
 
 def test_single_policy_presets_state_their_update_ratio_per_transition():
-    """TD3 and SAC: one critic update per transition; DroQ: 20 (and one actor update per transition)."""
+    """TD3, SAC and CrossQ: one critic update per transition; DroQ: 20 (and one actor update per transition)."""
     ratios = {}
-    for name in ("td3", "sac", "droq"):
+    for name in ("td3", "sac", "droq", "crossq"):
         sp = cfg.load_preset(name).single_policy
         loops = sp.loops_per_env_step(128)  # updates after each step of the preset's 128 environments
         ratios[name] = (sp.critic_updates_per_transition, loops * sp.policy_delay / 128, loops / 128)
-    assert ratios == {"td3": (1.0, 1.0, 0.5), "sac": (1.0, 1.0, 1.0), "droq": (20.0, 20.0, 1.0)}
+    assert ratios == {"td3": (1.0, 1.0, 0.5), "sac": (1.0, 1.0, 1.0), "droq": (20.0, 20.0, 1.0),
+                      "crossq": (1.0, 1.0, 0.5)}
     with pytest.raises(cfg.ConfigError, match=r"20 x 3 = 60 critic updates per env step, which must be a whole, "
                                               r"non-zero multiple of policy_delay \(7\)"):
         cfg.resolve("droq", ["batch_size=3", "single_policy.policy_delay=7"])
@@ -93,7 +94,7 @@ def test_overrides_as_written_in_the_issue():
     ("learner.critic_stepz=3", "unknown key 'learner.critic_stepz': LearnerConfig has no field 'critic_stepz'"),
     ("task=ant_uni", "'task' is a section"),
     ("task.name.x=1", "task.name is not a section"),
-    ("learner.actor_critic.algorithm=ppo", "must be one of ['td3', 'sac', 'droq'], got 'ppo'"),
+    ("learner.actor_critic.algorithm=ppo", "must be one of ['td3', 'sac', 'droq', 'crossq'], got 'ppo'"),
     ("variation.p_pg=1.5", "p_pg must be in [0, 1], got 1.5"),
     ("evaluation.stochastic=1", "must be true or false, got 1"),
     ("learner.actor_critic.critic_hidden=256", "must be a list like [256, 256]"),
@@ -107,7 +108,7 @@ def test_bad_overrides_name_the_key(item, message):
 
 
 def test_unknown_preset_lists_the_presets():
-    with pytest.raises(cfg.ConfigError, match="unknown preset 'pga-me'; presets: droq, map-elites"):
+    with pytest.raises(cfg.ConfigError, match="unknown preset 'pga-me'; presets: crossq, droq, map-elites"):
         cfg.load_preset("pga-me")
 
 

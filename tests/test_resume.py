@@ -151,12 +151,13 @@ def test_killed_between_the_replay_buffer_and_the_checkpoint_the_older_buffer_is
     assert sorted(os.listdir(run.checkpoints)) == [run_dir.CHECKPOINT, "replay_buffer-4.msgpack"]
 
 
-@pytest.mark.parametrize("replay_every", [None, 1], ids=["default", "replay-every-1"])
-def test_checkpoint_then_restore_brings_the_learner_back_bit_for_bit(ray_session, tmp_path, replay_every):
+@pytest.mark.parametrize("preset, replay_every", [("pga-me-td3", None), ("pga-me-td3", 1), ("pga-me-crossq", 1)],
+                         ids=["default", "replay-every-1", "crossq"])
+def test_checkpoint_then_restore_brings_the_learner_back_bit_for_bit(ray_session, tmp_path, preset, replay_every):
     """`RunState.checkpoint` after two generations, `restore` into a fresh learner of another seed: the
-    networks, optimizer states, RNG key and counters come back bit for bit; the replay buffer (data,
-    position, size) too where the checkpoint holds it, and otherwise (the default, replay_every = 0) the
-    fresh learner keeps its own empty one."""
+    networks, optimizer states, RNG key and counters come back bit for bit (CrossQ's batch renormalization
+    statistics too); the replay buffer (data, position, size) too where the checkpoint holds it, and otherwise
+    (the default, replay_every = 0) the fresh learner keeps its own empty one."""
     import jax
     import ray
 
@@ -167,7 +168,7 @@ def test_checkpoint_then_restore_brings_the_learner_back_bit_for_bit(ray_session
     from services.run.sync_loop import SyncLoop
 
     settings = TINY + ([f"checkpoint.replay_every={replay_every}"] if replay_every else [])
-    config = cfg.resolve("pga-me-td3", settings)
+    config = cfg.resolve(preset, settings)
     assert config.checkpoint.replay_every == (replay_every or 0)
     run = RunDirectory(str(tmp_path / "run"))
     info = run.create(config)

@@ -94,7 +94,7 @@ def test_preset_runs_and_writes_sane_metrics(runs, preset, task):
             assert [r["replay_size"] for r in rows] == list(np.cumsum(steps))
     if config.needs_learner:
         assert np.isfinite(rows[-1]["critic_loss"]) and np.isfinite(rows[-1]["actor_loss"])
-        assert ("alpha" in rows[-1]) == (config.learner.actor_critic.algorithm != "td3")
+        assert ("alpha" in rows[-1]) == (config.learner.actor_critic.algorithm in ("sac", "droq"))
     else:
         assert "critic_loss" not in rows[-1] and "offspring_pg" not in rows[1]
     run = RunDirectory(summary["run_dir"])

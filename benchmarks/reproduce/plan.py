@@ -28,6 +28,7 @@ PRESET = {  # algorithm, G, G_critic of the preset (docs/configuration.md)
     "pga-me-droq-reg-cutd": ("droq", 5000, 20), "td3": ("td3", None, 1), "sac": ("sac", None, 1),
     "droq": ("droq", None, 20),
 }
+PAPER_STUDIES = ("baselines", "main", "g_sweep")  # the CrossQ studies' learner at 2048 wide is not measured yet
 
 
 def measured() -> tuple[dict[str, float], dict[str, dict]]:
@@ -63,6 +64,8 @@ def plan(evaluations: int, seeds: int) -> list[dict]:
     rows = []
     cap = CUTD_SECONDS_PER_EVALUATION * evaluations
     for study, runs in studies(evaluations).items():
+        if study not in PAPER_STUDIES:
+            continue
         runs = [r for r in runs if r.seed < seeds] + [Run(r.preset, r.task, s, r.settings, r.seconds)
                                                       for r in runs if r.seed == 0 for s in range(3, seeds)]
         per_run = {r: run_seconds(Run(r.preset, r.task, r.seed, r.settings, cap if r.seconds else None),

@@ -65,6 +65,12 @@ def studies(evaluations: int = EVALUATIONS) -> dict[str, list[Run]]:
                                                                          ("pga-me-sac", "humanoid_uni"))
                     for g in G_SWEEP for s in SEEDS]
                    + [Run("pga-me-td3", "humanoid_uni", s, ("learner.num_loops=5000",)) for s in SEEDS],
+        # 4. beyond the paper: PGA-ME (CrossQ) beside PGA-ME (TD3) at the original PGA-ME's training budget (300
+        # critic steps a generation: G = 150 x G_critic 2 for both), on ant_uni (docs/crossq.md)
+        "crossq": [Run(p, "ant_uni", s, ("learner.num_loops=150",)) for p in ("pga-me-td3", "pga-me-crossq")
+                   for s in SEEDS],
+        # 5. and their single-policy baselines, one critic update per transition
+        "crossq_baselines": [Run(p, "ant_uni", s) for p in ("td3", "crossq") for s in SEEDS],
     }
 
 
