@@ -39,7 +39,7 @@ import optax
 
 from learner.algorithm import ActorCritic
 from learner.config import ActorCriticConfig, BatchRenormConfig
-from learner.networks import PolicyNetwork
+from learner.networks import PolicyNetwork, first_critic
 from learner.replay import Batch
 
 
@@ -147,7 +147,7 @@ def make_crossq(config: ActorCriticConfig, obs_size: int, action_size: int) -> A
                              critic_opt=critic_opt), {"critic_loss": loss}
 
     def pg_loss(actor_params, state: CrossQState, batch: Batch, key: jax.Array | None = None) -> jax.Array:
-        first = jax.tree.map(lambda p: p[:1], {"params": state.critic, "batch_stats": state.critic_stats})
+        first = first_critic({"params": state.critic, "batch_stats": state.critic_stats})
         return -jnp.mean(q1.apply(first, batch.obs, policy.act(actor_params, batch.obs), train=False)[0])
 
     def update_actor(state: CrossQState, batch: Batch, key: jax.Array) -> tuple[CrossQState, dict]:

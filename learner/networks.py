@@ -139,6 +139,6 @@ class TwinCritic(nn.Module):
 
 
 def first_critic(params):
-    """The parameters of critic 0 of a `TwinCritic`, as those of a `TwinCritic` of one critic (what TD3's actor
-    loss reads: Q_1 alone, without computing the others)."""
+    """The parameters (or variables) of critic 0 of a fused ensemble, as those of an ensemble of one critic (what
+    TD3's and CrossQ's actor loss reads: Q_1 alone, without computing the others)."""
     return jax.tree.map(lambda p: p[:1], params)
