@@ -51,16 +51,26 @@ def test_every_task_has_qdaxs_qd_score_offset():
     assert {name: spec.reward_offset for name, spec in TASKS.items()} == QD_OFFSET_PER_STEP
 
 
+class Runs(dict):
+    """{(preset, task): (config, summary, rows)}, each run once for 3 generations when a test first asks for it:
+    a test's time (what pytest-timeout bounds) then holds its own run, not every preset's."""
+
+    def __init__(self, root):
+        super().__init__()
+        self.root = root
+
+    def __missing__(self, key: tuple[str, str]):
+        preset, task = key
+        config = cfg.resolve(preset, TINY, task=task)
+        summary = execute(config, str(self.root / f"{preset}_{task}"), quiet=True)
+        self[key] = config, summary, RunDirectory(summary["run_dir"]).rows()
+        return self[key]
+
+
 @pytest.fixture(scope="module")
 def runs(ray_session, tmp_path_factory):
-    """Each (preset, task) of RUNS run once for 3 generations: {(preset, task): (config, summary, rows)}."""
-    root = tmp_path_factory.mktemp("runs")
-    out = {}
-    for preset, task in RUNS:
-        config = cfg.resolve(preset, TINY, task=task)
-        summary = execute(config, str(root / f"{preset}_{task}"), quiet=True)
-        out[preset, task] = config, summary, RunDirectory(summary["run_dir"]).rows()
-    return out
+    """Each (preset, task) of RUNS, run when first needed."""
+    return Runs(tmp_path_factory.mktemp("runs"))
 
 
 @pytest.mark.parametrize("preset,task", RUNS, ids=[f"{p}-{t}" for p, t in RUNS])
@@ -154,7 +164,8 @@ def test_compare_on_runs_from_the_tests(runs, tmp_path):
         execute(cfg.resolve("map-elites", TINY + [f"seed={seed}"]), str(tmp_path / f"me{seed}"), quiet=True)["run_dir"]
         for seed in (1, 2)]
     finals = {"map-elites": [RunDirectory(d).rows()[-1]["qd_score"] for d in seeds]}
-    others = {key[0]: runs[key][1]["run_dir"] for key in runs if key[1] == "ant_uni" and key[0] != "map-elites"}
+    others = {preset: runs[preset, task][1]["run_dir"] for preset, task in RUNS
+              if task == "ant_uni" and preset != "map-elites"}
     finals.update({preset: [runs[preset, "ant_uni"][2][-1]["qd_score"]] for preset in others})
     result = compare(seeds + list(others.values()), str(tmp_path / "compare"))
     by_preset = {row["preset"]: row for row in result["summary"] if row["metric"] == "qd_score"}
