@@ -147,6 +147,14 @@ def uniform_selector(rng: np.random.Generator, filled_cells: np.ndarray, n: int)
     return filled_cells[rng.integers(0, len(filled_cells), n)]
 
 
+def cells_at(filled_cells: np.ndarray, uniforms: np.ndarray) -> np.ndarray:
+    """The filled cells (ascending) at `uniforms` ([n] float32 in [0, 1)): the floor(u x count)-th, in float32
+    arithmetic, so that `archive_store.mirror.select_at` on a device draws the same cells from the same draws."""
+    count = len(filled_cells)
+    rank = (np.asarray(uniforms, np.float32) * np.float32(count)).astype(np.int64)
+    return filled_cells[np.minimum(rank, count - 1)]
+
+
 class Archive:
     """Elites stored densely, one row per cell (genotype rows of empty cells are never read).
 
@@ -264,6 +272,13 @@ class Archive:
         if len(filled) == 0:
             raise LookupError("the archive is empty: nothing to select")
         return self.selector(rng, filled, int(n))
+
+    def select_at(self, uniforms: np.ndarray) -> np.ndarray:
+        """The filled cells at `uniforms` (`cells_at`): a selection whose draws the caller made."""
+        filled = self.filled_cells
+        if len(filled) == 0:
+            raise LookupError("the archive is empty: nothing to select")
+        return cells_at(filled, uniforms)
 
     def metrics(self) -> dict:
         filled = self.filled_cells

@@ -1,5 +1,6 @@
 """The archive's device mirror: the elites of an `Archive` as JAX arrays, with the archive's own insertion
-rule, uniform selection and metrics, for a loop that keeps its archive on the accelerator (`evaluators.tick`).
+rule, uniform selection and metrics, for the loop that keeps its archive on the accelerator
+(`evaluators.generation`).
 
 This is the one module of `archive_store` that uses JAX (the store, the server and the client never import
 it). Insertion is `Archive.plan` + `effect` as scatters by cell, so a batch inserted here and the same batch
@@ -155,12 +156,14 @@ def merge(mirror: Mirror, other: Mirror) -> Mirror:
     return merged._replace(next_id=jnp.maximum(mirror.next_id, other.next_id))
 
 
-def select(mirror: Mirror, key: jax.Array, n: int) -> jax.Array:
-    """[n] int32 cells drawn uniformly, with replacement, from the filled ones (as `Archive.select` with the
-    default `uniform_selector`, and QDax's `repertoire.sample`); cell 0 while the mirror is empty."""
+def select_at(mirror: Mirror, uniforms: jax.Array) -> jax.Array:
+    """[n] int32 filled cells at `uniforms` ([n] float32 in [0, 1)): the floor(u x count)-th in cell order, as
+    `archive_store.archive.cells_at` (float32 arithmetic on both sides: the same draws give the same cells);
+    cell 0 while the mirror is empty."""
     counts = jnp.cumsum(mirror.filled.astype(jnp.int32))
-    draws = jax.random.randint(key, (n,), 0, jnp.maximum(counts[-1], 1))
-    return jnp.searchsorted(counts, draws, side="right").astype(jnp.int32)  # the draws-th filled cell (from 0)
+    count = counts[-1]
+    rank = jnp.minimum((uniforms * count.astype(jnp.float32)).astype(jnp.int32), jnp.maximum(count - 1, 0))
+    return jnp.searchsorted(counts, rank, side="right").astype(jnp.int32)  # the rank-th filled cell (from 0)
 
 
 class Metrics(NamedTuple):

@@ -7,6 +7,7 @@ import os
 import platform
 import statistics
 import subprocess
+import sys
 import time
 from collections.abc import Callable
 from importlib import metadata
@@ -44,6 +45,16 @@ def versions() -> dict[str, str]:
         except metadata.PackageNotFoundError:
             found[name] = "missing"
     return {"python": platform.python_version(), **found}
+
+
+def in_own_process(module: str, argv: list[str], job: dict) -> dict:
+    """`python -m MODULE ARGV --one JOB` in a process of its own (JAX picks its backend once per process, so one
+    configuration must not inherit another's), its record read back from the last line it prints."""
+    command = [sys.executable, "-m", module, *argv, "--one", json.dumps(job)]
+    done = subprocess.run(command, capture_output=True, text=True)
+    if done.returncode != 0:
+        raise RuntimeError(f"exit code {done.returncode}: {done.stderr.strip().splitlines()[-3:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
 
 
 def write_records(path: str | None, records: list[dict]) -> None:

@@ -6,7 +6,9 @@
 Bare: the jitted rollout on this process's default device, timed to `block_until_ready` (transitions
 stay on the device). Pool: one `EvaluatorPool` worker per GPU (the whole card), timed from the call
 until fitness and descriptors are back and the transitions are in Ray's object store on the host.
-Each figure is the median of `--repeats` timed runs after a compile/warm-up run; XLA_FLAGS is recorded.
+Each figure is the median of `--repeats` timed runs after a compile/warm-up run; XLA_FLAGS, the backend and the
+device's peak memory in use after each size (per episode slot; the peak since the process started, so an
+upper bound where a larger size ran before it) are recorded.
 """
 
 from __future__ import annotations
@@ -44,7 +46,10 @@ def bench_bare(config, batch_size: int, repeats: int) -> dict:
     compile_s = time.perf_counter() - start
     keys = [policy_keys(jax.random.PRNGKey(100 + i), batch_size) for i in range(repeats)]
     seconds = median_seconds(lambda i: jax.block_until_ready(evaluator(genotypes, keys[i])), repeats)
-    return {"bare_seconds": seconds, "bare_compile_seconds": compile_s,
+    stats = jax.devices()[0].memory_stats() or {}  # a GPU's (the CPU backend has none)
+    peak = stats.get("peak_bytes_in_use")
+    return {"bare_seconds": seconds, "bare_compile_seconds": compile_s, "bare_evaluations_per_s": batch_size / seconds,
+            "peak_device_bytes": peak, "peak_device_bytes_per_slot": peak / batch_size if peak else None,
             "substep_unroll": evaluator.episode.substep_unroll,
             "solver": evaluator.task.solver_settings()}
 
@@ -87,6 +92,7 @@ def main() -> int:
     parser.add_argument("--solver", default="newton", choices=["newton", "cg"])
     parser.add_argument("--label", default="", help="free text recorded with each record (e.g. the variant)")
     parser.add_argument("--out", default=None, help="JSON file: a list of records, one per (task, batch size)")
+    parser.add_argument("--deadline", type=float, default=float("inf"), help="seconds after which no size starts")
     args = parser.parse_args()
 
     from evaluators.rollout import EvaluatorConfig
@@ -100,14 +106,18 @@ def main() -> int:
         start_local_ray(log_to_driver=False)
     workers = args.workers or max(1, len([d for d in jax.devices() if d.platform == "gpu"]))
     card, vers = card_name(), versions()
-    records = []
+    records, began = [], time.monotonic()
     for task in args.tasks:
         for batch_size in args.batch_sizes:
+            if time.monotonic() - began > args.deadline:
+                print(f"deadline: {task} B = {batch_size} left out", file=sys.stderr, flush=True)
+                continue
             config = EvaluatorConfig(task, episode_length=args.episode_length, substep_unroll=args.substep_unroll,
                                      solver=SolverSettings(solver=args.solver))
             steps = batch_size * args.episode_length
             record = {"task": task, "batch_size": batch_size, "episode_length": args.episode_length,
-                      "card": card, "versions": vers, "xla_flags": os.environ.get("XLA_FLAGS", ""),
+                      "card": card, "backend": jax.default_backend(), "versions": vers,
+                      "xla_flags": os.environ.get("XLA_FLAGS", ""),
                       "label": args.label, "repeats": args.repeats,
                       "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
             record.update(bench_bare(config, batch_size, args.repeats))

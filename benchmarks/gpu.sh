@@ -14,19 +14,16 @@
 #                       runs already in benchmarks/results/parity_gpu.json are kept (it goes on over calls)
 #   evaluators          the rollout, bare and through the pool: evaluators.json (TASKS, BATCH_SIZES)
 #   evaluator_variants  XLA flags, sub-step unrolling and the CG solver on the bare ant rollout
-#   streaming           the streaming evaluator beside the fixed rollout: streaming.json (TASKS, SLOTS)
-#   chunk_vs_rollout    the streaming chunk's and the tick's (its steps masked and under conditionals) seconds per
-#                       slot-step beside the fixed rollout's at B = N (SLOTS, POLICIES, ROUNDS): chunk_vs_rollout_gpu.json
+#   rollout_sweep       the bare rollout at large batches (TASKS, default "ant_uni humanoid_uni"; SWEEP, default
+#                       "4096 8192 16384 32768"; one timed run each), with the device's peak memory: rollout_sweep.json
 #   learner             TD3/SAC/DroQ (ALGORITHMS) critic steps/s, train() and vary(): learner.json
 #   learner_variants    XLA variants of TD3's critic steps: learner_variant_LABEL.json
-#   end_to_end          whole `gacqd run`s, sync and async (TASK, G, SLOTS; QUALITY seeds each to EVALUATIONS):
-#                       end_to_end_TASK_gG.json
 #   time_to_quality     QD-score at wall-clock marks and equal evaluations (TASKS, CONFIGS, G, SEEDS, MARKS; runs
 #                       stop at the last mark or at EVALUATIONS): time_to_quality.json and .png
-#   tick                the one-process tick beside sync:128 and sync:1024 (ant_uni, then humanoid_uni; T = 1000,
-#                       G = 150, MARKS "30 60 120", TICK "tick:4096"), after TD3's learner benchmark (static G):
-#                       learner_tick.json, tick_TASK.json, tick_TASK_sync1024.json; runs that would end past
-#                       DEADLINE are left out (the tick and sync:128 of both tasks go first)
+#   one_program         the one-program generation beside sync and QDax on one GPU: ant_uni, T = 1000, G = 150 per
+#                       128 evaluations, seed 0, QD-score at 30/60/120 s, each configuration in its own process and
+#                       refused unless it ran on the GPU (CONFIGS, default "device:16384:150 sync:4096 qdax:4096"):
+#                       one_program.json and .png; a configuration that would end past DEADLINE is left out
 #   runs                the PGA-ME presets on ant_uni, GENERATIONS each: runs.tar.gz
 #   crossq              PGA-ME (CrossQ) beside PGA-ME (TD3) at the paper's sizes (ant_uni, T = 1000, CrossQ's
 #                       2048-wide critics, 300 critic steps a generation, EVALUATIONS each (default 1,280: ten
@@ -76,42 +73,27 @@ job_evaluator_variants() {
   variant cg "" --solver cg
 }
 
-job_streaming() {
+job_rollout_sweep() {
   # shellcheck disable=SC2086
-  python3 -m benchmarks.streaming --tasks ${TASKS:-ant_uni humanoid_uni} --slots ${SLOTS:-128 1024 4096} \
-    --chunk "${CHUNK:-25}" --with-rows --deadline $(( $(left) - 60 )) --out "$OUT/streaming.json"
-}
-
-job_chunk_vs_rollout() {
-  # shellcheck disable=SC2086
-  python3 -m benchmarks.chunk_vs_rollout --sizes ${SLOTS:-1024 128} --episode-length 1000 --rounds "${ROUNDS:-10}" \
-    --policies ${POLICIES:-calm random} --label gpu --out "$OUT/chunk_vs_rollout_gpu.json"
+  python3 -m benchmarks.evaluators --tasks ${TASKS:-ant_uni humanoid_uni} --batch-sizes ${SWEEP:-4096 8192 16384 32768} \
+    --episode-length 1000 --repeats 1 --no-pool --deadline $(( $(left) - 60 )) --out "$OUT/rollout_sweep.json"
 }
 
 job_time_to_quality() {
   local marks=${MARKS:-30 60 120}
   # shellcheck disable=SC2086
-  python3 -m benchmarks.time_to_quality --tasks ${TASKS:-ant_uni} --configs ${CONFIGS:-sync:128 async:1024 sync:1024} \
+  python3 -m benchmarks.time_to_quality --tasks ${TASKS:-ant_uni} --configs ${CONFIGS:-device:128 sync:128 device:1024} \
     --G ${G:-150} --seeds ${SEEDS:-0} --marks $marks --deadline $(( $(left) - ${marks##* } - 90 )) \
     ${EVALUATIONS:+--evaluations "$EVALUATIONS"} --runs /tmp/ttq-runs --out "$OUT/time_to_quality.json" \
     --plot "$OUT/time_to_quality.png"
 }
 
-job_tick() {
-  local marks=${MARKS:-30 60 120} tick=${TICK:-tick:4096}
-  timeout 100 python3 -m benchmarks.learner --algorithms td3 --tasks ant_uni --repeats 2 --critic-loops 300 \
-    --out "$OUT/learner_tick.json" || echo "learner benchmark stopped (rc $?)"
-  ttq() {  # record file's label, task, configs...
-    local label=$1 task=$2; shift 2
-    # shellcheck disable=SC2086
-    python3 -m benchmarks.time_to_quality --tasks "$task" --configs "$@" --G 150 --seeds 0 --marks $marks \
-      --episode-length 1000 --batch-size 128 --reference 7680 --deadline $(( $(left) - ${marks##* } - 60 )) \
-      --runs "/tmp/tick-runs-$task" --out "$OUT/$label.json"
-  }
-  ttq tick_ant_uni ant_uni "$tick" sync:128
-  ttq tick_humanoid_uni humanoid_uni "$tick" sync:128
-  ttq tick_ant_uni_sync1024 ant_uni sync:1024
-  ttq tick_humanoid_uni_sync1024 humanoid_uni sync:1024
+job_one_program() {
+  # shellcheck disable=SC2086
+  python3 -m benchmarks.time_to_quality --tasks ant_uni --configs ${CONFIGS:-device:16384:150 sync:4096 qdax:4096} \
+    --G 150 --batch-size 128 --seeds 0 --marks 30 60 120 --episode-length 1000 --require-backend gpu \
+    --deadline $(( $(left) - 200 )) --runs /tmp/one-program-runs --out "$OUT/one_program.json" \
+    --plot "$OUT/one_program.png"
 }
 
 job_learner() {
@@ -135,14 +117,6 @@ job_learner_variants() {
   variant defaults
   XLA_FLAGS=--xla_gpu_triton_gemm_any=true variant triton_gemm_any
   XLA_FLAGS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,WHILE,CONDITIONAL" variant command_buffer_while
-}
-
-job_end_to_end() {
-  local task=${TASK:-ant_uni} g=${G:-150}
-  # shellcheck disable=SC2086
-  python3 -m benchmarks.end_to_end --task "$task" --G "$g" --slots ${SLOTS:-128 1024 4096} \
-    --seconds "${SECONDS_PER:-45}" --deadline "$(left)" --runs /tmp/e2e-runs --out "$OUT/end_to_end_${task}_g$g.json" \
-    ${QUALITY:+--quality "$QUALITY" --evaluations "${EVALUATIONS:-50000}"}
 }
 
 job_runs() {

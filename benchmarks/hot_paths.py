@@ -4,18 +4,17 @@
     (cd OTHER_CHECKOUT && python /path/to/benchmarks/hot_paths.py --label before --out before.json)
 
     rollout    the fixed rollout, ant_uni, B = 32, T = 100 (bare: on the device, to block_until_ready)
-    chunk      one streaming chunk, ant_uni, N = 32 slots, C = 25 steps, every slot busy, one start state
+    generation one generation as one program, ant_uni, B = 32, T = 100, G = 50 (select, vary, rollout, insert,
+               replay, the learner's loops)
     train      the learner's train(): TD3 at ant sizes, G = 50 loops of 2 critic + 1 actor steps, batch 256
     archive    an archive store's insert of 128 ant genotypes (journal fsync on) then select of 128
 
-Each is the median of `--repeats` timed calls after a warm-up (compilation not included). The script runs
-against whichever code is importable (it adapts to the streaming evaluator's older constructor).
+Each is the median of `--repeats` timed calls after a warm-up (compilation not included).
 """
 
 from __future__ import annotations
 
 import argparse
-import inspect
 import json
 import statistics
 import sys
@@ -45,24 +44,34 @@ def rollout(repeats: int) -> float:
     return median_seconds(lambda: jax.block_until_ready(evaluator(genotypes, keys)), repeats)
 
 
-def chunk(repeats: int) -> float:
-    from evaluators.rollout import EvaluatorConfig, build_evaluator, policy_keys
-    from evaluators.streaming import StreamingEvaluator
+def generation(repeats: int) -> float:
+    """One generation as one program (`evaluators.generation`): ant_uni, B = 32, T = 100, 1,024 CVT cells, TD3's
+    G = 50 loops and PG variation of 15 parents x 100 steps."""
+    import functools
 
-    evaluator = build_evaluator(EvaluatorConfig("ant_uni", episode_length=1000))
-    if "episode" in inspect.signature(StreamingEvaluator).parameters:  # from the run's one start state, as runs
-        stream = StreamingEvaluator(evaluator.episode, 32, 25, start_key=(0, 1))
-    else:  # the constructor before evaluators.episode
-        stream = StreamingEvaluator(evaluator.task, evaluator.policy, 1000, 32, 25)
-    n = 32 * (repeats + 2)
-    genotypes = np.asarray(evaluator.policy.init_genotypes(jax.random.PRNGKey(0), n)) * 0.0  # calm: no falls
-    stream.submit(np.arange(n), genotypes.astype(np.float32), policy_keys(jax.random.PRNGKey(1), n))
+    from archive_store import mirror as mirrors
+    from archive_store.tessellation import CVT
+    from evaluators.generation import GenerationSpec, initial_state
+    from evaluators.generation import generation as one_generation
+    from evaluators.rollout import EvaluatorConfig, build_episode
+    from learner.config import ActorCriticConfig, LearnerConfig
+    from learner.emitters import Emitters, batch_split
+    from learner.gac import Learner
 
-    def advance():
-        _, rows, _ = stream.advance()
-        jax.block_until_ready(rows)
+    episode = build_episode(EvaluatorConfig("ant_uni", episode_length=100, start_key=(0, 1)))
+    learner = Learner(LearnerConfig(ActorCriticConfig("td3"), num_loops=50, replay_capacity=100_000), 27, 8)
+    emitters = Emitters(episode.policy, batch_split(32, 0.5, True), 0.01, 0.1, learner)
+    spec = GenerationSpec(episode, emitters, mirrors.DeviceCells.of(CVT(1024, 4, seed=0)), 0.0, 50, start_key=(0, 1))
+    mirror = mirrors.empty(1024, episode.policy.genotype_size, 4)
+    state = initial_state(spec, mirror, learner.init(jax.random.PRNGKey(0)), 0, 0)
+    program = jax.jit(functools.partial(one_generation, spec), donate_argnums=0)
+    holder = {"state": state}
 
-    return median_seconds(advance, repeats)
+    def step():
+        holder["state"], report = program(holder["state"])
+        jax.block_until_ready(report)
+
+    return median_seconds(step, repeats)
 
 
 def train(repeats: int) -> float:
@@ -114,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", required=True)
     args = p.parse_args(argv)
     record = {"label": args.label, "repeats": args.repeats}
-    for name, fn in (("rollout", rollout), ("chunk", chunk), ("train", train), ("archive", archive)):
+    for name, fn in (("rollout", rollout), ("generation", generation), ("train", train), ("archive", archive)):
         record[f"{name}_seconds"] = fn(args.repeats)
         print(f"{args.label}: {name} {record[f'{name}_seconds'] * 1000:.1f} ms", file=sys.stderr, flush=True)
     with open(args.out, "w") as f:

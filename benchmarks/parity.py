@@ -111,7 +111,9 @@ def _mjx_feet_contact_wrapper(foot_geom_names: tuple[str, ...]):
     return MJXFeetContactWrapper
 
 
-def run_qdax(s: dict, seed: int) -> list[dict]:
+def run_qdax(s: dict, seed: int, seconds: float = float("inf")) -> list[dict]:
+    """QDax's PGA-ME for `s["evaluations"]` (or until `seconds` after its compile): a row per generation, its
+    time counted from the end of the compile of `init` and `update` (both compiled ahead)."""
     _alias_qdax_v1()
     import jax
     import jax.numpy as jnp
@@ -151,10 +153,12 @@ def run_qdax(s: dict, seed: int) -> list[dict]:
     key, subkey = jax.random.split(key)
     centroids = compute_cvt_centroids(num_descriptors=env.descriptor_length, num_init_cvt_samples=s["cvt_samples"],
                                       num_centroids=s["cells"], minval=0.0, maxval=1.0, key=subkey)
-    start = time.perf_counter()
     key, subkey = jax.random.split(key)
-    repertoire, emitter_state, metrics = map_elites.init(init_variables, centroids, subkey)
-    update = jax.jit(map_elites.update)
+    init = jax.jit(map_elites.init).lower(init_variables, centroids, subkey).compile()
+    shapes = jax.eval_shape(map_elites.init, init_variables, centroids, subkey)
+    update = jax.jit(map_elites.update).lower(shapes[0], shapes[1], subkey).compile()
+    start = time.perf_counter()
+    repertoire, emitter_state, metrics = init(init_variables, centroids, subkey)
     rows = []
     for generation in range(s["evaluations"] // B):
         if generation:
@@ -162,6 +166,8 @@ def run_qdax(s: dict, seed: int) -> list[dict]:
             repertoire, emitter_state, metrics = update(repertoire, emitter_state, subkey)
         values = {m: float(v) for m, v in jax.device_get(metrics).items() if m in METRICS}
         rows.append({"evaluations": B * (generation + 1), "time": time.perf_counter() - start, **values})
+        if rows[-1]["time"] >= seconds:
+            break
     return rows
 
 

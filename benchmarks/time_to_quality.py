@@ -1,27 +1,30 @@
 """Time to quality: QD-score, coverage and max fitness at wall-clock marks and at equal evaluations, per pipeline.
 
-    python -m benchmarks.time_to_quality --tasks ant_uni humanoid_uni --configs sync:128 sync:1024 async:1024 \
-        async:4096 --G 150 5000 --seeds 0 --marks 30 60 120 300 --out benchmarks/results/time_to_quality.json \
-        --plot benchmarks/results/time_to_quality.png
+    python -m benchmarks.time_to_quality --tasks ant_uni --configs device:4096 sync:4096 --G 150 --seeds 0 \
+        --marks 30 60 120 --require-backend gpu --out benchmarks/results/time_to_quality.json
 
-A configuration is `sync:B` (a sync run of batch B), `tick:N[:RHO[:B]]` (a tick run of N slots, RHO =
-`evaluation.slots_per_evaluation`, its default unless given, and batches of B, `--batch-size` unless given)
-or `async:N[:R]` (an async run of `--batch-size` B, N slots and R = `evaluation.in_flight_per_elite`, 1
-unless given).
-Every one is a real `gacqd run` (pga-me-td3, T = `--episode-length`) for the last wall-clock mark after its
+A configuration is `PIPELINE:B[:LOOPS]`: a run of that pipeline (`device` or `sync`) and batch B, or `qdax:B`,
+QDax 0.5.0's PGA-ME at batch B (`benchmarks.parity`'s run: 300 critic steps a generation, whatever B; compiled
+ahead, like this project's runs). Every one but QDax's is a real `gacqd run` (pga-me-td3, T =
+`--episode-length`), each in a process of its own (JAX picks its backend once per
+process: a configuration after another must not inherit its choice), for the last wall-clock mark after its
 compile, or until `--evaluations`. G is the critic loops of a generation of `--batch-size` offspring and is
-scaled with the batch (a sync run of B = 1024 at G = 150 runs 1,200 loops a generation), so every
-configuration trains the same critic steps per evaluation. The wall-clock of a row is the run's own (compile
-left out). Per record: the curves at each mark (the last row at or before it), at each evaluation mark (the
-first row at or past it), evaluations/s over the run, staleness, mean phase seconds, and the seconds each
-configuration took to reach the QD-score that `sync:B` (B = `--batch-size`) reached at `--reference`
-evaluations with the same task, G and seed. A record is written after each run; runs that would start past
-`--deadline` seconds are left out.
+scaled with the batch (a run of B = 1024 at G = 150 runs 1,200 loops a generation), so every configuration
+trains the same critic steps per evaluation, unless LOOPS fixes a configuration's loops per generation
+(QDax's way: `device:16384:150` trains 150 loops a generation at any B). The wall-clock of a row is the run's own
+(compile left out). Per
+record: the devices its processes computed on (and `backend`, the evaluators'), the curves at each mark (the
+last row at or before it), at each evaluation mark (the first row at or past it), evaluations/s over the run,
+mean phase seconds, and the seconds each configuration took to reach the QD-score that `sync:B` (B =
+`--batch-size`) reached at `--reference` evaluations with the same task, G and seed. With
+`--require-backend gpu` a run that computed elsewhere is refused, not recorded. A record is written after each
+run; runs that would start past `--deadline` seconds are left out.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import sys
@@ -30,33 +33,29 @@ import time
 
 import numpy as np
 
-from benchmarks.common import card_name, versions, write_records
 from services.run import metrics as M
+
+PIPELINES = ("device", "sync", "qdax")
 
 
 def parse_config(spec: str) -> str:
-    """`sync:B`, `tick:N[:RHO[:B]]` or `async:N[:R]`, checked."""
+    """`PIPELINE:B[:LOOPS]` or `qdax:B`, checked."""
     pipeline, *fields = spec.split(":")
-    most = {"sync": 1, "tick": 3, "async": 2}.get(pipeline, 0)
-    try:
-        ok = 1 <= len(fields) <= most and int(fields[0]) >= 1 and (len(fields) < 2 or float(fields[1]) >= 0) and \
-            (len(fields) < 3 or 1 <= int(fields[2]) <= int(fields[0]))
-    except ValueError:
-        ok = False
+    ok = (pipeline in PIPELINES and 1 <= len(fields) <= (1 if pipeline == "qdax" else 2)
+          and all(f.isdigit() for f in fields) and int(fields[0]) >= 1)
     if not ok:
-        raise argparse.ArgumentTypeError(f"a configuration is sync:B, tick:N[:RHO[:B]] or async:N[:R] (B <= N positive "
-                                         f"ints, R, RHO >= 0), got {spec!r}")
+        raise argparse.ArgumentTypeError(f"a configuration is device:B[:LOOPS], sync:B[:LOOPS] or qdax:B (positive "
+                                         f"ints), got {spec!r}")
     return spec
 
 
 def pipeline_overrides(spec: str, batch_size: int, loops: int) -> list[str]:
-    """The config overrides of a configuration (`parse_config`'s): its pipeline, batch, slots and rate, and G
+    """The config overrides of a configuration (`parse_config`'s): its pipeline and batch, and G: its LOOPS, else
     scaled from `loops` per `batch_size` offspring to its own batch."""
-    pipeline, size, *r = spec.split(":")
-    batch = int(size) if pipeline == "sync" else int(r[1]) if len(r) > 1 else batch_size
-    rate = {"async": "evaluation.in_flight_per_elite", "tick": "evaluation.slots_per_evaluation"}.get(pipeline)
-    return [f"pipeline={pipeline}", f"batch_size={batch}", f"learner.num_loops={round(loops * batch / batch_size)}",
-            f"evaluation.slots={size if pipeline != 'sync' else batch_size}", *([f"{rate}={r[0]}"] if r else [])]
+    pipeline, size, *fixed = spec.split(":")
+    batch = int(size)
+    per_generation = int(fixed[0]) if fixed else round(loops * batch / batch_size)
+    return [f"pipeline={pipeline}", f"batch_size={batch}", f"learner.num_loops={per_generation}"]
 
 
 def run_config(args, task: str, spec: str, loops: int, seed: int):
@@ -89,32 +88,61 @@ def at_marks(rows: list[dict], marks: list[float], evaluation_marks: list[int]) 
 
 
 def one(args, task: str, spec: str, loops: int, seed: int, root: str) -> dict:
+    """Run one configuration in this process; its record."""
+    from benchmarks.common import card_name, versions
     from services.run.profile import profile
     from services.run.run_dir import RunDirectory
     from services.run.session import execute
 
+    if spec.startswith("qdax:"):
+        return one_qdax(args, task, spec, loops, seed)
     config = run_config(args, task, spec, loops, seed)
-    pipeline = config.pipeline
     name = f"{task}_{spec.replace(':', '_')}_g{loops}_s{seed}"
     start = time.perf_counter()
     summary = execute(config, os.path.join(root, name), quiet=True)
     wall = time.perf_counter() - start
     rows = RunDirectory(summary["run_dir"]).rows()
-    prof = profile(rows, pipeline)
+    prof = profile(rows, summary["pipeline"])
     at_seconds, at_evaluations = at_marks(rows, args.marks, args.evaluation_marks)
     step = max(1, len(rows) // 200)  # the curve for plots, at most ~200 points
-    return {"task": task, "config": spec, "pipeline": pipeline, "batch_size": config.batch_size,
-            "slots": config.evaluation.slots if pipeline != "sync" else None, "G": loops,
-            "in_flight_per_elite": config.evaluation.in_flight_per_elite if pipeline == "async" else None,
-            "slots_per_evaluation": config.evaluation.slots_per_evaluation if pipeline == "tick" else None,
+    devices = summary["devices"]
+    evaluators = devices.get("evaluators", devices["driver"])
+    return {"task": task, "config": spec, "pipeline": summary["pipeline"], "batch_size": config.batch_size, "G": loops,
             "loops_per_generation": config.learner.num_loops, "seed": seed, "episode_length": args.episode_length,
-            "card": card_name(),
+            "card": card_name(), "devices": devices, "backend": evaluators[0].split(":")[0], "pid": os.getpid(),
             "evaluations": rows[-1][M.EVALUATIONS], "seconds": rows[-1][M.TIME],
             "compile_and_start_s": wall - rows[-1][M.TIME], "evaluations_per_s": prof["evaluations_per_s"],
-            "staleness": prof["staleness"],
             "phase_seconds_per_generation": {p: v["median_per_generation"] for p, v in prof["phases"].items()},
             "at_seconds": at_seconds, "at_evaluations": at_evaluations,
-            "curve": [curves(r) for r in rows[::step] + ([rows[-1]] if (len(rows) - 1) % step else [])]}
+            "curve": [curves(r) for r in rows[::step] + ([rows[-1]] if (len(rows) - 1) % step else [])],
+            "versions": versions()}
+
+
+def one_qdax(args, task: str, spec: str, loops: int, seed: int) -> dict:
+    """QDax's PGA-ME (`benchmarks.parity.run_qdax`) in this process; its record."""
+    import jax
+
+    from benchmarks.common import card_name, versions
+    from benchmarks.parity import run_qdax
+    from learner.transfers import device_name
+
+    batch = int(spec.split(":")[1])
+    evaluations = args.evaluations or batch * 10**6
+    settings = {"task": task, "batch_size": batch, "episode_length": args.episode_length, "cells": 1024,
+                "evaluations": evaluations - evaluations % batch, "iso_sigma": 0.01, "line_sigma": 0.1,
+                "cvt_samples": 50_000}
+    start = time.perf_counter()
+    rows = [{M.EVALUATIONS: r["evaluations"], M.TIME: r["time"], **{k: r[k] for k in M.CURVES}}
+            for r in run_qdax(settings, seed, seconds=max(args.marks))]
+    wall = time.perf_counter() - start
+    at_seconds, at_evaluations = at_marks(rows, args.marks, args.evaluation_marks)
+    return {"task": task, "config": spec, "pipeline": "qdax", "batch_size": batch, "G": loops,
+            "loops_per_generation": 150, "seed": seed, "episode_length": args.episode_length, "card": card_name(),
+            "devices": {"driver": [device_name()]}, "backend": jax.default_backend(), "pid": os.getpid(),
+            "evaluations": rows[-1][M.EVALUATIONS], "seconds": rows[-1][M.TIME],
+            "compile_and_start_s": wall - rows[-1][M.TIME],
+            "evaluations_per_s": rows[-1][M.EVALUATIONS] / rows[-1][M.TIME],
+            "at_seconds": at_seconds, "at_evaluations": at_evaluations, "curve": rows, "versions": versions()}
 
 
 def seconds_to_reach(records: list[dict], reference: int, batch_size: int) -> None:
@@ -153,9 +181,12 @@ def plot(records: list[dict], path: str) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from benchmarks.common import in_own_process, write_records
+
+    argv = sys.argv[1:] if argv is None else list(argv)
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--tasks", nargs="+", default=["ant_uni"])
-    parser.add_argument("--configs", nargs="+", type=parse_config, default=["sync:128", "async:1024"])
+    parser.add_argument("--configs", nargs="+", type=parse_config, default=["device:128", "sync:128"])
     parser.add_argument("--G", nargs="+", type=int, default=[150], help="critic loops per --batch-size offspring")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0])
     parser.add_argument("--batch-size", type=int, default=128)
@@ -168,12 +199,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--set", nargs="*", default=[], help="more config overrides, key=value")
     parser.add_argument("--runs", default=None, help="where the run directories go (default: a temp folder)")
     parser.add_argument("--deadline", type=float, default=math.inf, help="seconds after which no new run starts")
+    parser.add_argument("--require-backend", default=None, choices=["gpu", "cpu"],
+                        help="refuse to record a run whose evaluators computed on another backend")
     parser.add_argument("--out", default=None)
     parser.add_argument("--plot", default=None, help="a PNG of QD-score against wall-clock and evaluations")
+    parser.add_argument("--one", default=None, help=argparse.SUPPRESS)  # a child process: one configuration
     args = parser.parse_args(argv)
+    if args.one:
+        job = json.loads(args.one)
+        print(json.dumps(one(args, job["task"], job["spec"], job["loops"], job["seed"], job["root"])))
+        return 0
     root = args.runs or tempfile.mkdtemp(prefix="gacqd-ttq-")
     os.makedirs(root, exist_ok=True)
-    start, records = time.monotonic(), []
+    start, records, failed = time.monotonic(), [], 0
     for task in args.tasks:
         for loops in args.G:
             for seed in args.seeds:
@@ -183,19 +221,26 @@ def main(argv: list[str] | None = None) -> int:
                         print(f"deadline: {what} left out", file=sys.stderr, flush=True)
                         continue
                     try:
-                        records.append({**one(args, task, spec, loops, seed, root), "versions": versions()})
+                        record = in_own_process("benchmarks.time_to_quality", argv, {
+                            "task": task, "spec": spec, "loops": loops, "seed": seed, "root": root})
                     except Exception as err:  # noqa: BLE001 -- one failed run must not lose the others
                         print(f"{what} failed: {type(err).__name__}: {err}", file=sys.stderr, flush=True)
+                        failed += 1
                         continue
+                    if args.require_backend and record["backend"] != args.require_backend:
+                        print(f"{what} refused: it computed on {record['devices']}, not on the {args.require_backend}",
+                              file=sys.stderr, flush=True)
+                        failed += 1
+                        continue
+                    records.append(record)
                     seconds_to_reach(records, args.reference, args.batch_size)
-                    r = records[-1]
-                    print(f"{what}: {r['evaluations']} evaluations in {r['seconds']:.1f} s "
-                          f"({r['evaluations_per_s']:.1f}/s), QD-score {r['curve'][-1][M.QD_SCORE]:.1f}, staleness "
-                          f"max {r['staleness']['archive']['max']:g}", file=sys.stderr, flush=True)
+                    print(f"{what}: {record['evaluations']} evaluations in {record['seconds']:.1f} s "
+                          f"({record['evaluations_per_s']:.1f}/s) on {record['backend']}, QD-score "
+                          f"{record['curve'][-1][M.QD_SCORE]:.1f}", file=sys.stderr, flush=True)
                     write_records(args.out, records)
                     if args.plot:
                         plot(records, args.plot)
-    return 0
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

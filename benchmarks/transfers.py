@@ -1,13 +1,16 @@
-"""Bytes moved per evaluation, per pipeline: host to device, device to host and between processes.
+"""Bytes moved and programs compiled per pipeline: host to device, device to host and between processes per
+evaluation; the programs a run compiles and the seconds its compile takes.
 
-    python -m benchmarks.transfers --task ant_uni --configs sync:32 tick:32 async:32 --evaluations 640 \
-        --episode-length 250 --out benchmarks/results/transfers_cpu.json
+    python -m benchmarks.transfers --task ant_uni --configs device:32 sync:32 --evaluations 320 \
+        --episode-length 100 --out benchmarks/results/transfers_cpu.json
 
-Each configuration (`sync:B`, `tick:N[:RHO]`, `async:N[:R]` as in `benchmarks.time_to_quality`) is a real
-`gacqd run` (pga-me-td3) to `--evaluations`; its processes count the bytes where they move them
-(`learner.transfers`) and the run writes them to `RUN_DIR/transfers.json`. Checkpoints are off (they move the
-learner state once a generation in every pipeline alike), so the figures are the pipeline's own. On a CPU the
-"device" is the host's memory, but the copies and their sizes are those a GPU would make.
+Each configuration (`device:B` or `sync:B`, as in `benchmarks.time_to_quality`) is a real `gacqd run`
+(pga-me-td3) to `--evaluations`, in a process of its own with an empty compilation cache that keeps every program
+(so its files count the programs the run's processes compiled, the Ray workers' included, and the compile is a
+cold one); its processes count the bytes where they move them (`learner.transfers`) and the run writes them to
+`RUN_DIR/transfers.json`. Checkpoints are off (they move the learner state once a generation in every pipeline
+alike), so the figures are the pipeline's own. On a CPU the "device" is the host's memory, but the copies and
+their sizes are those a GPU would make.
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ import os
 import sys
 import tempfile
 
-from benchmarks.common import card_name, versions, write_records
+from benchmarks.common import in_own_process, write_records
 from benchmarks.time_to_quality import parse_config, pipeline_overrides
 
 KINDS = ("to_device", "to_host", "from_process")
@@ -47,6 +50,13 @@ def per_evaluation(transfers: dict) -> dict:
 
 
 def one(args, spec: str, root: str) -> dict:
+    """Run one configuration in this process (a cold cache of its own); its record."""
+    cache = tempfile.mkdtemp(prefix="cache-", dir=root)
+    from services.run.runtime import use_compilation_cache
+
+    use_compilation_cache(cache)
+    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"  # keep every program: its files count them
+    from benchmarks.common import card_name, versions
     from services.common import config as cfg
     from services.run.run_dir import RunDirectory
     from services.run.session import execute
@@ -57,30 +67,39 @@ def one(args, spec: str, root: str) -> dict:
     summary = execute(config, os.path.join(root, spec.replace(":", "_")), quiet=True)
     with open(RunDirectory(summary["run_dir"]).transfers) as f:
         measured = per_evaluation(json.load(f))
-    return {"task": args.task, "config": spec, "pipeline": config.pipeline, "batch_size": config.batch_size,
-            "episode_length": args.episode_length, "G": args.G, "card": card_name(), **measured,
-            "versions": versions()}
+    programs = [name for name in os.listdir(cache) if os.path.isfile(os.path.join(cache, name))]
+    return {"task": args.task, "config": spec, "pipeline": summary["pipeline"], "batch_size": config.batch_size,
+            "episode_length": args.episode_length, "G": args.G, "card": card_name(), "devices": summary["devices"],
+            "pid": os.getpid(), **measured, "programs_compiled": len(programs),
+            "compile_seconds": summary["compile_seconds"], "versions": versions()}
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--task", default="ant_uni")
-    parser.add_argument("--configs", nargs="+", type=parse_config, default=["sync:32", "tick:32", "async:32"])
-    parser.add_argument("--batch-size", type=int, default=32, help="B of the tick and async configurations")
+    parser.add_argument("--configs", nargs="+", type=parse_config, default=["device:32", "sync:32"])
+    parser.add_argument("--batch-size", type=int, default=32, help="the B that --G is given for")
     parser.add_argument("--G", type=int, default=150, help="critic loops per --batch-size offspring")
-    parser.add_argument("--episode-length", type=int, default=250)
-    parser.add_argument("--evaluations", type=int, default=640)
+    parser.add_argument("--episode-length", type=int, default=100)
+    parser.add_argument("--evaluations", type=int, default=320)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=None)
+    parser.add_argument("--one", default=None, help=argparse.SUPPRESS)  # a child process: one configuration
     args = parser.parse_args(argv)
+    if args.one:
+        job = json.loads(args.one)
+        print(json.dumps(one(args, job["spec"], job["root"])))
+        return 0
     root = tempfile.mkdtemp(prefix="gacqd-transfers-")
     records = []
     for spec in args.configs:
-        records.append(one(args, spec, root))
+        records.append(in_own_process("benchmarks.transfers", argv, {"spec": spec, "root": root}))
         r = records[-1]
         print(f"{spec}: {r['evaluations']} evaluations, host<->device "
               f"{r['host_device_bytes_per_evaluation'] / 1e3:.1f} kB and between processes "
-              f"{r['bytes_per_evaluation']['from_process'] / 1e3:.1f} kB per evaluation", file=sys.stderr, flush=True)
+              f"{r['bytes_per_evaluation']['from_process'] / 1e3:.1f} kB per evaluation; {r['programs_compiled']} "
+              f"programs compiled in {r['compile_seconds']:.1f} s", file=sys.stderr, flush=True)
         write_records(args.out, records)
     return 0
 

@@ -1,8 +1,8 @@
 """One episode of a policy on a task, defined once: how it starts, how it steps, and what it is given.
 
-The fixed rollout (`evaluators.rollout`: B episodes in one scan), the streaming evaluator
-(`evaluators.streaming`: episodes in N slots, refilled as they end) and elite playback run these same
-functions, so an episode is the same whichever runs it, up to XLA's rounding.
+The rollout (`evaluators.rollout`: B episodes in one scan, run by the evaluator workers and inside the
+one-program generation, `evaluators.generation`) and elite playback run these same functions, so an episode is
+the same whichever runs it, up to XLA's rounding.
 
     start:  the start state from the run's start key (every episode of a run from one state, the paper's
             setting) or from the episode's own key; the action key from the episode's key
@@ -68,6 +68,11 @@ class Episode:
         reset_key, action_key = episode_keys(key, start_key)
         data = self.task.reset(reset_key)
         return data, self.task.observe(data), action_key
+
+    def start_state(self, start_key: jax.Array) -> tuple[Any, jax.Array]:
+        """(state, observation) every episode of a run with one start state (`start_key`) starts from."""
+        data = self.task.reset(start_key)
+        return data, self.task.observe(data)
 
     def step(self, params, data, obs: jax.Array, action_key: jax.Array, t: jax.Array) -> Step:
         """Step `t` of the episode: the policy's action on `obs`, then the task's step."""

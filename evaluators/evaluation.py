@@ -1,5 +1,5 @@
 """What evaluating a batch of policies takes and gives, light to import (JAX and NumPy, no MuJoCo): the
-settings that fix a compiled rollout (`EvaluatorConfig`), its results (`Evaluation`, `Finished`,
+settings that fix a compiled rollout (`EvaluatorConfig`), its results (`Evaluation`,
 `Transitions`), the per-policy keys and the checks of an evaluator's inputs. A run's driver needs these and
 never the physics: the MJX rollout (`evaluators.rollout`) loads in the evaluator processes only.
 """
@@ -24,16 +24,6 @@ class Evaluation(NamedTuple):
     fitness: np.ndarray  # [B] float32
     descriptors: np.ndarray  # [B, D] float32 in [0, 1]
     episode_lengths: np.ndarray  # [B] int32: the steps taken (T, or fewer after a fall)
-
-
-class Finished(NamedTuple):
-    """The episodes a streaming chunk finished (`evaluators.streaming`), by the ids they were submitted under
-    (host arrays, [K] each)."""
-
-    ids: np.ndarray  # [K] int64
-    fitness: np.ndarray  # [K] float32
-    descriptors: np.ndarray  # [K, F] float32
-    episode_lengths: np.ndarray  # [K] int32
 
 
 class Transitions(NamedTuple):

@@ -67,7 +67,8 @@ class EvaluatorWorker:
         return os.getpid()
 
     def device(self) -> str:
-        return str(jax.devices()[0])
+        """The JAX device this worker computes on (`transfers.device_name`)."""
+        return transfers.device_name()
 
     def gpu_ids(self) -> list[int]:
         """The GPUs Ray gave this worker (its CUDA_VISIBLE_DEVICES)."""

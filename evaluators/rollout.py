@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evaluators.episode import Episode
+from evaluators.episode import Episode, episode_keys
 from evaluators.evaluation import Evaluation, EvaluatorConfig, Transitions, check_start_key, policy_keys
 from evaluators.tasks import Task, make_task
 from learner import transfers
@@ -19,8 +19,16 @@ RolloutFn = Callable[[jax.Array, jax.Array, jax.Array | None], tuple[Evaluation,
 
 
 def make_rollout(episode: Episode, record_qpos: bool = False) -> RolloutFn:
-    """Jitted `rollout(genotypes [B, G] float32, keys [B, 2] uint32, start_key [2] uint32 | None) ->
-    (Evaluation, Transitions)`: B `episode`s in one vmapped `lax.scan` over its T steps.
+    """`rollout_function` jitted (its trace cached on disk: `learner.programs.cached_jit`)."""
+    return cached_jit(rollout_function(episode, record_qpos),
+                      f"rollout of {episode.identity} record_qpos {record_qpos}")
+
+
+def rollout_function(episode: Episode, record_qpos: bool = False, fixed_start: bool = False) -> RolloutFn:
+    """The pure `rollout(genotypes [B, G] float32, keys [B, 2] uint32, start_key [2] uint32 | None) ->
+    (Evaluation, Transitions)`: B `episode`s in one vmapped `lax.scan` over its T steps. With `fixed_start` its
+    third argument is the run's one start state instead (`Episode.start_state`, made once: an MJX reset is a
+    program of its own, with conditionals in its solver that a vmapped step does not keep).
 
     Each policy's episode depends only on its genotype, its key and the start key, up to XLA's rounding in its
     slot of the compiled batch: the same keys in the same slot of a batch of the same size give the same bits.
@@ -30,9 +38,12 @@ def make_rollout(episode: Episode, record_qpos: bool = False) -> RolloutFn:
     rewards of its steps (the one it fell at included). `record_qpos` also records the joint positions.
     """
 
-    def one(genotype: jax.Array, key: jax.Array, start_key: jax.Array | None):
+    def one(genotype: jax.Array, key: jax.Array, start):
         params = episode.policy.unravel(genotype)
-        data, obs0, action_key = episode.start(key, start_key)
+        if fixed_start:
+            (data, obs0), action_key = start, episode_keys(key, None)[1]
+        else:
+            data, obs0, action_key = episode.start(key, start)
 
         def env_step(carry, t):
             data, obs, alive = carry
@@ -59,7 +70,7 @@ def make_rollout(episode: Episode, record_qpos: bool = False) -> RolloutFn:
         )
         return evaluation, transitions
 
-    return cached_jit(jax.vmap(one, in_axes=(0, 0, None)), f"rollout of {episode.identity} record_qpos {record_qpos}")
+    return jax.vmap(one, in_axes=(0, 0, None))
 
 
 class BatchEvaluator:

@@ -1,28 +1,33 @@
-"""The GAC variation operators as emitters (the shape QDax and pyribs share), one home for every pipeline.
+"""The GAC variation operators as emitters (the shape QDax and pyribs share), one home for both loops.
 
 An emitter asks for offspring, each with its origin, and is told how they did:
 
+    init   B random policies: generation 0
     GA     iso+line (Vassiliades & Mouret 2018) on pairs of elites drawn uniformly from the filled cells:
            x + iso_sigma * N(0, I) + line_sigma * N(0, 1) * (y - x)                     -- stateless
     PG     G_PG Adam steps of the actor-critic's PG loss from each parent (`Learner.pg_offspring`); its state is the
            learner's, and it is told the offspring's transitions (the learner's replay, then its training)
     actor  the learner's greedy actor as one offspring (actor injection)
 
-`Emitters` composes them by batch slicing, as QDax's PGA-ME does: of a batch of B, `Split.ga` GA offspring,
-then `Split.pg` PG offspring, then `Split.actor` (0 or 1) actor, in that order, their parents taken from one
-selection of `Split.parents` elites (2 per GA offspring, then 1 per PG offspring). The sync loop runs the
-parts where their state lives (GA in the driver, PG and the actor on the learner service); the streaming tick
-runs `Emitters.ask` inside its own program, on the device mirror and the learner state it holds.
+They compose by batch slicing, as QDax's PGA-ME does: of a batch of B, `Split.ga` GA offspring, then `Split.pg`
+PG offspring, then `Split.actor` (0 or 1) actor, their parents taken from one selection of `Split.parents`
+elites (2 per GA offspring, then 1 per PG offspring). Until the learner's replay holds a training batch a
+batch is all GA (`ga_only`). A generation's randomness is `generation_keys(seed, g)` and its selection draws
+`selection_uniforms`, mapped onto the filled cells by one rule (`archive_store.archive.cells_at`, and
+`archive_store.mirror.select_at` on a device): the one-program generation (`Emitters.ask`, inside its program)
+and the sync loop (the same parts, where their state lives) make the same offspring for a seed.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
 from learner.gac import Learner, LearnerState
+from learner.networks import PolicyNetwork
 
 # The origins of offspring, as the archive names them (`archive_store.archive.ORIGINS`, by index)
 INIT, GA, PG, ACTOR = 0, 1, 2, 3
@@ -48,11 +53,11 @@ class Split(NamedTuple):
         return {"ga": self.ga, "pg": self.pg, "actor": self.actor}
 
 
-def batch_split(batch_size: int, p_pg: float, actor_injection: bool, with_actor: bool = True) -> Split:
+def batch_split(batch_size: int, p_pg: float, actor_injection: bool) -> Split:
     """QDax's PGA-ME split of a batch: n_GA = round((1 - p_pg) B), and the greedy actor takes one of the other
-    slots (`with_actor=False`: a batch made from a learner state whose actor is in an earlier batch already)."""
+    slots."""
     n_ga = int(round((1.0 - p_pg) * batch_size))
-    n_actor = 1 if actor_injection and batch_size - n_ga > 0 and with_actor else 0
+    n_actor = 1 if actor_injection and batch_size - n_ga > 0 else 0
     return Split(n_ga, batch_size - n_ga - n_actor, n_actor)
 
 
@@ -61,12 +66,25 @@ def ga_only(batch_size: int) -> Split:
     return Split(batch_size, 0, 0)
 
 
-def select_uniform(key: jax.Array, filled: jax.Array, n: int) -> jax.Array:
-    """[n] int32 cells drawn uniformly, with replacement, from those where `filled` ([C] bool) is True (as
-    `archive_store.archive.uniform_selector`; QDax's `repertoire.sample`). Cell 0 if none is filled."""
-    counts = jnp.cumsum(filled.astype(jnp.int32))
-    draws = jax.random.randint(key, (n,), 0, jnp.maximum(counts[-1], 1))
-    return jnp.searchsorted(counts, draws, side="right").astype(jnp.int32)  # the draws-th filled cell (0-based)
+class GenerationKeys(NamedTuple):
+    """A generation's randomness: the random policies of generation 0 and GA's noise, PG variation, the
+    evaluation's per-policy keys, the selection."""
+
+    ga: jax.Array
+    pg: jax.Array
+    evaluation: jax.Array
+    select: jax.Array
+
+
+def generation_keys(seed_key: jax.Array, generation: jax.Array | int) -> GenerationKeys:
+    """Generation `generation`'s keys of a run whose key is `seed_key` (`PRNGKey(seed)`): a pure function, so a
+    resumed run needs no RNG state."""
+    return GenerationKeys(*jax.random.split(jax.random.fold_in(seed_key, generation), 4))
+
+
+def selection_uniforms(key: jax.Array, n: int) -> jax.Array:
+    """[n] float32 draws in [0, 1), one per parent: `archive_store.archive.cells_at` makes them cells."""
+    return jax.random.uniform(key, (n,), jnp.float32)
 
 
 def iso_line(key: jax.Array, x: jax.Array, y: jax.Array, iso_sigma: float, line_sigma: float) -> jax.Array:
@@ -81,50 +99,55 @@ class Offspring(NamedTuple):
     """One batch from `Emitters.ask`, in the batch's order (GA, PG, actor)."""
 
     genotypes: jax.Array  # [B, G] float32
-    origins: jax.Array  # [B] int32: GA, PG or ACTOR
+    origins: jax.Array  # [B] int32: INIT, GA, PG or ACTOR
     parents: jax.Array  # [B, 2] int32: the parents' ids (-1: none; a PG offspring has one, the actor none)
 
 
+# a selection: n -> (genotypes [n, G], ids [n]) of n elites drawn at `selection_uniforms(keys.select, n)`
+Selector = Callable[[int], tuple[jax.Array, jax.Array]]
+
+
 class Emitters:
-    """GA, PG and actor emitters over one learner, composed by batch slicing (pure: `ask` runs inside jit).
+    """Init, GA, PG and actor emitters over one learner, composed by batch slicing (pure: `ask` runs in jit)."""
 
-    `ask` makes the batch of `split` when the learner may vary (its replay holds a training batch), else an
-    all-GA batch, and gives the actor's slot to one more PG offspring when the learner's actor is not new since
-    the last batch (one greedy actor per learner state). Its shapes are the same either way.
-    """
-
-    def __init__(self, split: Split, iso_sigma: float, line_sigma: float, learner: Learner | None = None):
+    def __init__(self, policy: PolicyNetwork, split: Split, iso_sigma: float, line_sigma: float,
+                 learner: Learner | None = None):
         if (split.pg or split.actor) and learner is None:
             raise ValueError(f"a split with PG or actor offspring ({split}) needs a learner")
-        self.split, self.iso_sigma, self.line_sigma, self.learner = split, iso_sigma, line_sigma, learner
+        self.policy, self.split, self.learner = policy, split, learner
+        self.iso_sigma, self.line_sigma = iso_sigma, line_sigma
 
     @property
     def batch_size(self) -> int:
         return self.split.size
 
-    @property
-    def num_parents(self) -> int:
-        """Elites `ask` takes: 2 B for an all-GA batch (pairs x = [:B], y = [B:2B]), then one per learner slot."""
-        return 2 * self.batch_size + (self.split.pg + self.split.actor if self.learner is not None else 0)
+    def ask(self, keys: GenerationKeys, select: Selector, learner_state: LearnerState | None,
+            first: jax.Array | bool, learner_ready: jax.Array | bool) -> Offspring:
+        """Generation 0's random policies where `first`, else a batch of `split` where the learner may vary, else
+        an all-GA batch: the three made and one kept by masks (no conditional: a GPU would read its predicate)."""
+        b = self.batch_size
+        init = Offspring(self.policy.init_genotypes(keys.ga, b), jnp.full((b,), INIT, jnp.int32),
+                         jnp.full((b, 2), -1, jnp.int32))
+        batch = self.batch(ga_only(b), keys, select, learner_state)
+        if self.learner is not None and (self.split.pg or self.split.actor):
+            learned = self.batch(self.split, keys, select, learner_state)
+            batch = jax.tree.map(lambda x, y: jnp.where(learner_ready, x, y), learned, batch)
+        return jax.tree.map(lambda x, y: jnp.where(first, x, y), init, batch)
 
-    def ask(self, key: jax.Array, parents: jax.Array, parent_ids: jax.Array, learner_state: LearnerState | None = None,
-            learner_ready: jax.Array | bool = True, new_actor: jax.Array | bool = True) -> Offspring:
-        """A batch from `num_parents` elites drawn uniformly (`parents` [P, G], their ids [P]) and the learner."""
-        s, b = self.split, self.batch_size
-        k_ga, k_pg = jax.random.split(key)
-        ga = iso_line(k_ga, parents[:b], parents[b:2 * b], self.iso_sigma, self.line_sigma)  # an all-GA batch
-        ga_parents = jnp.stack([parent_ids[:b], parent_ids[b:2 * b]], axis=1)
-        all_ga = Offspring(ga, jnp.full((b,), GA, jnp.int32), ga_parents)
-        if self.learner is None or not (s.pg or s.actor):
-            return all_ga
-        slots = s.pg + s.actor
-        pg = self.learner.pg_offspring(learner_state, parents[2 * b:], k_pg)  # [slots, G]: the actor's slot too
-        pg_parents = jnp.stack([parent_ids[2 * b:], jnp.full((slots,), -1, parent_ids.dtype)], axis=1)
-        learned = Offspring(pg, jnp.full((slots,), PG, jnp.int32), pg_parents)
-        if s.actor:
-            actor = Offspring(self.learner.actor_genotype(learner_state)[None], jnp.full((1,), ACTOR, jnp.int32),
-                              jnp.full((1, 2), -1, parent_ids.dtype))
-            last = jax.tree.map(lambda a, p: jnp.where(new_actor, a, p[-1:]), actor, learned)
-            learned = jax.tree.map(lambda x, y: jnp.concatenate([x[:-1], y]), learned, last)
-        split = jax.tree.map(lambda x, y: jnp.concatenate([x[:s.ga], y]), all_ga, learned)
-        return jax.tree.map(lambda x, y: jnp.where(learner_ready, x, y), split, all_ga)
+    def batch(self, split: Split, keys: GenerationKeys, select: Selector,
+              learner_state: LearnerState | None) -> Offspring:
+        """A batch of `split` from one selection of `split.parents` elites and the learner."""
+        genotypes, ids = select(split.parents)
+        ids = ids.astype(jnp.int32)
+        n_ga, none = split.ga, jnp.full((split.pg + split.actor,), -1, jnp.int32)
+        parts = [Offspring(iso_line(keys.ga, genotypes[:n_ga], genotypes[n_ga:2 * n_ga], self.iso_sigma,
+                                    self.line_sigma),
+                           jnp.full((n_ga,), GA, jnp.int32), jnp.stack([ids[:n_ga], ids[n_ga:2 * n_ga]], axis=1))]
+        if split.pg:
+            pg = self.learner.pg_offspring(learner_state, genotypes[2 * n_ga:], keys.pg)
+            parts.append(Offspring(pg, jnp.full((split.pg,), PG, jnp.int32),
+                                   jnp.stack([ids[2 * n_ga:], none[:split.pg]], axis=1)))
+        if split.actor:
+            parts.append(Offspring(self.learner.actor_genotype(learner_state)[None], jnp.full((1,), ACTOR, jnp.int32),
+                                   jnp.full((1, 2), -1, jnp.int32)))
+        return jax.tree.map(lambda *xs: jnp.concatenate(xs), *parts)

@@ -80,9 +80,3 @@ def batch_from_transitions(transitions) -> tuple[Batch, jax.Array]:
     batch = Batch(flat(obs[:, :-1]), flat(transitions.actions), flat(transitions.rewards), flat(obs[:, 1:]),
                   flat(transitions.terminations).astype(jnp.float32))
     return batch, flat(transitions.valid)
-
-
-def batch_from_rows(rows) -> tuple[Batch, jax.Array]:
-    """Rows and validity mask from a streaming evaluator's flat rows (`evaluators.stream_pool.StreamRows`:
-    obs, actions, rewards, next_obs, terminations and valid, [R] rows each, padding where not valid)."""
-    return Batch(rows.obs, rows.actions, rows.rewards, rows.next_obs, rows.terminations), rows.valid

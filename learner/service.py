@@ -15,11 +15,10 @@ import numpy as np
 
 from learner import actors, transfers
 from learner.gac import Learner, LearnerConfig, LearnerState
-from learner.replay import batch_from_rows
 
 
 class LearnerService:
-    """`add_episodes(transitions)` / `add_rows(rows)`, `train()`, `vary(parents, key)`, `actor()`, `state()` /
+    """`add_episodes(transitions)`, `train()`, `vary(parents, key)`, `actor()`, `state()` /
     `restore(state)`, and `compile(num_parents)` ahead of the first generation."""
 
     def __init__(self, config: LearnerConfig, obs_size: int, action_size: int, seed: int = 0):
@@ -31,11 +30,6 @@ class LearnerService:
         """Add the fixed rollout's `Transitions` ([B, T] steps of whole episodes), objects or Ray object
         references; returns the valid rows added."""
         return self._add(transitions, self.learner.add_episodes)
-
-    def add_rows(self, rows: list[Any]) -> int:
-        """Add the streaming evaluators' `StreamRows` (flat rows of episodes' steps, padding where not valid),
-        objects or Ray object references; returns the valid rows added."""
-        return self._add(rows, lambda state, part: self.learner.add(state, *batch_from_rows(part)))
 
     def _add(self, parts: list[Any], add) -> int:
         import ray
@@ -91,6 +85,10 @@ class LearnerService:
         import ray
 
         return os.getpid(), ray.get_runtime_context().get_node_id()
+
+    def device(self) -> str:
+        """The JAX device this learner computes on (`transfers.device_name`)."""
+        return transfers.device_name()
 
     def gpu_ids(self) -> list[int]:
         """The GPUs Ray gave this actor (its CUDA_VISIBLE_DEVICES)."""

@@ -53,6 +53,12 @@ def counts() -> dict[str, int]:
         return {**_counts, **{f"{k}_calls": v for k, v in _calls.items()}}
 
 
+def device_name() -> str:
+    """The JAX device this process computes on, with its backend: `gpu:0 (NVIDIA H100 80GB HBM3)`, `cpu:0 (cpu)`."""
+    device = jax.devices()[0]
+    return f"{jax.default_backend()}:{device.id} ({device.device_kind})"
+
+
 def program_counts(fn, *args) -> dict[str, int]:
     """What one call of `fn(*args)` evaluates, counted in its traced program: `ops`, the primitive operations
     (a GPU runs them as kernels, many fused; a proxy for its dispatches), and `predicate_reads`, the

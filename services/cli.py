@@ -103,7 +103,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "and max fitness)")
     p.add_argument("--json", action="store_true", help="print the result as JSON instead of tables")
 
-    p = _parser(sub, "profile", "where a run's time went: seconds per phase, idle services, staleness",
+    p = _parser(sub, "profile", "where a run's time went: seconds per phase, idle services",
                 "services.run.profile:command")
     p.add_argument("run_dir", metavar="RUN_DIR")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
@@ -142,7 +142,7 @@ def build_parser() -> argparse.ArgumentParser:
                 description="Serve a page that shows, as they change: the archive (a panel per pair of descriptor "
                 "dimensions, each cell coloured by its elite's fitness or origin; click one for its elite and the "
                 "command that plays it back), QD-score, coverage and max fitness against evaluations and wall-clock, "
-                "evaluations per second, the phases' seconds, staleness, each operator's variation utility and the "
+                "evaluations per second, the phases' seconds, each operator's variation utility and the "
                 "run's config. Nothing is fetched from the network.",
                 epilog="examples:\n  gacqd view runs/RUN_DIR\n  gacqd view --archive 127.0.0.1:50051 --token T\n"
                        "  ssh -L 8050:127.0.0.1:8050 head   # then, on the head: gacqd view /data/runs/RUN_DIR")

@@ -14,7 +14,7 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # backend optimization level 0 (test_run.py's runs: 325 s -> 250 s on a cold cache) and XLA:CPU's elemental
 # emitters instead of its fusion emitters (an ant rollout's compile 6.0 s -> 3.2 s, test_tasks.py cold 184 s ->
 # 136 s). Both compute the same operations, rounded differently at times (the observation tolerances of
-# test_streaming.py and test_rollout.py say where that shows). Set before JAX is imported; every process the
+# test_rollout.py say where that shows). Set before JAX is imported; every process the
 # tests start (Ray's included) inherits them.
 FAST_COMPILE = ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false")
 for flag in FAST_COMPILE:
@@ -30,8 +30,8 @@ settings.load_profile("derandomized")
 
 # The files that take longest on a fresh clone first, so that make test's two processes (`-n 2 --dist loadfile
 # --no-loadscope-reorder`, each taking the next file as it finishes one) end at about the same time.
-SLOWEST_FIRST = ("test_run.py", "test_cluster.py", "test_resume.py", "test_tasks.py", "test_async.py",
-                 "test_first_use.py", "test_streaming.py", "test_rollout.py", "test_learner.py", "test_pool.py")
+SLOWEST_FIRST = ("test_run.py", "test_cluster.py", "test_resume.py", "test_tasks.py", "test_device.py",
+                 "test_first_use.py", "test_rollout.py", "test_learner.py", "test_pool.py")
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:

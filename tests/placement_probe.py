@@ -16,7 +16,8 @@ from services.run.runtime import start_local_ray
 gpus, workers = float(sys.argv[1]), int(sys.argv[2])
 start_local_ray(num_cpus=workers + 2, num_gpus=gpus, log_to_driver=False)
 config = cfg.resolve("pga-me-td3", ["task.episode_length=10", "batch_size=8", "archive.cvt_cells=32",
-                                    f"evaluation.num_workers={workers}", "learner.replay_capacity=1000"])
+                                    f"evaluation.num_workers={workers}", "learner.replay_capacity=1000",
+                                    "pipeline=sync"])
 with tempfile.TemporaryDirectory() as folder:
     run = RunDirectory(folder)
     run.create(config)

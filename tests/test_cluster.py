@@ -120,13 +120,12 @@ class ArchiveServer:
             self.proc.wait(timeout=60)
 
 
-@pytest.mark.parametrize("pipeline", ["sync", "async"])
-def test_the_coordinator_a_node_the_learner_and_the_archive_server_lost_in_one_run(cluster, tmp_path, pipeline):
+def test_the_coordinator_a_node_the_learner_and_the_archive_server_lost_in_one_run(cluster, tmp_path):
     """One run on the cluster, an external archive service (token, on the head's address), four faults in turn:
 
     1. the driver killed with SIGKILL (its actors go with it): `gacqd resume --address` on the same cluster;
     2. worker node 2's raylet and workers killed by their ids: Ray restarts its evaluator on node 1, whose share
-       (sync) or unfinished episodes (async) run again;
+       runs again;
     3. the learner's process killed: Ray restarts it and the coordinator gives it the last checkpoint, saying
        how many critic steps were lost;
     4. the archive server killed and started again on its directory: the coordinator waits for it and retries
@@ -135,7 +134,7 @@ def test_the_coordinator_a_node_the_learner_and_the_archive_server_lost_in_one_r
     Evaluators land one on each worker node; every generation completes, none is counted twice, the archive
     holds one insert per generation at most, and each fault has its one log line."""
     run_dir, generations = str(tmp_path / "run"), 30
-    extra = [f"pipeline={pipeline}", "evaluation.slots=8", "evaluation.chunk_steps=5", "checkpoint.every=4"]
+    extra = ["pipeline=sync", "checkpoint.every=4"]
     server = ArchiveServer(cluster, tmp_path, _settings())
     services = ["--address", cluster.address, "--archive", server.address, "--token", server.token]
     rows = lambda: len(RunDirectory(run_dir).rows())  # noqa: E731
@@ -174,15 +173,10 @@ def test_the_coordinator_a_node_the_learner_and_the_archive_server_lost_in_one_r
     assert re.search(r"resuming \S+ at generation (4|8|12) ", output), output[-4000:]  # from a checkpoint, not afresh
     rows = _check_complete(run_dir, generations)
     node_1 = [n for n, i in nodes.items() if i == 1][0]
-    if pipeline == "sync":
-        lost = re.findall(r"evaluator worker (\d+) was lost \(pid (\d+) on node [0-9a-f]+\) and restarted by Ray "
-                          r"\(pid \d+ on node ([0-9a-f]+)\); its share of the batch was evaluated again", output)
-        assert [(int(w), int(pid)) for w, pid, _ in lost] == [(on_node_2[0], placed["workers"][on_node_2[0]][0])]
-        assert node_1.startswith(lost[0][2])  # restarted on the node left
-    else:
-        lost = re.findall(r"evaluator worker (\d+) was lost \(\w+\) and is restarted by Ray; its \d+ unfinished "
-                          r"episodes are submitted to it again", output)
-        assert [int(w) for w in lost] == on_node_2, output[-4000:]
+    lost = re.findall(r"evaluator worker (\d+) was lost \(pid (\d+) on node [0-9a-f]+\) and restarted by Ray "
+                      r"\(pid \d+ on node ([0-9a-f]+)\); its share of the batch was evaluated again", output)
+    assert [(int(w), int(pid)) for w, pid, _ in lost] == [(on_node_2[0], placed["workers"][on_node_2[0]][0])]
+    assert node_1.startswith(lost[0][2])  # restarted on the node left
 
     learner = re.findall(r"the learner was lost at generation (\d+) \(\w+\); Ray restarted it and it continues from "
                          r"the checkpoint of generation (\d+) with an empty replay buffer: (\d+) critic steps lost",

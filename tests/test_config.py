@@ -121,7 +121,7 @@ def test_toml_round_trip(name):
 def _other_value(key: str, value) -> tuple[str, object]:
     """A valid value of `key` other than `value`: the literal `--set` takes, and the value it means."""
     special = {"mode": "single-policy", "task.name": "hopper_uni", "archive.grid": "10x10",
-               "budget.time_limit": "90m", "learner.actor_critic.algorithm": "sac", "pipeline": "async",
+               "budget.time_limit": "90m", "learner.actor_critic.algorithm": "sac", "pipeline": "sync",
                "evaluation.placement": "pack", "task.start": "random",
                "learner.actor_critic.policy_activation": "tanh"}
     if key in special:
@@ -150,18 +150,14 @@ def test_every_key_can_be_set_to_another_value_alone():
 
 
 def test_pipeline_values_are_checked_by_name():
-    with pytest.raises(cfg.ConfigError, match=r"pipeline must be one of \['sync', 'tick', 'async'\]"):
-        cfg.override(cfg.RunConfig(), "pipeline", '"streaming"')
-    with pytest.raises(cfg.ConfigError, match="pipeline must be 'sync' for single-policy runs"):
-        cfg.resolve("td3", ["pipeline=async"])
+    with pytest.raises(cfg.ConfigError, match=r"pipeline must be one of \['auto', 'device', 'sync'\]"):
+        cfg.override(cfg.RunConfig(), "pipeline", '"tick"')
+    with pytest.raises(cfg.ConfigError, match="pipeline must be 'sync' or 'auto' for single-policy runs"):
+        cfg.resolve("td3", ["pipeline=device"])
     with pytest.raises(cfg.ConfigError, match=r"placement must be one of \['spread', 'pack'\]"):
         cfg.override(cfg.RunConfig(), "evaluation.placement", "strict_spread")
-    with pytest.raises(cfg.ConfigError, match="slots must be >= 1"):
-        cfg.override(cfg.RunConfig(), "evaluation.slots", "0")
-    with pytest.raises(cfg.ConfigError, match=r"evaluation.slots must be >= batch_size \(128\) with pipeline 'tick'"):
-        cfg.resolve("pga-me-td3", ["pipeline=tick", "evaluation.slots=64"])
-    with pytest.raises(cfg.ConfigError, match="slots_per_evaluation must be >= 0"):
-        cfg.override(cfg.RunConfig(), "evaluation.slots_per_evaluation", "-1")
+    with pytest.raises(cfg.ConfigError, match="num_workers must be >= 1"):
+        cfg.override(cfg.RunConfig(), "evaluation.num_workers", "0")
 
 
 def test_string_keys_take_a_bare_value():
@@ -183,7 +179,6 @@ def test_batch_split_and_placement():
     assert batch_split(cfg.load_preset("pga-me-td3")) == (64, 63, 1)  # QDax's PGA-ME split: ga, pg, actor
     assert batch_split(cfg.load_preset("map-elites")) == (128, 0, 0)
     assert batch_split(cfg.resolve("pga-me-td3", ["variation.p_pg=1"])) == (0, 127, 1)
-    assert batch_split(cfg.load_preset("pga-me-td3"), with_actor=False) == (64, 64, 0)
     assert placement(0, 4) == (0.0, 0.0)
     assert placement(1, 2) == (0.5, 0.25)  # one GPU shared: half the learner's, half the workers'
     assert placement(4, 3) == (1.0, 1.0)  # learner on GPU 0, a whole GPU per worker on the rest

@@ -19,6 +19,7 @@ from processes import gacqd, kill_tree, wait_for_rows
 from test_run import TINY, B
 
 from services.common import config as cfg
+from services.run.pipelines import resolve
 from services.run.run_dir import RunDirectory
 
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
@@ -66,18 +67,20 @@ def test_help_shows_defaults_and_examples_and_show_config_only_what_a_run_reads(
     assert "(default: 50051)" in shown("archive", "serve") and "(default: None)" not in run_help
     td3 = tomllib.loads(_run("run", "--preset", "pga-me-td3", "--show-config").stdout)
     assert "alpha_init" not in td3["learner"]["actor_critic"] and "single_policy" not in td3
-    assert td3["learner"]["actor_critic"]["policy_noise"] == 0.2 and "slots" not in td3["evaluation"]
+    assert td3["learner"]["actor_critic"]["policy_noise"] == 0.2 and "num_workers" not in td3.get("evaluation", {})
     sac = tomllib.loads(_run("run", "--preset", "pga-me-sac", "--show-config").stdout)
     assert "policy_noise" not in sac["learner"]["actor_critic"] and sac["learner"]["actor_critic"]["alpha_init"] == 1.0
-    assert cfg.from_dict(cfg.RunConfig, td3) == cfg.resolve("pga-me-td3")  # the same config back
+    assert td3["pipeline"] == "device"  # auto, resolved on this machine of no GPU (services.run.pipelines)
+    assert cfg.from_dict(cfg.RunConfig, td3) == resolve(cfg.resolve("pga-me-td3"))  # the same config back
 
 
 def test_a_set_key_the_run_never_reads_is_warned_of():
     crossq = _run("run", "--preset", "pga-me-crossq", "--set", "learner.actor_critic.tau=0.01", "--set",
-                  "learner.actor_critic.policy_noise=0.3", "--set", "evaluation.slots=64", "--show-config")
+                  "learner.actor_critic.policy_noise=0.3", "--set", "evaluation.num_workers=2", "--set",
+                  "pipeline=device", "--show-config")
     assert crossq.returncode == 0 and crossq.stderr == (
-        "gacqd run: warning: --set learner.actor_critic.tau, evaluation.slots: never read by a run of crossq in gac "
-        "mode on the sync pipeline\n")  # CrossQ has no target networks; sync has no slots; policy_noise is read
+        "gacqd run: warning: --set learner.actor_critic.tau, evaluation.num_workers: never read by a run of crossq in "
+        "gac mode on the device pipeline\n")  # no target networks; one process, no workers; policy_noise is read
     assert tomllib.loads(crossq.stdout)["learner"]["actor_critic"]["tau"] == 0.01  # kept, as given
     assert _run("run", "--set", "learner.actor_critic.tau=0.01", "--show-config").stderr == ""  # TD3 reads it
     assert cfg.ignored_keys(cfg.resolve("crossq"), ["variation.p_pg=0.1", "learner.pg_steps=3",

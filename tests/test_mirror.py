@@ -97,15 +97,23 @@ def test_absent_candidates_change_nothing():
     assert jax.device_get(mirror.ids).tolist() == [-1, -1, -1, 0]
 
 
-def test_selection_is_uniform_over_the_filled_cells():
+def test_selection_is_uniform_over_the_filled_cells_and_the_archives_at_the_same_draws():
     archive, mirror, cells = _both(Grid([10]))
     filled = [1, 4, 5, 9]
-    _, candidates = _candidates([1.0] * 4, [[(c + 0.5) / 10] for c in filled])
+    genotypes, candidates = _candidates([1.0] * 4, [[(c + 0.5) / 10] for c in filled])
+    archive.insert(genotypes, [1.0] * 4, [[(c + 0.5) / 10] for c in filled])
     mirror, _ = _insert(mirror, cells, candidates, 0)
-    drawn = np.asarray(jax.jit(mirrors.select, static_argnums=2)(mirror, jax.random.PRNGKey(0), 40_000))
+    uniforms = jax.random.uniform(jax.random.PRNGKey(0), (40_000,))
+    drawn = np.asarray(jax.jit(mirrors.select_at)(mirror, uniforms))
     assert set(drawn.tolist()) == set(filled)
     counts = np.bincount(drawn, minlength=10)[filled]
     assert np.all(np.abs(counts / 40_000 - 0.25) < 0.01), counts
+    # the same draws pick the same cells from the archive (the sync loop's Select) as from the mirror, the
+    # boundaries of each rank and the largest float32 below 1 included
+    edges = np.asarray([0.0, 0.25, np.nextafter(np.float32(0.25), np.float32(0)), 0.5, 0.75,
+                        np.nextafter(np.float32(1), np.float32(0))], np.float32)
+    for draws in (np.asarray(uniforms), edges):
+        np.testing.assert_array_equal(archive.select_at(draws), np.asarray(mirrors.select_at(mirror, draws)))
 
 
 def test_metrics_and_merge_and_rows():

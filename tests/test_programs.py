@@ -13,7 +13,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from evaluators.rollout import EvaluatorConfig, build_episode, build_evaluator, policy_keys
-from evaluators.streaming import StreamingEvaluator
 from learner import programs
 from learner.config import ActorCriticConfig, LearnerConfig
 from learner.gac import Learner
@@ -38,14 +37,10 @@ def traced_functions():
         jax.monitoring.unregister_event_duration_listener(listen)
 
 
-def episodes(genotypes, keys, streamed: bool = True):
-    """A rollout's (and a streaming evaluator's) results, built afresh (nothing kept in memory between calls)."""
-    evaluator = build_evaluator(CONFIG)
-    evaluation, transitions = jax.device_get(evaluator(genotypes, keys))
-    if not streamed:
-        return evaluation, transitions.obs
-    stream = StreamingEvaluator(evaluator.episode, 4, 5, CONFIG.start_key)
-    return evaluation, transitions.obs, stream.evaluate(genotypes, keys).evaluation
+def episodes(genotypes, keys):
+    """A rollout's results, built afresh (nothing kept in memory between calls)."""
+    evaluation, transitions = jax.device_get(build_evaluator(CONFIG)(genotypes, keys))
+    return evaluation, transitions.obs
 
 
 def test_an_episode_traced_once_is_loaded_after_and_gives_the_traced_bits(monkeypatch, tmp_path):
@@ -53,30 +48,30 @@ def test_an_episode_traced_once_is_loaded_after_and_gives_the_traced_bits(monkey
     genotypes = np.asarray(episode.policy.init_genotypes(jax.random.PRNGKey(0), 8))  # test_run.py's B and T
     keys = policy_keys(jax.random.PRNGKey(1), 8)
     monkeypatch.delenv(programs.PROGRAMS_ENV, raising=False)
-    plain = episodes(genotypes, keys, streamed=False)  # jax.jit as it is
+    plain = episodes(genotypes, keys)  # jax.jit as it is
 
     monkeypatch.setenv(programs.PROGRAMS_ENV, str(tmp_path))
     with traced_functions() as first:
         exported = episodes(genotypes, keys)
     files = sorted(os.listdir(tmp_path))
-    assert len(files) == 4 and first.count("flat") == 4  # the rollout, the slots', the run's start state, the chunk
+    assert len(files) == 1 and first.count("flat") == 1  # the rollout
     with traced_functions() as second:
         loaded = episodes(genotypes, keys)
     assert "flat" not in second and sorted(os.listdir(tmp_path)) == files  # none traced again, none written
     for got, want in zip(jax.tree.leaves(loaded), jax.tree.leaves(exported)):
         np.testing.assert_array_equal(got, want)  # the same program, traced or loaded
-    for got, want in zip(jax.tree.leaves(loaded[:2]), jax.tree.leaves(plain)):
+    for got, want in zip(jax.tree.leaves(loaded), jax.tree.leaves(plain)):
         np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-5)  # jax.jit's, compiled as another module
 
 
 def test_the_key_of_an_mjx_state_is_the_same_for_equal_states_of_other_objects():
     """MJX's node data print as addresses: two equal states (one unpickled from the other) key the same."""
-    slots = StreamingEvaluator(build_episode(CONFIG), 2, 4)._slots
-    tree = jax.tree.structure(slots)
+    data, obs = jax.eval_shape(build_episode(CONFIG).start_state, jax.ShapeDtypeStruct((2,), jnp.uint32))
+    tree = jax.tree.structure((data, obs))
     again = pickle.loads(pickle.dumps(tree))
     assert again == tree and repr(again) != repr(tree)
     assert programs._tree_key(again) == programs._tree_key(tree)
-    assert programs._tree_key(jax.tree.structure(slots._replace(t=None))) != programs._tree_key(tree)
+    assert programs._tree_key(jax.tree.structure((data, None))) != programs._tree_key(tree)
 
 
 def test_an_unreadable_program_is_traced_again_and_rewritten(monkeypatch, tmp_path, caplog):

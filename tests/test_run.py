@@ -36,7 +36,8 @@ B, T, GENERATIONS = 8, 10, 3
 TINY = [f"task.episode_length={T}", f"batch_size={B}", "archive.cvt_cells=32", "learner.num_loops=3",
         "learner.pg_steps=3", "learner.replay_capacity=5000", "learner.batch_size=32",
         "learner.actor_critic.critic_hidden=[32, 32]",
-        "single_policy.warmup_steps=5", f"budget.generations={GENERATIONS}", "budget.evaluations=0"]
+        "single_policy.warmup_steps=5", f"budget.generations={GENERATIONS}", "budget.evaluations=0",
+        "pipeline=sync"]  # the Ray path; the default on a machine of one device or none is tests/test_device.py's
 # QDax's per-step reward offsets (its `reward_offset` of each task), written out here as the reference
 QD_OFFSET_PER_STEP = {"ant_uni": 3.24, "halfcheetah_uni": 9.231, "humanoid_uni": 0.0, "walker2d_uni": 1.413,
                       "hopper_uni": 0.9}
@@ -250,7 +251,6 @@ def test_profile_adds_up_the_phases_of_the_metrics_rows(runs, capsys, preset, tm
     assert phases[busy]["median_per_generation"] == pytest.approx(np.median([r[f"time_{busy}"] for r in rows]))
     assert sum(p["seconds"] for p in phases.values()) == pytest.approx(total)
     assert result["idle_share"]["evaluators"] == pytest.approx(1 - phases["evaluate"]["share"])
-    assert result["staleness"] == {"archive": {"p50": 0.0, "max": 0.0}, "learner": {"p50": 0.0, "max": 0.0}}
     assert main(["profile", summary["run_dir"]]) == 0
     assert f"sync: {GENERATIONS} generations, {GENERATIONS * B} evaluations" in capsys.readouterr().out
     assert main(["profile", str(tmp_path)]) == 2 and "not a run directory" in capsys.readouterr().err

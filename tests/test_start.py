@@ -226,8 +226,7 @@ def test_a_runs_driver_never_loads_mujoco():
     """What the driver of a Ray run imports (the loops, the pools' driver halves, the learner's actor class)
     loads JAX and Flax but not MuJoCo or MJX: those load in the evaluator processes only (the pools built a
     rollout in the driver, loading the model, and the loops imported `evaluators.rollout` for its types)."""
-    probe = ("import sys; import services.run.sync_loop, services.run.async_loop, evaluators.pool, "
-             "evaluators.stream_pool, learner.service; "
+    probe = ("import sys; import services.run.sync_loop, evaluators.pool, learner.service; "
              "print(sorted(m for m in ('mujoco', 'mujoco.mjx', 'evaluators.rollout', 'evaluators.tasks') "
              "if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", probe], check=True, capture_output=True, text=True, timeout=120)

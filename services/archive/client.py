@@ -178,12 +178,15 @@ class ArchiveClient:
         while len(self._genotypes) > limit:
             self._genotypes.popitem(last=False)
 
-    def select(self, n: int, seed: int | None = None, genotypes: bool = True) -> dict:
-        """n elites chosen uniformly among the filled cells (seedable): cells, ids, fitness, descriptors,
-        metadata and, with `genotypes`, a [n, G] array (fetched only for elites not held here)."""
+    def select(self, n: int, seed: int | None = None, genotypes: bool = True, uniforms=None) -> dict:
+        """n elites chosen uniformly among the filled cells (seedable, or at the caller's `uniforms`: [n]
+        float32 draws in [0, 1), `archive_store.archive.cells_at`): cells, ids, fitness, descriptors, metadata
+        and, with `genotypes`, a [n, G] array (fetched only for elites not held here)."""
         request = {"n": int(n), "genotypes": genotypes}
         if seed is not None:
             request["seed"] = int(seed)
+        if uniforms is not None:
+            request["uniforms"] = np.asarray(uniforms, np.float32)
         if genotypes:
             request["known_ids"] = np.fromiter(self._genotypes, np.int64, len(self._genotypes))
         reply = self._call("Select", request)

@@ -186,13 +186,19 @@ class ArchiveService:
         archive = self.store.archive
         n = req.int("n", low=1, high=MAX_SELECT)
         seed = req.int("seed", default=-1, low=0, high=2**63 - 1)  # left out: a fresh random choice
+        uniforms = req.array("uniforms", "float32", [n], required=False, finite=True)
         with_genotypes = req.bool("genotypes", False)
         known = req.array("known_ids", "int64", [None], required=False)
         req.done()
+        if uniforms is not None:
+            if seed >= 0:
+                raise WireError("uniforms", "give either seed or uniforms, not both")
+            if np.any((uniforms < 0) | (uniforms >= 1)):
+                raise WireError("uniforms", "must be in [0, 1)")
         self._check_size("n", n, with_genotypes)
         rng = np.random.default_rng(seed) if seed >= 0 else self._rng
         with self.store.lock:
-            cells = archive.select(n, rng)
+            cells = archive.select(n, rng) if uniforms is None else archive.select_at(uniforms)
             out = archive.rows(cells)
             if with_genotypes:
                 need = np.flatnonzero(~np.isin(out["ids"], known)) if known is not None else np.arange(n)

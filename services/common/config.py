@@ -68,7 +68,7 @@ class ArchiveConfig:
     cvt_cells: int = 1024  # a CVT of this many cells over the descriptor space ...
     grid: str = ""  # ... unless a grid is given, e.g. "32x32" (or "10" for 10 per dimension)
     cvt_seed: int = 0
-    # tick, with a remote archive (`--archive`, which other runs may write): read it back into the device mirror
+    # device, with a remote archive (`--archive`, which other runs may write): read it back into the device mirror
     # this often (0: never)
     refresh_seconds: float = 60.0
 
@@ -97,23 +97,10 @@ class EvaluationConfig:
     stochastic: bool = True  # Gaussian-head (SAC, DroQ) policies sample actions, as in the paper
     gpus_per_worker: float = -1.0  # -1: placed automatically (see services.run.processes.placement)
     placement: Literal["spread", "pack"] = "spread"  # evaluator workers over a cluster's nodes
-    # the streaming pipelines' episode slots (async: evaluators.streaming; tick: evaluators.tick):
-    slots: int = 1024  # N: episode slots (async: per worker), advanced together
-    chunk_steps: int = 25  # C: steps per compiled call; a freed slot takes the next queued episode at once
-    chunks_per_poll: int = 2  # async: chunks a worker runs per call, dispatched before the first one is read
-    # async: offspring in flight beyond one batch per elite of the archive (services.run.async_loop)
-    in_flight_per_elite: float = 1.0
-    # tick: the live slots are clamp(slots_per_evaluation x evaluations done, B, N) (evaluators.tick)
-    slots_per_evaluation: float = 0.05
-    report_elites: int = 64  # tick: genotypes of added elites a tick hands the host at most (the rest: the next)
 
     def __post_init__(self) -> None:
-        for name in ("num_workers", "slots", "chunk_steps", "chunks_per_poll", "report_elites"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("in_flight_per_elite", "slots_per_evaluation"):
-            if not getattr(self, name) >= 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.num_workers < 1:
+            raise ValueError(f"num_workers must be >= 1, got {self.num_workers}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -155,9 +142,9 @@ class RunConfig:
     mode: Literal["gac", "single-policy"] = "gac"
     seed: int = 0
     batch_size: int = 128  # B: offspring per generation (single-policy: parallel environments)
-    # sync: the paper's order; tick: the device-resident streaming tick, one process on one device; async:
-    # streaming evaluator processes beside a training learner process
-    pipeline: Literal["sync", "tick", "async"] = "sync"
+    # device: each generation one program on this process's one device; sync: the paper's order over Ray's
+    # evaluator and learner processes; auto: device unless the run has a Ray cluster (--address) or several GPUs
+    pipeline: Literal["auto", "device", "sync"] = "auto"
     task: TaskConfig = TaskConfig()
     archive: ArchiveConfig = ArchiveConfig()
     variation: VariationConfig = VariationConfig()
@@ -174,12 +161,9 @@ class RunConfig:
             raise ValueError("batch_size must be >= 2 with a learner (one slot is the greedy actor)")
         if self.mode == "single-policy":
             self.single_policy.loops_per_env_step(self.batch_size)  # the update ratio fits B environments
-            if self.pipeline != "sync":
-                raise ValueError(f"pipeline must be 'sync' for single-policy runs ({self.pipeline} is for the GAC "
+            if self.pipeline == "device":
+                raise ValueError("pipeline must be 'sync' or 'auto' for single-policy runs (device is for the GAC "
                                  "loop)")
-        if self.pipeline == "tick" and self.evaluation.slots < self.batch_size:
-            raise ValueError(f"evaluation.slots must be >= batch_size ({self.batch_size}) with pipeline 'tick', "
-                             f"got {self.evaluation.slots}")
 
     @property
     def needs_learner(self) -> bool:
@@ -366,15 +350,9 @@ def unused_keys(config: RunConfig) -> frozenset[str]:
         unused.add("single_policy")
         if not config.needs_learner:
             unused.add("learner")
-    streaming = {"evaluation.slots", "evaluation.chunk_steps"}
-    only = {"async": {"evaluation.chunks_per_poll", "evaluation.in_flight_per_elite"},
-            "tick": {"evaluation.slots_per_evaluation", "evaluation.report_elites"}}
-    unused |= {key for pipeline, keys in only.items() if pipeline != config.pipeline for key in keys}
-    if config.pipeline == "sync":
-        unused |= streaming
-    if config.pipeline == "tick":  # one process on one device
+    if config.pipeline == "device" and config.mode == "gac":  # one process on one device
         unused |= {"evaluation.num_workers", "evaluation.gpus_per_worker", "evaluation.placement"}
-    else:
+    elif config.pipeline == "sync" or config.mode == "single-policy":
         unused.add("archive.refresh_seconds")
     if config.policy_spec.head != "gaussian":
         unused.add("evaluation.stochastic")

@@ -33,7 +33,9 @@ def run(args: argparse.Namespace) -> int:
         for name in cfg.preset_names():
             print(f"{name:24s} {cfg.load_preset(name).description}")
         return 0
-    config = cfg.resolve(args.preset, config_overrides(args), task=args.task)
+    from services.run.pipelines import resolve
+
+    config = resolve(cfg.resolve(args.preset, config_overrides(args), task=args.task), args.address)
     ignored = cfg.ignored_keys(config, args.set)
     if ignored:
         _log(f"gacqd run: warning: --set {', '.join(ignored)}: never read by a run of {cfg.reader(config)}")

@@ -24,14 +24,7 @@ ENV_STEPS, ENV_STEPS_PER_S, LEARNER_STEPS_PER_S = "env_steps", "env_steps_per_s"
 CRITIC_LOSS, ACTOR_LOSS, ALPHA, REPLAY_SIZE = "critic_loss", "actor_loss", "alpha", "replay_size"
 LEARNER = (CRITIC_LOSS, ACTOR_LOSS, ALPHA, REPLAY_SIZE)
 TRAIN_RETURN = "train_return"  # single-policy: the mean return of the training episodes
-# async: staleness of the inserted offspring (generations), the services' use, the learner's losses
-STALENESS_P50, STALENESS_MAX = "staleness_p50", "staleness_max"
-STALENESS_ARCHIVE, STALENESS_LEARNER = "staleness_archive", "staleness_learner"  # counts per value (JSON only)
-SLOT_OCCUPANCY, LEARNER_BUSY, LEARNER_STEPS_LOST = "slot_occupancy", "learner_busy", "learner_steps_lost"
-# tick: the mean staleness (generations), the live slots at the end of the generation, the ticks read and the
-# bytes they brought to the host
-STALENESS_MEAN, LIVE_SLOTS, TICKS, BYTES_TO_HOST = "staleness_mean", "live_slots", "ticks", "bytes_to_host"
-
+LEARNER_STEPS_LOST = "learner_steps_lost"  # sync: critic steps a lost learner process took with it
 
 def phase(name: str) -> str:
     """The column of a phase's seconds: `time_select`, ..."""
@@ -50,8 +43,7 @@ def added(origin: str) -> str:
 
 COLUMNS = (GENERATION, EVALUATIONS, TIME, *ARCHIVE, *map(offspring, ORIGINS), *map(added, ORIGINS),
            *map(phase, PHASES), TIME_GENERATION, ENV_STEPS, ENV_STEPS_PER_S, LEARNER_STEPS_PER_S, *LEARNER,
-           TRAIN_RETURN, STALENESS_P50, STALENESS_MAX, SLOT_OCCUPANCY, LEARNER_BUSY, LEARNER_STEPS_LOST, STALENESS_MEAN,
-           LIVE_SLOTS, TICKS, BYTES_TO_HOST)
+           TRAIN_RETURN, LEARNER_STEPS_LOST)
 REQUIRED = (GENERATION, EVALUATIONS, TIME)  # numbers on every row
 NULLABLE = (QD_SCORE, COVERAGE, MAX_FITNESS, MEAN_FITNESS)  # numbers, or null while the archive is empty
 

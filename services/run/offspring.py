@@ -1,10 +1,11 @@
-"""What both GAC loops do with a batch of offspring: make it (select, vary) and insert it with its origins.
+"""What the sync loop does with a batch of offspring: make it (select, vary) and insert it with its origins.
 
     make      batch 0: B random policies; after it, 2 n_ga + n_pg parents selected from the archive (uniform
-              over filled cells), then the emitters (`learner.emitters`): GA iso+line here (JAX, on the
-              driver's CPU), PG variation of n_pg parents and the greedy actor on the learner (its calls run
-              after those sent before them); all GA until the learner's replay holds a training batch
-              (`RunState.replay_ready`)
+              over filled cells, at the generation's `selection_uniforms`), then the emitters
+              (`learner.emitters`): GA iso+line here (JAX, on the driver's CPU), PG variation of n_pg parents
+              and the greedy actor on the learner (its calls run after those sent before them); all GA until
+              the learner's replay holds a training batch (`RunState.replay_ready`). The one-program
+              generation (`evaluators.generation`) makes the same batch from the same keys
     insert    the whole batch in one request (request id RUN:GENERATION), an origin per row (init, ga, pg,
               actor), so each addition counts for the operator that made it
 """
@@ -31,13 +32,14 @@ from services.run.state import RunState
 log = logging.getLogger("gacqd.run")
 
 
-def batch_split(config: RunConfig, with_actor: bool = True) -> Split:
+def batch_split(config: RunConfig) -> Split:
     """The emitters' split of one of `config`'s generations (after the first): `learner.emitters.batch_split`."""
     v = config.variation
-    return emitters.batch_split(config.batch_size, v.p_pg, v.actor_injection, with_actor)
+    return emitters.batch_split(config.batch_size, v.p_pg, v.actor_injection)
 
 
 _iso_line = jax.jit(emitters.iso_line)  # the GA emitter, on the driver's CPU
+_uniforms = jax.jit(emitters.selection_uniforms, static_argnums=1)
 
 
 class Offspring:
@@ -45,10 +47,6 @@ class Offspring:
 
     def __init__(self, groups: dict[str, Any], parent_ids: dict[str, np.ndarray]):
         self.groups, self.parent_ids = groups, parent_ids
-
-    @property
-    def pending(self) -> list[ray.ObjectRef]:
-        return [v for v in self.groups.values() if isinstance(v, ray.ObjectRef)]
 
     def wait(self) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
         """(genotypes by origin, [n, 2] parent ids by origin), in the batch's order: ga, pg, actor."""
@@ -65,31 +63,31 @@ def compile_random_policies(state: RunState, policy: PolicyNetwork) -> float:
     once, while the actors start (a resumed run has none to run); returns the seconds taken."""
     start = time.perf_counter()
     if state.generation == 0:
-        jax.block_until_ready(policy.init_genotypes(state.keys(0)[0], state.config.batch_size))
+        jax.block_until_ready(policy.init_genotypes(state.keys(0).ga, state.config.batch_size))
     return time.perf_counter() - start
 
 
-def make_offspring(state: RunState, policy: PolicyNetwork, learner, index: int, with_actor: bool = True) -> Offspring:
+def make_offspring(state: RunState, policy: PolicyNetwork, learner, index: int) -> Offspring:
     """Batch `index`'s B offspring, from the archive and learner as they are now (see the module docstring)."""
     c = state.config
-    k_init, k_vary, _ = state.keys(index)
+    keys = state.keys(index)
     if index == 0:
-        return Offspring({"init": np.asarray(policy.init_genotypes(k_init, c.batch_size))},
+        return Offspring({"init": np.asarray(policy.init_genotypes(keys.ga, c.batch_size))},
                          {"init": np.full((c.batch_size, 2), -1, np.int64)})
     # before the learner's replay holds a training batch (a fresh run's first generations, a resumed run or a
     # restarted learner without a replay checkpoint), PG variation would follow critics of zero rows
-    split = batch_split(c, with_actor) if learner is None or state.replay_ready else emitters.ga_only(c.batch_size)
+    split = batch_split(c) if learner is None or state.replay_ready else emitters.ga_only(c.batch_size)
     n_ga, n_pg = split.ga, split.pg
-    seed = int(state.rng(index).integers(2**62))
-    selected = state.archive.select(split.parents, seed=seed) if split.parents else None
+    uniforms = transfers.to_host(_uniforms(keys.select, split.parents)) if split.parents else None
+    selected = state.archive.select(split.parents, uniforms=uniforms) if split.parents else None
     groups, parent_ids = {}, {}
     if n_ga:
         x, y = selected["genotypes"][:n_ga], selected["genotypes"][n_ga:2 * n_ga]
         x, y = transfers.to_device((x, y))
-        groups["ga"] = transfers.to_host(_iso_line(k_init, x, y, c.variation.iso_sigma, c.variation.line_sigma))
+        groups["ga"] = transfers.to_host(_iso_line(keys.ga, x, y, c.variation.iso_sigma, c.variation.line_sigma))
         parent_ids["ga"] = np.stack([selected["ids"][:n_ga], selected["ids"][n_ga:2 * n_ga]], axis=1)
     if n_pg:
-        groups["pg"] = learner.vary.remote(selected["genotypes"][2 * n_ga:], np.asarray(k_vary))
+        groups["pg"] = learner.vary.remote(selected["genotypes"][2 * n_ga:], np.asarray(keys.pg))
         parent_ids["pg"] = np.stack([selected["ids"][2 * n_ga:], np.full(n_pg, -1)], axis=1)
     if split.actor:
         groups["actor"] = learner.actor.remote()

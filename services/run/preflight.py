@@ -24,7 +24,7 @@ def check(config: RunConfig, run: RunDirectory, resume: bool = False, address: s
     else None."""
     if pipeline_of(config).in_process and address:
         _refuse(f"pipeline {config.pipeline!r} runs in this process on its one device and uses no Ray cluster: "
-                "leave out --address, or choose pipeline=sync or async to spread a run over one")
+                "leave out --address, or choose pipeline=sync to spread a run over one")
     if resume:  # a RunDirectoryError where the folder is not a run (exit code 2 too)
         run.open()
         problem = resume_problem(run, config)

@@ -18,7 +18,7 @@ from services.run.run_dir import RunDirectory
 log = logging.getLogger("gacqd.run")
 # what the driver of a Ray run imports (JAX, Flax, the loops: seconds; MJX loads in the evaluators only), imported
 # while Ray and the actors start
-_DRIVER_MODULES = ("jax", "evaluators.pool", "evaluators.stream_pool", "learner.service", "services.run.state")
+_DRIVER_MODULES = ("jax", "evaluators.pool", "learner.service", "services.run.state")
 ARCHIVE_RECONNECT_S = 120.0  # how long a run waits for a remote archive service that stopped answering
 
 
@@ -100,15 +100,9 @@ class Services:
 
             task = TASKS[config.task.name]
             self.learner = start_learner(config.learner, task.obs_size, task.action_size, config.seed, learner_gpus)
-        if pipeline.streaming:
-            from evaluators.stream_pool import StreamingPool
+        from evaluators.pool import EvaluatorPool
 
-            self.pool = StreamingPool(evaluator, e.num_workers, e.slots, e.chunk_steps, worker_gpus,
-                                      placement=e.placement)
-        else:
-            from evaluators.pool import EvaluatorPool
-
-            self.pool = EvaluatorPool(evaluator, e.num_workers, worker_gpus, placement=e.placement)
+        self.pool = EvaluatorPool(evaluator, e.num_workers, worker_gpus, placement=e.placement)
         self._placement = (f"placement: learner {learner_gpus:.2f} GPU, {e.num_workers} evaluator workers x "
                            f"{worker_gpus:.2f} GPU (cluster: {cluster_gpus:.1f} GPUs, "
                            f"{sum(node['Alive'] for node in ray.nodes())} nodes)")
@@ -157,6 +151,19 @@ class Services:
 
             processes.append({"process": "learner", **ray.get(self.learner.transfers.remote())})
         return processes
+
+    def devices(self) -> dict[str, list[str]]:
+        """The JAX device each process of the run computed on (`learner.transfers.device_name`), by role."""
+        from learner import transfers
+
+        devices = {"driver": [transfers.device_name()]}
+        if self.pool is not None:
+            devices["evaluators"] = self.pool.worker_devices()
+        if self.learner is not None and hasattr(self.learner, "device"):
+            import ray
+
+            devices["learner"] = [ray.get(self.learner.device.remote())]
+        return devices
 
     def stop_actors(self) -> None:
         """Stop the evaluator pool, the learner and the Ray this run started (the archive stays open)."""

@@ -9,8 +9,8 @@
     archive.address      while the run runs: HOST:PORT of its embedded archive service (`gacqd view` follows it)
     checkpoints/         checkpoint.msgpack (counters, the last row, the learner's networks and optimizers) and
                          replay_buffer-G.msgpack (the learner's replay buffer at generation G, every `replay_every`)
-    ledger/              pipeline tick: every tick's report, journaled before the archive sees it
-                         (`services.run.tick_loop.Ledger`); the files a checkpoint covers are removed
+    ledger/              pipeline device: every generation's report, journaled before the archive sees it
+                         (`services.run.ledger.Ledger`); the files a checkpoint covers are removed
     tensorboard/         the metrics rows as TensorBoard scalars (`tensorboard --logdir RUN_DIR`)
     transfers.json       per session that ran to its budget: its evaluations and the bytes each process moved
                          (host to device, device to host, in from another process: `learner.transfers`)

@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING
 
 from services.common.config import RunConfig
 from services.run import metrics as M
-from services.run import preflight, tensorboard
+from services.run import pipelines, preflight, tensorboard
 from services.run.pipelines import loop_class, pipeline_of
 from services.run.progress import Progress, generation_cost
 from services.run.run_dir import RunDirectory
@@ -37,10 +37,10 @@ class Session:
     def __init__(self, config: RunConfig, run_dir: str, resume: bool = False, address: str | None = None,
                  archive: str | None = None, token: str | None = None, quiet: bool = False,
                  tls: bool | str | None = None):
-        self.config, self.resume, self.quiet = config, resume, quiet
+        self.config, self.resume, self.quiet = pipelines.resolve(config, address), resume, quiet
         self.address, self.archive, self.token, self.tls = address, archive, token, tls
         self.run = RunDirectory(run_dir)
-        preflight.check(config, self.run, resume, address, archive, token, tls)
+        preflight.check(self.config, self.run, resume, address, archive, token, tls)
 
     def execute(self) -> dict:
         """Run (or resume) to the budget; returns a summary with the paths of the results. A new run that
@@ -80,8 +80,8 @@ class Session:
                 state.on_generation = on_generation
                 loop = loop_cls(state, services.pool, services.learner)
                 with _sigterm_as_interrupt():
-                    compile_ahead(loop, config, services.learner is not None and not pipeline.trainer,
-                                  with_actors=not pipeline.in_process)
+                    compile_seconds = compile_ahead(loop, config, services.learner is not None and not pipeline.trainer,
+                                                    with_actors=not pipeline.in_process)
                     services.log_placement()
                     started = True
                     try:
@@ -95,6 +95,7 @@ class Session:
                               f"({state.evaluations:,} evaluations); continue with `gacqd resume {run.path}`")
                         raise
                 progress.close()
+                devices = services.devices()
                 with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="gacqd-plots") as drawing:
                     plots = drawing.submit(write_plots, run, config, services.archive)
                     services.stop_actors()  # meanwhile
@@ -110,7 +111,7 @@ class Session:
         last = run.rows()[-1]
         return {"run_dir": run.path, "stopped_by": reason, "generations": state.generation,
                 "evaluations": state.evaluations, **{k: last[k] for k in M.CURVES}, "metrics": run.metrics_csv,
-                "plots": plots}
+                "plots": plots, "pipeline": config.pipeline, "devices": devices, "compile_seconds": compile_seconds}
 
 
 def execute(config: RunConfig, run_dir: str, resume: bool = False, address: str | None = None,
@@ -120,19 +121,21 @@ def execute(config: RunConfig, run_dir: str, resume: bool = False, address: str 
     return Session(config, run_dir, resume, address, archive, token, quiet, tls).execute()
 
 
-def compile_ahead(loop: Loop, config: RunConfig, with_learner: bool, with_actors: bool) -> None:
+def compile_ahead(loop: Loop, config: RunConfig, with_learner: bool, with_actors: bool) -> float:
     """Compile a generation's programs before the first one, saying what compiles and where it is cached,
-    and what a generation will cost. `with_actors`: the time includes the Ray actors' start (the driver
-    compiles its own programs meanwhile)."""
+    and what a generation will cost; returns the seconds it took. `with_actors`: the time includes the Ray
+    actors' start (the driver compiles its own programs meanwhile)."""
     what = loop.describe(config) + (" and the learner's train() and vary()" if with_learner else "")
     cache = os.environ.get("JAX_COMPILATION_CACHE_DIR")
     log.info("compiling %s%s", what, f"; cached in {cache}, so later runs of these shapes load them in seconds"
              if cache else " (no persistent compilation cache)")
     start = time.perf_counter()
     parts = loop.compile()
-    log.info("compiled in %.1f s%s (%s)", time.perf_counter() - start, ", the actors' start included" * with_actors,
+    seconds = time.perf_counter() - start
+    log.info("compiled in %.1f s%s (%s)", seconds, ", the actors' start included" * with_actors,
              ", ".join(f"{name} {seconds:.1f} s" for name, seconds in parts.items()))
     log.info("each generation: %s", generation_cost(config))
+    return seconds
 
 
 @contextlib.contextmanager

@@ -38,7 +38,7 @@ class SinglePolicyLoop(SyncLoop):
         trained = ray.get(self.trainer.train.remote())
         actor = ray.get(self.trainer.actor.remote())[None]
         phases.lap("train")
-        result = self.pool.evaluate(actor, state.keys(g)[2])  # the greedy actor, measured
+        result = self.pool.evaluate(actor, state.keys(g).evaluation)  # the greedy actor, measured
         phases.lap("evaluate")
         columns = insert_offspring(state, g, {"actor": actor}, {"actor": np.full((1, 2), -1, np.int64)},
                                    result.evaluation, result.keys, result.slots)

@@ -16,9 +16,9 @@ from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
-import numpy as np
 import ray
 
+from learner.emitters import GenerationKeys, generation_keys
 from learner.replay import Batch, ReplayState
 from services.archive.client import ArchiveClient
 from services.common.config import RunConfig
@@ -65,12 +65,10 @@ class RunState:
 
     # ---- randomness: a pure function of (seed, generation) ---------------------------------------
 
-    def keys(self, generation: int) -> tuple[jax.Array, jax.Array, jax.Array]:
-        """(random policies / GA, PG variation, evaluation) keys of a generation."""
-        return tuple(jax.random.split(jax.random.fold_in(self._base_key, generation), 3))
-
-    def rng(self, generation: int) -> np.random.Generator:
-        return np.random.default_rng([self.config.seed, generation])
+    def keys(self, generation: int) -> GenerationKeys:
+        """A generation's keys (`learner.emitters.generation_keys`: random policies / GA, PG, evaluation,
+        selection), the same in every loop."""
+        return generation_keys(self._base_key, generation)
 
     # ---- the learner's replay ---------------------------------------------------------------------
 
@@ -93,17 +91,17 @@ class RunState:
     # ---- a generation's row -----------------------------------------------------------------------
 
     def close_generation(self, columns: dict, seconds: float, phases: dict[str, float], busy_phase: str = "evaluate",
-                         checkpoint: bool = True, evaluations: int | None = None) -> dict:
-        """Count generation `generation` (B evaluations, or `evaluations`) done after `seconds` of wall-clock and
-        write its metrics row: the loop's `columns`, the phases' seconds, the counters, the archive's metrics
-        and the env steps' rate (over `busy_phase`). With `checkpoint`, a checkpoint follows every
-        `checkpoint.every` generations (its seconds are the row's `time_checkpoint`); a loop that checkpoints
-        on its own passes False."""
+                         checkpoint: bool = True, archive: dict | None = None) -> dict:
+        """Count generation `generation` (B evaluations) done after `seconds` of wall-clock and write its metrics
+        row: the loop's `columns`, the phases' seconds, the counters, the archive's metrics (asked of the
+        service, or `archive`: a device mirror's) and the env steps' rate (over `busy_phase`). With
+        `checkpoint`, a checkpoint follows every `checkpoint.every` generations (its seconds are the row's
+        `time_checkpoint`); a loop that checkpoints on its own passes False."""
         g = self.generation
         self.generation += 1
-        self.evaluations += self.config.batch_size if evaluations is None else int(evaluations)
+        self.evaluations += self.config.batch_size
         self.elapsed += seconds
-        archive = self.archive.metrics()
+        archive = self.archive.metrics() if archive is None else archive
         row = {**columns, M.GENERATION: g, M.EVALUATIONS: self.evaluations,
                **{k: archive[k] for k in M.ARCHIVE}, **{M.phase(p): s for p, s in phases.items()},
                M.TIME_GENERATION: seconds, M.TIME: self.elapsed}
@@ -122,11 +120,12 @@ class RunState:
 
     # ---- checkpoints -------------------------------------------------------------------------------
 
-    def checkpoint_due(self) -> bool:
-        """Whether the generation just closed is one to checkpoint: every `checkpoint.every` generations, and
-        also once `checkpoint.every_seconds` have passed since the last checkpoint started."""
+    def checkpoint_due(self, generations: int | None = None) -> bool:
+        """Whether a checkpoint is due once `generations` (by default those closed) are done: every
+        `checkpoint.every` generations, and also once `checkpoint.every_seconds` have passed since the last
+        checkpoint started."""
         c = self.config.checkpoint
-        return self.generation % c.every == 0 or (
+        return (self.generation if generations is None else generations) % c.every == 0 or (
             c.every_seconds > 0 and time.monotonic() - self._last_checkpoint >= c.every_seconds)
 
     def checkpoint(self) -> None:

@@ -84,7 +84,7 @@ class SyncLoop:
             lost += state.learner_lost(err).steps_lost
             groups, parent_ids = make_offspring(state, self.policy, self.learner, g).wait()  # the same parents
         phases.lap("vary")
-        result = self.pool.evaluate(np.concatenate(list(groups.values())).astype(np.float32), state.keys(g)[2])
+        result = self.pool.evaluate(np.concatenate(list(groups.values())).astype(np.float32), state.keys(g).evaluation)
         phases.lap("evaluate")
         columns = insert_offspring(state, g, groups, parent_ids, result.evaluation, result.keys, result.slots)
         phases.lap("insert")

@@ -138,7 +138,7 @@ function setElites(columns) {  // an elite only ever gives way to a fitter one: 
   });
 }
 
-// ---- the run: curves, rates, phases, staleness, utility, the last row ----------------------------
+// ---- the run: curves, rates, phases, utility, the last row ----------------------------
 
 function line(x, y, name, extra = {}) { return { type: "scatter", mode: "lines", x, y, name, ...extra }; }
 
@@ -165,10 +165,6 @@ function drawRun() {
     Plotly.react("phases", view.names.phases.filter((p) => rows.some((r) => r["time_" + p])).map((p) =>
       ({ type: "bar", name: p, x: g, y: rows.map((r) => r["time_" + p] || 0) })),
       { barmode: "stack", ...titled("seconds per phase, per generation") }, CONFIG);
-    const stale = rows.some((r) => r.staleness_p50 !== undefined);
-    $("staleness").style.display = stale ? "" : "none";
-    if (stale) Plotly.react("staleness", [line(g, rows.map((r) => r.staleness_p50), "p50"), line(g, rows.map((r) => r.staleness_max), "max")],
-      titled("offspring staleness (generations)"), CONFIG);
     drawUtility(rows, g);
     drawLastRow(rows[rows.length - 1]);
   } else if (view.series.length) {  // an archive service alone: its metrics as its stream reported them

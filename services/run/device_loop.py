@@ -1,0 +1,315 @@
+"""The `device` pipeline: each generation one program on this process's one device (`evaluators.generation`),
+no Ray, nothing through an object store.
+
+    dispatch  generation g + 1, its state donated, before generation g's report is read: the device never waits
+              for the host
+    read      g's report, the one read of a generation (under `jax.transfer_guard("disallow")`): its offspring's
+              results, kilobytes, and the genotypes of the elites its mirror took
+    ledger    the report appended (fsync) to the run's ledger (`RUN_DIR/ledger/`) before the archive sees it
+    archive   its added elites posted to the archive service, the durable store of record, from a thread:
+              one insert per generation, request id RUN:GENERATION, so a resend is applied once
+    row       the generation's metrics row (the mirror's metrics); a checkpoint every `checkpoint.every`
+              generations (counters, the learner's state copied on the device before the next generation took
+              it, the ledger's position), written on that thread after the posts before it
+
+Resume (also after kill -9): the checkpoint's counters and learner state, then every ledger record after it
+posted again (a landed one is answered as a duplicate) and its row written, then the mirror read back from the
+archive. A generation dispatched but not read at the stop is run again, never counted twice. A run whose archive
+other runs write too (`--archive`) reads it back into the mirror every `archive.refresh_seconds`.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import functools
+import logging
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from archive_store import mirror as mirrors
+from archive_store.archive import ORIGINS, Status
+from archive_store.tessellation import Tessellation
+from evaluators.evaluation import EvaluatorConfig
+from evaluators.generation import GenerationSpec, generation, initial_state, merge_mirror
+from evaluators.rollout import build_episode
+from learner import transfers
+from learner.emitters import Emitters
+from learner.gac import Learner
+from services.run import faults
+from services.run import metrics as M
+from services.run.budget import budget_reached
+from services.run.ledger import Ledger
+from services.run.offspring import batch_split
+from services.run.state import RunState, saved_learner_state
+
+log = logging.getLogger("gacqd.run")
+_ELITE_FIELDS = ("fitness", "descriptors", "origin", "parents", "eval_key", "cell", "ids")
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _head(array: jax.Array, n: int) -> jax.Array:
+    """The first `n` rows of `array` (a program per n: the host asks for powers of two)."""
+    return array[:n]
+
+
+class DeviceLoop:
+    """The `device` pipeline over the archive service (`state.archive`); it builds its own episode, learner
+    and program (module docstring)."""
+
+    def __init__(self, state: RunState, pool=None, learner=None):
+        self.state, config = state, state.config
+        evaluator = EvaluatorConfig(config.task.name, config.task.episode_length, config.policy_spec,
+                                    stochastic=config.stochastic_evaluation, start_key=config.start_key)
+        episode = build_episode(evaluator)
+        self.learner = (Learner(config.learner, episode.policy.obs_size, episode.policy.action_size)
+                        if config.needs_learner else None)
+        v = config.variation
+        emitters = Emitters(episode.policy, batch_split(config), v.iso_sigma, v.line_sigma, self.learner)
+        info = state.archive.info()
+        cells = mirrors.DeviceCells.of(Tessellation.from_dict(info["tessellation"]))
+        self.spec = GenerationSpec(episode, emitters, cells, float(info["qd_offset"]),
+                                   config.learner.num_loops if self.learner else 0, start_key=evaluator.start_key)
+        self.ledger = Ledger(state.run.ledger)
+        self.ledger_seq = state.loop_state.get("ledger_seq", 0)
+        state.checkpoint_extra = lambda: {"ledger_seq": self.ledger_seq}
+        state.learner_part = self._learner_part if self.learner is not None else None
+        self.device = None  # the GenerationState
+        self.snapshot = None  # the learner's state copied for the checkpoint due at the next report
+        self.dispatched = state.generation
+        self.mismatches = 0
+        # the posts to the archive and the checkpoints' writes, in order, on one thread
+        self.writer = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="archive-posts")
+        self.writes: list[concurrent.futures.Future] = []
+        self._copy = jax.jit(lambda tree: jax.tree.map(jnp.copy, tree))
+        self._merge = jax.jit(merge_mirror, donate_argnums=0)
+        self.refreshed = time.monotonic()
+        self._replay_ledger()
+
+    @staticmethod
+    def describe(config) -> str:
+        t = config.task
+        learner = (f", its learner's {config.learner.num_loops:,} loops and PG variation inside"
+                   if config.needs_learner else "")
+        return (f"the {t.name} generation as one program ({config.batch_size} policies x {t.episode_length} "
+                f"steps{learner})")
+
+    # ---- start: the ledger, the device state, the program --------------------------------------
+
+    def _replay_ledger(self) -> None:
+        """Post the records after the checkpoint again (a landed one is answered as a duplicate) and count them."""
+        records = self.ledger.records_after(self.ledger_seq)
+        if records:
+            log.info("the ledger holds %d generations after the checkpoint: posted to the archive again and counted",
+                     len(records))
+        for record in records:
+            self._post(record)
+            self.ledger_seq = record["seq"]
+            self._close(record, checkpoint=False)
+        self.dispatched = self.state.generation
+
+    def _initial_state(self):
+        """The archive's elites as the mirror, the learner's state of the checkpoint (or a fresh one)."""
+        c, archive = self.state.config, self.state.archive
+        info = archive.info()
+        rows = archive.query(top=info["num_cells"], genotypes=True)
+        transfers.count(transfers.TO_DEVICE, rows)
+        mirror = mirrors.from_rows(rows, info["num_cells"], info["genotype_size"], info["descriptor_size"])
+        learner_state = None
+        if self.learner is not None:
+            learner_state = self.learner.init(jax.random.PRNGKey(c.seed))
+            checkpoint, replay_buffer = self.state.restored
+            if checkpoint is not None and "learner" in checkpoint:
+                saved = saved_learner_state(checkpoint, replay_buffer, learner_state)
+                if saved.replay is None:
+                    log.info("the checkpoint holds no replay buffer (checkpoint.replay_every): the learner's replay "
+                             "starts empty, and generations are GA-only until it holds a training batch again")
+                    saved = saved._replace(replay=learner_state.replay)
+                learner_state = transfers.to_device(saved)
+        return initial_state(self.spec, mirror, learner_state, self.state.generation, c.seed)
+
+    def compile(self) -> dict[str, float]:
+        """The device state, then the generation's program, compiled ahead (or loaded from the cache)."""
+        start = time.perf_counter()
+        self.device = self._initial_state()
+        jax.block_until_ready(self.device)
+        seconds = {"state": time.perf_counter() - start}
+        start = time.perf_counter()
+        self.program = jax.jit(functools.partial(generation, self.spec), donate_argnums=0).lower(self.device).compile()
+        seconds["generation"] = time.perf_counter() - start
+        return seconds
+
+    # ---- the loop ---------------------------------------------------------------------------------
+
+    def run(self) -> str:
+        """Generations until a budget is reached; returns what stopped the run. Ctrl-C (SIGTERM) takes the
+        generation already on its way before it stops, so the checkpoint that follows has it."""
+        pending = None
+        self.clock = time.perf_counter()
+        try:
+            with jax.transfer_guard("disallow"):
+                try:
+                    while self._may_dispatch():
+                        self._refresh_mirror()
+                        self.device, report = self.program(self.device)
+                        self.dispatched += 1
+                        due = self._snapshot_if_due()
+                        if pending is not None:
+                            self._take(*pending)
+                        pending = (report, *due)
+                finally:
+                    if pending is not None:
+                        self._take(*pending)
+        finally:
+            self._wait_writes(shutdown=True)
+            self.ledger.close()
+        if self.state.generation % self.state.config.checkpoint.every:
+            self.state.checkpoint()
+        return self.state.done() or "the budget"
+
+    def _may_dispatch(self) -> bool:
+        """Whether the generation after those dispatched stays within the budget (its time as of now)."""
+        return budget_reached(self.state.config, self.dispatched, self.dispatched * self.state.config.batch_size,
+                              self.state.elapsed) is None
+
+    def _snapshot_if_due(self) -> tuple[bool, object]:
+        """Whether a checkpoint is due once the generation just dispatched is read, and then a copy of the learner's
+        state after it (the next generation takes the state)."""
+        c = self.state.config.checkpoint
+        if not self.state.checkpoint_due(self.dispatched):
+            return False, None
+        if self.learner is None:
+            return True, None
+        with_buffer = c.replay_every > 0 and self.dispatched % c.replay_every == 0
+        learner_state = self.device.learner
+        return True, self._copy(learner_state if with_buffer else learner_state._replace(replay=None))
+
+    def _take(self, report, checkpoint: bool, snapshot) -> None:
+        """Read a generation's report (the blocking read), journal it, post its elites, write its row."""
+        start = time.perf_counter()
+        small = transfers.to_host(report._replace(genotypes=None))
+        added = int(small.num_added)
+        genotypes = (transfers.to_host(_head(report.genotypes, 1 << (added - 1).bit_length()))[:added] if added
+                     else np.zeros((0, self.spec.episode.policy.genotype_size), np.float32))
+        waited = time.perf_counter() - start
+        rows = small.added[:added]
+        record = {"generation": int(small.generation),
+                  "origin_counts": np.bincount(small.origin, minlength=len(ORIGINS)),
+                  "added_counts": np.bincount(small.origin[rows], minlength=len(ORIGINS)),
+                  "env_steps": int(np.sum(small.length)), "genotypes": genotypes,
+                  **{f: np.asarray(getattr(small, f))[rows] for f in _ELITE_FIELDS},
+                  "archive": {k: int(v) if k == M.NUM_ELITES else float(v)
+                              for k, v in small.archive._asdict().items()},
+                  "losses": {k: float(v) for k, v in small.losses.items()}, "replay_size": int(small.replay_size)}
+        self.ledger.append(record)
+        self.ledger_seq = self.ledger.seq
+        record["seq"] = self.ledger_seq
+        faults.point("ledger-appended", record["generation"])
+        self.writes.append(self.writer.submit(self._post, record))
+        now = time.perf_counter()
+        seconds, self.clock = now - self.clock, now
+        self._close(record, phases={"evaluate": waited, "insert": now - start - waited}, seconds=seconds)
+        if checkpoint:
+            self._checkpoint(snapshot)
+
+    def _post(self, record: dict) -> None:
+        """A generation's added elites to the archive service (a resend of a landed one is answered as before)."""
+        if not len(record["ids"]):
+            return
+        reply = self.state.archive.insert(
+            record["genotypes"], record["fitness"], record["descriptors"], record["origin"].astype(np.uint8),
+            request_id=f"{self.state.run_id}:{record['generation']}",
+            metadata={"generation": record["generation"], "parents": record["parents"].astype(np.int64),
+                      "eval_key": record["eval_key"]})
+        agree = (reply["status"] <= Status.IMPROVED) & (reply["cells"] == record["cell"])
+        if not np.all(agree):
+            self.mismatches += int(np.sum(~agree))
+            log.warning("the archive decided %d of %d elites of generation %d otherwise than the device mirror "
+                        "(another writer, or a CVT cell at float32's rounding): the mirror is read back from the "
+                        "archive at the next start or refresh", int(np.sum(~agree)), len(agree), record["generation"])
+
+    def _close(self, record: dict, checkpoint: bool = False, phases: dict | None = None, seconds: float = 0.0) -> None:
+        """The generation's metrics row."""
+        columns = {}
+        for code, origin in enumerate(ORIGINS):
+            if record["origin_counts"][code]:
+                columns[M.offspring(origin)] = int(record["origin_counts"][code])
+                columns[M.added(origin)] = int(record["added_counts"][code])
+        columns[M.ENV_STEPS] = record["env_steps"]
+        if self.learner is not None:
+            columns.update(M.learner_columns(record["losses"]))
+            columns[M.REPLAY_SIZE] = record["replay_size"]
+            self.state.replay_rows = record["replay_size"]
+        phases = {"evaluate": 0.0, "insert": 0.0, **(phases or {}), "checkpoint": 0.0}
+        self.state.close_generation(columns, seconds, phases, checkpoint=checkpoint, archive=record["archive"])
+
+    def _refresh_mirror(self) -> None:
+        """With an archive that other runs write too, read it back into the mirror (its fitter elites win)
+        every `archive.refresh_seconds`."""
+        every = self.state.config.archive.refresh_seconds
+        if not self.state.archive_shared or every <= 0 or time.monotonic() - self.refreshed < every:
+            return
+        self.refreshed = time.monotonic()
+        self._wait_writes()  # this run's own posts first
+        info = self.state.archive.info()
+        rows = self.state.archive.query(top=info["num_cells"], genotypes=True)
+        transfers.count(transfers.TO_DEVICE, rows)
+        other = mirrors.from_rows(rows, info["num_cells"], info["genotype_size"], info["descriptor_size"])
+        self.device = self._merge(self.device, other)
+
+    # ---- checkpoints ---------------------------------------------------------------------------------
+
+    def _learner_part(self, with_buffer: bool):
+        """The learner's state for a checkpoint: the copy made for it, or (a stop's checkpoint, nothing in flight)
+        a copy of the state now, read on the writer's thread."""
+        copy = self.snapshot
+        if copy is None:
+            state = self.device.learner if self.device is not None else None
+            if state is None:
+                return None
+            copy = self._copy(state if with_buffer else state._replace(replay=None))
+
+        def fetch() -> dict:
+            host = transfers.to_host(copy)
+            return {"state": host if with_buffer else host._replace(replay=None), "transitions_added": 0}
+
+        return fetch
+
+    def _checkpoint(self, snapshot) -> None:
+        start = time.perf_counter()
+        self.snapshot = snapshot
+        try:
+            checkpoint, learner_part = self.state.start_checkpoint()
+        finally:
+            self.snapshot = None
+        self.ledger.rotate()
+        seq = self.ledger_seq
+
+        def write() -> None:
+            self.state.write_checkpoint(checkpoint, learner_part)
+            self.ledger.drop_through(seq)
+
+        self._wait_writes(done_only=True)
+        self.writes.append(self.writer.submit(write))
+        self.state.elapsed += time.perf_counter() - start
+
+    def _wait_writes(self, done_only: bool = False, shutdown: bool = False) -> None:
+        """The posts and writes sent so far (or those done): one that failed fails the run here."""
+        if not done_only:
+            concurrent.futures.wait(self.writes)
+        for done in [w for w in self.writes if w.done()]:
+            done.result()
+        self.writes = [w for w in self.writes if not w.done()]
+        if shutdown:
+            self.writer.shutdown()
+
+    # ---- for tests and benchmarks -------------------------------------------------------------------
+
+    def mirror_rows(self) -> dict:
+        """The device mirror's elites, as host arrays by cell (filled cells only)."""
+        m = jax.device_get(self.device.mirror)
+        cells = np.flatnonzero(m.ids >= 0)
+        return {"cells": cells, **{f: np.asarray(getattr(m, f))[cells] for f in
+                                   ("genotypes", "fitness", "descriptors", "ids", "origin")}}
