@@ -92,7 +92,7 @@ job_one_program() {
   # shellcheck disable=SC2086
   python3 -m benchmarks.time_to_quality --tasks ant_uni --configs ${CONFIGS:-device:16384:150 sync:4096 qdax:4096} \
     --G 150 --batch-size 128 --seeds 0 --marks 30 60 120 --episode-length 1000 --require-backend gpu \
-    --deadline $(( $(left) - 200 )) --runs /tmp/one-program-runs --out "$OUT/one_program.json" \
+    --deadline $(( $(left) - 150 )) --runs /tmp/one-program-runs --out "$OUT/one_program.json" \
     --plot "$OUT/one_program.png"
 }
 

@@ -143,7 +143,8 @@ def run_qdax(s: dict, seed: int, seconds: float = float("inf")) -> list[dict]:
     emitter = PGAMEEmitter(
         PGAMEConfig(env_batch_size=B, batch_size=256, proportion_mutation_ga=0.5, critic_hidden_layer_size=(256, 256),
                     critic_learning_rate=3e-4, greedy_learning_rate=3e-4, policy_learning_rate=1e-3, noise_clip=0.5,
-                    policy_noise=0.2, discount=0.99, reward_scaling=1.0, replay_buffer_size=1_000_000,
+                    policy_noise=0.2, discount=0.99, reward_scaling=1.0,
+                    replay_buffer_size=max(1_000_000, B * T),  # QDax refuses a generation larger than its buffer
                     soft_tau_update=0.005, num_critic_training_steps=300, num_pg_training_steps=100,
                     policy_delay=2),
         policy_network=policy, env=env,

@@ -79,6 +79,7 @@ class DeviceLoop:
         self.device = None  # the GenerationState
         self.snapshot = None  # the learner's state copied for the checkpoint due at the next report
         self.dispatched = state.generation
+        self.dispatch_wait = 0.0  # seconds the last dispatch took (the device busy with the one before)
         self.mismatches = 0
         # the posts to the archive and the checkpoints' writes, in order, on one thread
         self.writer = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="archive-posts")
@@ -153,7 +154,9 @@ class DeviceLoop:
                 try:
                     while self._may_dispatch():
                         self._refresh_mirror()
+                        start = time.perf_counter()
                         self.device, report = self.program(self.device)
+                        self.dispatch_wait = time.perf_counter() - start  # a device still busy can hold the call
                         self.dispatched += 1
                         due = self._snapshot_if_due()
                         if pending is not None:
@@ -210,7 +213,10 @@ class DeviceLoop:
         self.writes.append(self.writer.submit(self._post, record))
         now = time.perf_counter()
         seconds, self.clock = now - self.clock, now
-        self._close(record, phases={"evaluate": waited, "insert": now - start - waited}, seconds=seconds)
+        # evaluate: the device's time the host waited for (the read, and a dispatch held by the generation before)
+        self._close(record, phases={"evaluate": waited + self.dispatch_wait, "insert": now - start - waited},
+                    seconds=seconds)
+        self.dispatch_wait = 0.0
         if checkpoint:
             self._checkpoint(snapshot)
 
