@@ -26,11 +26,12 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from archive_store.archive import ORIGINS
 from learner.gac import Learner, LearnerState
 from learner.networks import PolicyNetwork
 
-# The origins of offspring, as the archive names them (`archive_store.archive.ORIGINS`, by index)
-INIT, GA, PG, ACTOR = 0, 1, 2, 3
+# The origins of offspring: their codes in the archive's one table
+INIT, GA, PG, ACTOR = (ORIGINS.index(origin) for origin in ("init", "ga", "pg", "actor"))
 
 
 class Split(NamedTuple):
