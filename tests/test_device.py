@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import json
+import os
 import signal
 import subprocess
 import threading
@@ -16,7 +17,7 @@ import threading
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from processes import UNBUFFERED, gacqd, resume, run_then_kill
+from processes import UNBUFFERED, gacqd, resume, run_then_kill, wait_for_rows
 
 from archive_store.store import ArchiveStore
 from evaluators.generation import generation
@@ -154,17 +155,27 @@ def test_the_loop_reads_only_its_reports_under_the_transfer_guard(runs):
     assert driver["from_process"] == 0 and len(moved["processes"]) == 1  # one process: nothing between processes
 
 
-@pytest.mark.parametrize("kill", ["any-time", "ledger-appended"])
+@pytest.mark.parametrize("kill", ["any-time", "ledger-appended", "sigterm"])
 def test_every_offspring_is_inserted_once_across_kill_9_and_resume(tmp_path, kill):
     """Killed with SIGKILL once 5 rows are written, or (a fault-injection point) right after generation 4's
-    report reached the ledger and before its elites were posted; resumed; every generation once, and the
-    archive holds exactly the elites the rows count, each inserted once."""
+    report reached the ledger and before its elites were posted, or stopped by SIGTERM (a checkpoint first, of
+    the generation it names); resumed; every generation once, and the archive holds exactly the elites the rows
+    count, each inserted once."""
     run = RunDirectory(str(tmp_path / "killed"))
     generations = 12
     args = ["--preset", "pga-me-td3", "--generations", str(generations),
             *[a for s in SETTINGS + ["pipeline=device", "checkpoint.every=3"] for a in ("--set", s)]]
     if kill == "any-time":
         assert len(run_then_kill(run, args, rows=5)) >= 5
+    elif kill == "sigterm":
+        proc = subprocess.Popen(gacqd("run", *args, "--run-dir", run.path, "--quiet"), env=UNBUFFERED,
+                                start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        wait_for_rows(proc, run, 5)
+        os.killpg(proc.pid, signal.SIGTERM)
+        out, _ = proc.communicate(timeout=120)
+        saved = run.load_checkpoint()[0]["generation"]
+        assert proc.returncode == 130 and 5 <= saved < generations and len(run.rows()) == saved, out
+        assert f"interrupted: checkpoint of generation {saved} written ({saved * B} evaluations)" in out
     else:
         died = subprocess.run(gacqd("run", *args, "--run-dir", run.path, "--quiet"), capture_output=True, text=True,
                               env={**UNBUFFERED, KILL_AT_ENV: "ledger-appended:4"}, timeout=600)

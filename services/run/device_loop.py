@@ -21,8 +21,11 @@ other runs write too (`--archive`) reads it back into the mirror every `archive.
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import functools
 import logging
+import signal
+import threading
 import time
 
 import jax
@@ -47,6 +50,24 @@ from services.run.state import RunState, saved_learner_state
 
 log = logging.getLogger("gacqd.run")
 _ELITE_FIELDS = ("fitness", "descriptors", "origin", "parents", "eval_key", "cell", "ids")
+
+
+@contextlib.contextmanager
+def _interrupts_between_steps():
+    """SIGINT and SIGTERM noted while inside (the main thread's: elsewhere none arrive), then KeyboardInterrupt
+    raised on the way out; yields a function that says whether one came."""
+    if threading.current_thread() is not threading.main_thread():
+        yield lambda: False
+        return
+    got: list[int] = []
+    previous = {s: signal.signal(s, lambda signum, frame: got.append(signum)) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield lambda: bool(got)
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    if got:
+        raise KeyboardInterrupt
 
 
 @functools.partial(jax.jit, static_argnums=1)
@@ -145,23 +166,24 @@ class DeviceLoop:
     # ---- the loop ---------------------------------------------------------------------------------
 
     def run(self) -> str:
-        """Generations until a budget is reached; returns what stopped the run. Ctrl-C (SIGTERM) takes the
-        generation already on its way before it stops, so the checkpoint that follows has it."""
+        """Generations until a budget is reached; returns what stopped the run. Ctrl-C (SIGTERM) stops it between
+        two generations, once the one on its way is taken, so the checkpoint that follows has it (a dispatch or a
+        report half taken would leave the device state or the ledger ahead of the counters)."""
         pending = None
         self.clock = time.perf_counter()
         try:
-            with jax.transfer_guard("disallow"):
+            with _interrupts_between_steps() as interrupted, jax.transfer_guard("disallow"):
                 try:
-                    while self._may_dispatch():
+                    while self._may_dispatch() and not interrupted():
                         self._refresh_mirror()
                         start = time.perf_counter()
                         self.device, report = self.program(self.device)
                         self.dispatch_wait = time.perf_counter() - start  # a device still busy can hold the call
                         self.dispatched += 1
                         due = self._snapshot_if_due()
-                        if pending is not None:
-                            self._take(*pending)
-                        pending = (report, *due)
+                        taking, pending = pending, (report, *due)
+                        if taking is not None:
+                            self._take(*taking)
                 finally:
                     if pending is not None:
                         self._take(*pending)
