@@ -98,6 +98,8 @@ class DeviceLoop:
         state.checkpoint_extra = lambda: {"ledger_seq": self.ledger_seq}
         state.learner_part = self._learner_part if self.learner is not None else None
         self.device = None  # the GenerationState
+        self.program = None  # the generation, compiled
+        self.clock = 0.0  # when the last report was taken (perf_counter)
         self.snapshot = None  # the learner's state copied for the checkpoint due at the next report
         self.dispatched = state.generation
         self.dispatch_wait = 0.0  # seconds the last dispatch took (the device busy with the one before)
