@@ -2,7 +2,7 @@
 no Ray, nothing through an object store.
 
     dispatch  generation g + 1, its state donated, before generation g's report is read: the device never waits
-              for the host
+              for the host (on an accelerator; a CPU's backend would queue the read behind generation g + 1)
     read      g's report, the one read of a generation (under `jax.transfer_guard("disallow")`): its offspring's
               results, kilobytes, and the genotypes of the elites its mirror took
     ledger    the report appended (fsync) to the run's ledger (`RUN_DIR/ledger/`) before the archive sees it
@@ -70,12 +70,6 @@ def _interrupts_between_steps():
         raise KeyboardInterrupt
 
 
-@functools.partial(jax.jit, static_argnums=1)
-def _head(array: jax.Array, n: int) -> jax.Array:
-    """The first `n` rows of `array` (a program per n: the host asks for powers of two)."""
-    return array[:n]
-
-
 class DeviceLoop:
     """The `device` pipeline over the archive service (`state.archive`); it builds its own episode, learner
     and program (module docstring)."""
@@ -99,15 +93,19 @@ class DeviceLoop:
         state.learner_part = self._learner_part if self.learner is not None else None
         self.device = None  # the GenerationState
         self.program = None  # the generation, compiled
+        self.heads: dict = {}  # n -> the first n genotypes of a report, compiled
         self.clock = 0.0  # when the last report was taken (perf_counter)
         self.snapshot = None  # the learner's state copied for the checkpoint due at the next report
         self.dispatched = state.generation
         self.dispatch_wait = 0.0  # seconds the last dispatch took (the device busy with the one before)
+        # read a generation's report while the next runs: on an accelerator; a CPU's backend queues the read behind
+        # the next generation's run, so there the host reads each report before it dispatches the next
+        self.overlap = jax.default_backend() != "cpu"
         self.mismatches = 0
         # the posts to the archive and the checkpoints' writes, in order, on one thread
         self.writer = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="archive-posts")
         self.writes: list[concurrent.futures.Future] = []
-        self._copy = jax.jit(lambda tree: jax.tree.map(jnp.copy, tree))
+        self.copies: dict[bool, object] = {}  # with the replay or not -> a copy of the learner state, compiled
         self._merge = jax.jit(merge_mirror, donate_argnums=0)
         self.refreshed = time.monotonic()
         self._replay_ledger()
@@ -161,8 +159,19 @@ class DeviceLoop:
         jax.block_until_ready(self.device)
         seconds = {"state": time.perf_counter() - start}
         start = time.perf_counter()
-        self.program = jax.jit(functools.partial(generation, self.spec), donate_argnums=0).lower(self.device).compile()
+        step = functools.partial(generation, self.spec)
+        self.program = jax.jit(step, donate_argnums=0).lower(self.device).compile()
         seconds["generation"] = time.perf_counter() - start
+        # the first n rows of the report's genotypes, for n a power of two up to all of them: the host reads as many
+        # as were added, with no program compiled in the loop
+        shape = jax.eval_shape(step, self.device)[1].genotypes
+        sizes = sorted({min(1 << k, shape.shape[0]) for k in range(shape.shape[0].bit_length() + 1)})
+        self.heads = {n: jax.jit(lambda rows, n=n: rows[:n]).lower(shape).compile() for n in sizes}
+        if self.learner is not None:  # the checkpoints' copies of the learner state
+            state, copy = self.device.learner, jax.jit(lambda tree: jax.tree.map(jnp.copy, tree))
+            for with_buffer in {False, self.state.config.checkpoint.replay_every > 0}:
+                self.copies[with_buffer] = copy.lower(state if with_buffer else state._replace(replay=None)).compile()
+
         return seconds
 
     # ---- the loop ---------------------------------------------------------------------------------
@@ -185,6 +194,9 @@ class DeviceLoop:
                         due = self._snapshot_if_due()
                         taking, pending = pending, (report, *due)
                         if taking is not None:
+                            self._take(*taking)
+                        if not self.overlap:
+                            taking, pending = pending, None
                             self._take(*taking)
                 finally:
                     if pending is not None:
@@ -210,15 +222,15 @@ class DeviceLoop:
         if self.learner is None:
             return True, None
         with_buffer = c.replay_every > 0 and self.dispatched % c.replay_every == 0
-        learner_state = self.device.learner
-        return True, self._copy(learner_state if with_buffer else learner_state._replace(replay=None))
+        return True, self._copy_learner(with_buffer)
 
     def _take(self, report, checkpoint: bool, snapshot) -> None:
         """Read a generation's report (the blocking read), journal it, post its elites, write its row."""
         start = time.perf_counter()
         small = transfers.to_host(report._replace(genotypes=None))
         added = int(small.num_added)
-        genotypes = (transfers.to_host(_head(report.genotypes, 1 << (added - 1).bit_length()))[:added] if added
+        head = next((n for n in self.heads if n >= added), None) if added else None
+        genotypes = (transfers.to_host(self.heads[head](report.genotypes))[:added] if head
                      else np.zeros((0, self.spec.episode.policy.genotype_size), np.float32))
         waited = time.perf_counter() - start
         rows = small.added[:added]
@@ -296,16 +308,20 @@ class DeviceLoop:
         a copy of the state now, read on the writer's thread."""
         copy = self.snapshot
         if copy is None:
-            state = self.device.learner if self.device is not None else None
-            if state is None:
+            if with_buffer not in self.copies:  # stopped before the programs were compiled
                 return None
-            copy = self._copy(state if with_buffer else state._replace(replay=None))
+            copy = self._copy_learner(with_buffer)
 
         def fetch() -> dict:
             host = transfers.to_host(copy)
             return {"state": host if with_buffer else host._replace(replay=None), "transitions_added": 0}
 
         return fetch
+
+    def _copy_learner(self, with_buffer: bool):
+        """A copy on the device of the learner's state now (with its replay or not), for a checkpoint to read."""
+        state = self.device.learner
+        return self.copies[with_buffer](state if with_buffer else state._replace(replay=None))
 
     def _checkpoint(self, snapshot) -> None:
         start = time.perf_counter()
