@@ -50,12 +50,12 @@ def parse_config(spec: str) -> str:
 
 
 def pipeline_overrides(spec: str, batch_size: int, loops: int) -> list[str]:
-    """The config overrides of a configuration (`parse_config`'s): its pipeline and batch, and G: its LOOPS, else
-    scaled from `loops` per `batch_size` offspring to its own batch."""
+    """The config overrides of a configuration (`parse_config`'s): its pipeline and batch, and G: its LOOPS a
+    generation, else `loops` per `batch_size` evaluations (`learner.loops_batch`)."""
     pipeline, size, *fixed = spec.split(":")
-    batch = int(size)
-    per_generation = int(fixed[0]) if fixed else round(loops * batch / batch_size)
-    return [f"pipeline={pipeline}", f"batch_size={batch}", f"learner.num_loops={per_generation}"]
+    budget = [f"learner.num_loops={fixed[0]}", "learner.loops_batch=0"] if fixed else [
+        f"learner.num_loops={loops}", f"learner.loops_batch={batch_size}"]
+    return [f"pipeline={pipeline}", f"batch_size={size}", *budget]
 
 
 def run_config(args, task: str, spec: str, loops: int, seed: int):
@@ -108,7 +108,8 @@ def one(args, task: str, spec: str, loops: int, seed: int, root: str) -> dict:
     devices = summary["devices"]
     evaluators = devices.get("evaluators", devices["driver"])
     return {"task": task, "config": spec, "pipeline": summary["pipeline"], "batch_size": config.batch_size, "G": loops,
-            "loops_per_generation": config.learner.num_loops, "seed": seed, "episode_length": args.episode_length,
+            "loops_per_generation": config.learner.for_batch(config.batch_size).num_loops, "seed": seed,
+            "episode_length": args.episode_length,
             "card": card_name(), "devices": devices, "backend": evaluators[0].split(":")[0], "pid": os.getpid(),
             "evaluations": rows[-1][M.EVALUATIONS], "seconds": rows[-1][M.TIME],
             "compile_and_start_s": wall - rows[-1][M.TIME], "evaluations_per_s": prof["evaluations_per_s"],

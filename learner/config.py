@@ -150,6 +150,9 @@ class LearnerConfig:
 
     actor_critic: ActorCriticConfig = ActorCriticConfig()
     num_loops: int = 150  # G
+    # 0: G loops every generation, whatever its batch (QDax's fixed budget); N > 0: G loops per N evaluations,
+    # round(G x B / N) a generation of B (the paper's G of B = N, kept at another batch size): `for_batch`
+    loops_batch: int = 0
     critic_steps: int = 2  # G_critic
     actor_steps: int = 1  # G_actor
     pg_steps: int = 100  # G_PG
@@ -159,11 +162,18 @@ class LearnerConfig:
     unroll: int = 5  # unrolling of the critic-step scan (speed only: H100, TD3 ant, 10 steps a loop: 22.4k vs 16.9k/s)
 
     def __post_init__(self) -> None:
-        for name in ("num_loops", "critic_steps", "actor_steps", "pg_steps"):
+        for name in ("num_loops", "loops_batch", "critic_steps", "actor_steps", "pg_steps"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.batch_size < 1 or self.replay_capacity < 1:
             raise ValueError("batch_size and replay_capacity must be >= 1")
+
+    def for_batch(self, batch_size: int) -> LearnerConfig:
+        """This config with `num_loops` the loops of a generation of `batch_size` offspring (`loops_batch`)."""
+        if not self.loops_batch:
+            return self
+        return dataclasses.replace(self, num_loops=round(self.num_loops * batch_size / self.loops_batch),
+                                   loops_batch=0)
 
 
 @dataclasses.dataclass(frozen=True)

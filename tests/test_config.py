@@ -175,6 +175,21 @@ def test_durations():
         cfg.parse_duration("5 minutes")
 
 
+def test_loops_batch_keeps_the_learners_loops_per_evaluation_at_another_batch():
+    """G = 150 per 128 evaluations at B = 4096 is 4,800 loops a generation (in every place a generation's loops
+    are counted); without `loops_batch`, G loops a generation whatever B."""
+    from services.run.progress import generation_cost
+
+    scaled = cfg.resolve("pga-me-original", ["batch_size=4096", "learner.loops_batch=128"])
+    assert scaled.learner.num_loops == 150 and scaled.learner.for_batch(4096).num_loops == 4800
+    assert scaled.learner.for_batch(4096).for_batch(4096).num_loops == 4800  # applied once
+    assert "train() of G = 4,800 loops: 9,600 critic" in generation_cost(scaled)
+    fixed = cfg.resolve("pga-me-original", ["batch_size=4096"])
+    assert fixed.learner.for_batch(4096).num_loops == 150 and "G = 150 loops" in generation_cost(fixed)
+    with pytest.raises(cfg.ConfigError, match="loops_batch must be >= 0"):
+        cfg.override(cfg.RunConfig(), "learner.loops_batch", "-1")
+
+
 def test_batch_split_and_placement():
     assert batch_split(cfg.load_preset("pga-me-td3")) == (64, 63, 1)  # QDax's PGA-ME split: ga, pg, actor
     assert batch_split(cfg.load_preset("map-elites")) == (128, 0, 0)

@@ -344,8 +344,8 @@ def unused_keys(config: RunConfig) -> frozenset[str]:
     TOML leaves them out where they hold their defaults."""
     unused = {"learner.actor_critic." + name for name in config.learner.actor_critic.unused_fields}
     if config.mode == "single-policy":
-        unused |= {"variation", "learner.num_loops", "learner.critic_steps", "learner.actor_steps", "learner.pg_steps",
-                   "learner.pg_lr"}
+        unused |= {"variation", "learner.num_loops", "learner.loops_batch", "learner.critic_steps",
+                   "learner.actor_steps", "learner.pg_steps", "learner.pg_lr"}
     else:
         unused.add("single_policy")
         if not config.needs_learner:

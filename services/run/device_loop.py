@@ -79,14 +79,14 @@ class DeviceLoop:
         evaluator = EvaluatorConfig(config.task.name, config.task.episode_length, config.policy_spec,
                                     stochastic=config.stochastic_evaluation, start_key=config.start_key)
         episode = build_episode(evaluator)
-        self.learner = (Learner(config.learner, episode.policy.obs_size, episode.policy.action_size)
-                        if config.needs_learner else None)
+        self.learner = (Learner(config.learner.for_batch(config.batch_size), episode.policy.obs_size,
+                                episode.policy.action_size) if config.needs_learner else None)
         v = config.variation
         emitters = Emitters(episode.policy, batch_split(config), v.iso_sigma, v.line_sigma, self.learner)
         info = state.archive.info()
         cells = mirrors.DeviceCells.of(Tessellation.from_dict(info["tessellation"]))
         self.spec = GenerationSpec(episode, emitters, cells, float(info["qd_offset"]),
-                                   config.learner.num_loops if self.learner else 0, start_key=evaluator.start_key)
+                                   self.learner.config.num_loops if self.learner else 0, start_key=evaluator.start_key)
         self.ledger = Ledger(state.run.ledger)
         self.ledger_seq = state.loop_state.get("ledger_seq", 0)
         state.checkpoint_extra = lambda: {"ledger_seq": self.ledger_seq}
@@ -113,7 +113,8 @@ class DeviceLoop:
     @staticmethod
     def describe(config) -> str:
         t = config.task
-        learner = (f", its learner's {config.learner.num_loops:,} loops and PG variation inside"
+        loops = config.learner.for_batch(config.batch_size).num_loops
+        learner = (f", its learner's {loops:,} loops and PG variation inside"
                    if config.needs_learner else "")
         return (f"the {t.name} generation as one program ({config.batch_size} policies x {t.episode_length} "
                 f"steps{learner})")

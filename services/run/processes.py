@@ -99,7 +99,8 @@ class Services:
             from learner.service import start_learner
 
             task = TASKS[config.task.name]
-            self.learner = start_learner(config.learner, task.obs_size, task.action_size, config.seed, learner_gpus)
+            self.learner = start_learner(config.learner.for_batch(config.batch_size), task.obs_size, task.action_size,
+                                         config.seed, learner_gpus)
         from evaluators.pool import EvaluatorPool
 
         self.pool = EvaluatorPool(evaluator, e.num_workers, worker_gpus, placement=e.placement)

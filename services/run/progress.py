@@ -79,7 +79,7 @@ def generations_without_pg(config: RunConfig) -> int:
 def generation_cost(config: RunConfig) -> str:
     """What one generation computes, in words: evaluations and env steps, the learner's steps, and which
     generations are GA-only."""
-    c, t, B = config.learner, config.task, config.batch_size
+    c, t, B = config.learner.for_batch(config.batch_size), config.task, config.batch_size
     words = f"{B} evaluations of up to {t.episode_length:,} steps"
     if config.mode == "single-policy":
         updates = B * t.episode_length * config.single_policy.critic_updates_per_transition

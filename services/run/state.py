@@ -207,7 +207,7 @@ class RunState:
             self._restore_learner(checkpoint, replay_buffer)
         else:
             at, self.replay_rows = 0, 0  # no checkpoint yet: the restarted learner starts afresh
-        c = self.config.learner
+        c = self.config.learner.for_batch(self.config.batch_size)
         lost = (self.generation - at) * c.num_loops * c.critic_steps
         kept = (f"the replay buffer of generation {replay_buffer['generation']}" if replay_buffer
                 else "an empty replay buffer")
