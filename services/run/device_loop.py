@@ -101,7 +101,6 @@ class DeviceLoop:
         # read a generation's report while the next runs: on an accelerator; a CPU's backend queues the read behind
         # the next generation's run, so there the host reads each report before it dispatches the next
         self.overlap = jax.default_backend() != "cpu"
-        self.mismatches = 0
         # the posts to the archive and the checkpoints' writes, in order, on one thread
         self.writer = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="archive-posts")
         self.writes: list[concurrent.futures.Future] = []
@@ -268,7 +267,6 @@ class DeviceLoop:
                       "eval_key": record["eval_key"]})
         agree = (reply["status"] <= Status.IMPROVED) & (reply["cells"] == record["cell"])
         if not np.all(agree):
-            self.mismatches += int(np.sum(~agree))
             log.warning("the archive decided %d of %d elites of generation %d otherwise than the device mirror "
                         "(another writer, or a CVT cell at float32's rounding): the mirror is read back from the "
                         "archive at the next start or refresh", int(np.sum(~agree)), len(agree), record["generation"])
