@@ -26,10 +26,12 @@ class Status(enum.IntEnum):
 
 class InsertResult:
     """Per-candidate statuses, cells and new elite ids (-1 where not added); `index`, where the inserter
-    sent only some candidates of its batch, their positions in it."""
+    sent only some candidates of its batch, their positions in it; `metrics`, the archive's `metrics()` just
+    after the insert (what a repeat of its request is answered with, however the archive changed since)."""
 
-    def __init__(self, status: np.ndarray, cells: np.ndarray, ids: np.ndarray, index: np.ndarray | None = None):
-        self.status, self.cells, self.ids, self.index = status, cells, ids, index
+    def __init__(self, status: np.ndarray, cells: np.ndarray, ids: np.ndarray, index: np.ndarray | None = None,
+                 metrics: dict | None = None):
+        self.status, self.cells, self.ids, self.index, self.metrics = status, cells, ids, index, metrics
 
     def count(self, status: Status) -> int:
         return int(np.sum(self.status == status))

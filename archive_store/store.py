@@ -55,9 +55,9 @@ class ArchiveStore:
         self.recent: collections.OrderedDict[str, tuple[InsertResult, str | None]] = collections.OrderedDict()
         snap = _restore_snapshot(directory, self.archive)
         self.seq = self.snapshot_seq = snap["seq"] if snap else 0  # inserts applied so far; in the snapshot
-        for rid, status, cells, ids, *later in (snap or {}).get("recent", []):  # later: digest, index (newer)
-            digest, index = (later + [None, None])[:2]
-            self.recent[rid] = (InsertResult(status, cells, ids, index), digest)
+        for rid, status, cells, ids, *later in (snap or {}).get("recent", []):  # later: digest, index, metrics
+            digest, index, metrics = (later + [None] * 3)[:3]
+            self.recent[rid] = (InsertResult(status, cells, ids, index, metrics), digest)
         self.journal = Journal(os.path.join(directory, self.JOURNAL))
         replayed = replay(self.archive, self.seq, [payload for _, payload in self.journal.recovered], self._apply)
         self.replayed = replayed.applied
@@ -88,7 +88,7 @@ class ArchiveStore:
     def _apply(self, record: dict) -> InsertResult:
         self.archive.apply(record["effect"])
         result = result_of(np.asarray(record["status"]), np.asarray(record["cells"]), record["effect"])
-        result.index = record.get("batch_index")
+        result.index, result.metrics = record.get("batch_index"), self.archive.metrics()
         self.seq = record["seq"]
         self._remember(record["request_id"], result, record.get("digest"))
         return result
@@ -131,7 +131,8 @@ class ArchiveStore:
     def snapshot(self) -> dict:
         """Write the whole state atomically, then empty the journal. Returns what was written."""
         with self.lock:
-            recent = [[rid, r.status, r.cells, r.ids, digest, r.index] for rid, (r, digest) in self.recent.items()]
+            recent = [[rid, r.status, r.cells, r.ids, digest, r.index, r.metrics]
+                      for rid, (r, digest) in self.recent.items()]
             data = pack({"seq": self.seq, "state": self.archive.state(), "recent": recent, "time": time.time()})
             atomic_write(os.path.join(self.directory, self.SNAPSHOT), data)
             self.journal.reset()

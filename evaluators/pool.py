@@ -18,7 +18,7 @@ import numpy as np
 import ray
 
 from evaluators.evaluation import Evaluation, EvaluatorConfig, Transitions, policy_keys
-from learner import actors, transfers
+from learner import actors, faults, transfers
 
 log = logging.getLogger("gacqd.evaluators")
 PLACEMENTS = ("spread", "pack")
@@ -41,10 +41,13 @@ class EvaluatorWorker:
 
         self.config = config
         self.evaluator = build_evaluator(config)
+        self.calls = 0  # evaluate() calls in this process (`learner.faults`)
 
     @ray.method(num_returns=3)
     def evaluate(self, genotypes: np.ndarray, keys: np.ndarray) -> tuple[Evaluation, Transitions, tuple[int, str]]:
         """Roll out `genotypes` with per-policy `keys`; both results are host arrays, then (pid, node id)."""
+        self.calls += 1
+        faults.point("rollout", self.calls)
         transfers.count(transfers.FROM_PROCESS, (genotypes, keys))
         return *transfers.to_host(self.evaluator(genotypes, keys)), self.where()
 

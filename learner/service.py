@@ -13,8 +13,9 @@ from typing import Any
 import jax
 import numpy as np
 
-from learner import actors, transfers
+from learner import actors, faults, transfers
 from learner.gac import Learner, LearnerConfig, LearnerState
+from learner.replay import saved_rows
 
 
 class LearnerService:
@@ -25,6 +26,7 @@ class LearnerService:
         self.learner = Learner(config, obs_size, action_size)
         self._state: LearnerState = self.learner.init(jax.random.PRNGKey(seed))
         self.transitions_added = 0
+        self.train_calls = 0  # in this process (`learner.faults`)
 
     def add_episodes(self, transitions: list[Any]) -> int:
         """Add the fixed rollout's `Transitions` ([B, T] steps of whole episodes), objects or Ray object
@@ -44,6 +46,8 @@ class LearnerService:
 
     def train(self, num_loops: int | None = None) -> dict[str, float]:
         """G loops of critic and actor steps; the mean losses, the replay size and the seconds taken."""
+        self.train_calls += 1
+        faults.point("train", self.train_calls)
         start = time.perf_counter()
         self._state, metrics = self.learner.train(self._state, num_loops)
         metrics = {k: float(v) for k, v in transfers.to_host(metrics).items()}
@@ -96,13 +100,13 @@ class LearnerService:
 
         return [int(i) for i in ray.get_gpu_ids()]
 
-    def state(self, include_replay: bool = True) -> dict:
-        """Host copy of the networks, optimizer states, RNG and (optionally) the replay buffer."""
-        state = self._state if include_replay else self._state._replace(replay=None)
-        return {"state": transfers.to_host(state), "transitions_added": self.transitions_added}
+    def state(self, replay_rows: int = 0) -> dict:
+        """Host copy of the networks, optimizer states and RNG, the transitions added, and the replay's newest
+        `replay_rows` rows (`learner.replay.saved_rows`): what a checkpoint saves."""
+        return saved_rows(self._state, replay_rows, self.transitions_added)
 
     def restore(self, saved: dict) -> None:
-        """Load a `state()`; without a saved replay buffer, the current one is kept."""
+        """Load a `state()` whose `state` holds the whole replay (or None: the current one is kept)."""
         state = saved["state"]
         if state.replay is None:
             state = state._replace(replay=self._state.replay)

@@ -116,14 +116,14 @@ def test_journal_write_failures_at_random_points_of_an_insert_stream(tmp_path):
     journal = os.path.join(directory, "journal.log")
     proc, address = start_server(directory)
     rng = np.random.default_rng(7)
-    acked, refused, journaled = [], 0, 0
+    acked, refused = [], 0
     try:
         with ArchiveClient(address, token=TOKEN, retries=0) as client:
             info = client.info()
             for fault in range(20):
                 for _ in range(int(rng.integers(0, 4))):
                     batch = _batch(rng, info, n=int(rng.integers(1, 9)))
-                    journaled += client.insert(*batch, request_id=uuid.uuid4().hex)["sent"] > 0
+                    client.insert(*batch, request_id=uuid.uuid4().hex)
                     acked.append(batch)
                 allowance = int(rng.integers(0, 40_000))  # the next record is 26 to 207 kB
                 resource.prlimit(proc.pid, resource.RLIMIT_FSIZE,
@@ -131,7 +131,7 @@ def test_journal_write_failures_at_random_points_of_an_insert_stream(tmp_path):
                 batch = _batch(rng, info, n=int(rng.integers(1, 9)))
                 batch = (batch[0], batch[1] + 100 * (fault + 1), batch[2])  # fitter than all before: it is sent
                 try:
-                    journaled += client.insert(*batch, request_id=uuid.uuid4().hex)["sent"] > 0
+                    client.insert(*batch, request_id=uuid.uuid4().hex)
                     acked.append(batch)
                 except grpc.RpcError as err:
                     assert err.code() == grpc.StatusCode.UNAVAILABLE, err.details()
@@ -143,7 +143,7 @@ def test_journal_write_failures_at_random_points_of_an_insert_stream(tmp_path):
     proc, address = start_server(directory)
     try:
         with ArchiveClient(address, token=TOKEN) as fresh:
-            _assert_holds_exactly(fresh, acked, seq=journaled)
+            _assert_holds_exactly(fresh, acked)  # each acknowledged request journaled, empty ones too
     finally:
         _kill(proc)
 

@@ -102,6 +102,28 @@ def test_one_insert_of_several_origins_counts_each_addition_for_the_operator_tha
     np.testing.assert_array_equal(again["status"], reply["status"])
 
 
+def test_a_repeated_insert_is_answered_with_the_archives_metrics_of_its_first_time(server, client):
+    """A resumed run re-posts a generation that had landed after the archive took later ones: the answer's
+    metrics are those just after its first time (the run's row of that generation), not the archive's now. A
+    request with an id is sent even where the client leaves out every candidate, so its repeat is answered too."""
+    info = client.info()
+    rng = np.random.default_rng(11)
+    genotypes = rng.normal(size=(2, info["genotype_size"])).astype(np.float32)
+    descriptors = np.array([[0.31] * 4, [0.69] * 4], np.float32)
+    first = client.insert(genotypes, [50.0, 50.0], descriptors, request_id="first")
+    after_first = {k: v for k, v in client.metrics().items() if k != "seq"}
+    assert first["archive"] == after_first
+    client.insert(genotypes, [60.0, 60.0], descriptors, request_id="later")  # the archive moves on
+    before = server.service.store.seq
+    weak = client.insert(genotypes, [1.0, 1.0], descriptors, request_id="weak")  # the client sends no candidate
+    assert weak["sent"] == 0 and server.service.store.seq == before + 1 and weak["archive"]["qd_score"] > 0
+    with ArchiveClient(server.address, token=TOKEN) as resumed:
+        again = resumed.insert(genotypes, [50.0, 50.0], descriptors, request_id="first")
+        assert again["archive"] == after_first != {k: v for k, v in resumed.metrics().items() if k != "seq"}
+        assert resumed.insert(genotypes, [1.0, 1.0], descriptors, request_id="weak")["archive"] == weak["archive"]
+    assert server.service.store.seq == before + 1
+
+
 def test_insert_select_metrics_query_match_a_local_archive(client, tessellation):
     rng = np.random.default_rng(0)
     info = client.info()

@@ -126,8 +126,8 @@ def test_the_coordinator_a_node_the_learner_and_the_archive_server_lost_in_one_r
     1. the driver killed with SIGKILL (its actors go with it): `gacqd resume --address` on the same cluster;
     2. worker node 2's raylet and workers killed by their ids: Ray restarts its evaluator on node 1, whose share
        runs again;
-    3. the learner's process killed: Ray restarts it and the coordinator gives it the last checkpoint, saying
-       how many critic steps were lost;
+    3. the learner's process killed: Ray restarts it and the coordinator gives it the last checkpoint and
+       trains it again on the generations since (tests/test_exact_resume.py: to the undisturbed run's end);
     4. the archive server killed and started again on its directory: the coordinator waits for it and retries
        its request under the same id.
 
@@ -178,13 +178,11 @@ def test_the_coordinator_a_node_the_learner_and_the_archive_server_lost_in_one_r
     assert [(int(w), int(pid)) for w, pid, _ in lost] == [(on_node_2[0], placed["workers"][on_node_2[0]][0])]
     assert node_1.startswith(lost[0][2])  # restarted on the node left
 
-    learner = re.findall(r"the learner was lost at generation (\d+) \(\w+\); Ray restarted it and it continues from "
-                         r"the checkpoint of generation (\d+) with an empty replay buffer: (\d+) critic steps lost",
-                         output)
+    learner = re.findall(r"the learner was lost at generation (\d+) \(\w+\); Ray restarted it with the checkpoint of "
+                         r"generation (\d+), and it is trained again on the (\d+) generations since", output)
     assert len(learner) == 1, output[-4000:]
-    at, checkpoint, steps = map(int, learner[0])
-    assert checkpoint % 4 == 0 and checkpoint <= at and steps == (at - checkpoint) * 3 * 2  # G = 3, G_critic = 2
-    assert sum(r.get("learner_steps_lost", 0) for r in rows) == steps
+    at, checkpoint, since = map(int, learner[0])
+    assert checkpoint % 4 == 0 and checkpoint <= at and since == at - checkpoint
     assert not psutil.pid_exists(learner_pid)
 
     assert re.search(r"the archive service at \S+ is unreachable \(UNAVAILABLE\); retrying \w+ as the same request",

@@ -2,29 +2,24 @@
 
 For the same seed it makes sync's offspring and gets sync's results; its program holds no conditional or while
 loop; its loop reads only its reports under `jax.transfer_guard("disallow")`; its mirror ends as the archive
-service's elites; every offspring is inserted once across kill -9 and resume.
+service's elites. Stopped and resumed, it ends as if undisturbed: tests/test_exact_resume.py.
 """
 
 from __future__ import annotations
 
 import functools
 import json
-import os
-import signal
-import subprocess
 import threading
 
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from processes import UNBUFFERED, gacqd, resume, run_then_kill, wait_for_rows
 
 from archive_store.store import ArchiveStore
 from evaluators.generation import generation
 from learner import transfers
 from services.common import config as cfg
 from services.run import device_loop
-from services.run.faults import KILL_AT_ENV
 from services.run.run_dir import RunDirectory
 from services.run.session import execute
 
@@ -155,43 +150,3 @@ def test_the_loop_reads_only_its_reports_under_the_transfer_guard(runs):
         moved = json.load(f)["sessions"][-1]
     driver = next(p for p in moved["processes"] if p["process"] == "driver")
     assert driver["from_process"] == 0 and len(moved["processes"]) == 1  # one process: nothing between processes
-
-
-@pytest.mark.parametrize("kill", ["any-time", "ledger-appended", "sigterm"])
-def test_every_offspring_is_inserted_once_across_kill_9_and_resume(tmp_path, kill):
-    """Killed with SIGKILL once 5 rows are written, or (a fault-injection point) right after generation 4's
-    report reached the ledger and before its elites were posted, or stopped by SIGTERM (a checkpoint first, of
-    the generation it names); resumed; every generation once, and the archive holds exactly the elites the rows
-    count, each inserted once."""
-    run = RunDirectory(str(tmp_path / "killed"))
-    generations = 12
-    args = ["--preset", "pga-me-td3", "--generations", str(generations),
-            *[a for s in SETTINGS + ["pipeline=device", "checkpoint.every=3"] for a in ("--set", s)]]
-    if kill == "any-time":
-        assert len(run_then_kill(run, args, rows=5)) >= 5
-    elif kill == "sigterm":
-        proc = subprocess.Popen(gacqd("run", *args, "--run-dir", run.path, "--quiet"), env=UNBUFFERED,
-                                start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        wait_for_rows(proc, run, 5)
-        os.killpg(proc.pid, signal.SIGTERM)
-        out, _ = proc.communicate(timeout=120)
-        saved = run.load_checkpoint()[0]["generation"]
-        assert proc.returncode == 130 and 5 <= saved < generations and len(run.rows()) == saved, out
-        assert f"interrupted: checkpoint of generation {saved} written ({saved * B} evaluations)" in out
-    else:
-        died = subprocess.run(gacqd("run", *args, "--run-dir", run.path, "--quiet"), capture_output=True, text=True,
-                              env={**UNBUFFERED, KILL_AT_ENV: "ledger-appended:4"}, timeout=600)
-        assert died.returncode == -signal.SIGKILL and len(run.rows()) == 4  # its row not written either
-        assert "4" not in {r.partition(":")[2] for r in _archive(run)["requests"]}  # nor its elites posted
-    done = resume(run)
-    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
-    rows = run.rows()
-    assert [r["generation"] for r in rows] == list(range(generations))
-    assert [r["evaluations"] for r in rows] == [B * (g + 1) for g in range(generations)]
-    archive = _archive(run)
-    run_id = run.open()[1]["run_id"]
-    assert set(archive["requests"]) <= {f"{run_id}:{g}" for g in range(generations)}
-    assert archive["seq"] == len(archive["requests"])  # each generation's insert applied once
-    added = sum(r.get(f"added_{o}", 0) for r in rows for o in ("init", "ga", "pg", "actor"))
-    assert int(archive["ids"].max()) + 1 == added  # every elite a row counts, added once, and no other
-    assert len(archive["cells"]) == rows[-1]["num_elites"]

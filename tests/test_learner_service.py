@@ -57,13 +57,15 @@ def test_learner_service_is_the_learner_behind_ray(pool, ray_session):
         assert actor.dtype == np.float32
         np.testing.assert_allclose(actor, local.actor_genotype(state), rtol=1e-5, atol=1e-6)
 
-        saved = ray.get(service.state.remote())  # a host copy: restoring it brings every array back
+        saved = ray.get(service.state.remote(replay_rows=added))  # what a checkpoint saves, as host arrays
+        assert saved["state"].replay is None and saved["transitions_added"] == added
+        for rows, taken in zip(saved["replay_rows"], batch):  # the rows it took, in their order
+            np.testing.assert_array_equal(rows, np.asarray(taken)[np.asarray(valid)])
         ray.get(service.train.remote())
         assert not np.array_equal(ray.get(service.actor.remote()), actor)
-        ray.get(service.restore.remote(saved))
+        ray.get(service.restore.remote(saved))  # without a replay: its own is kept
         _assert_trees_equal(ray.get(service.state.remote())["state"], saved["state"])
-        without_replay = ray.get(service.state.remote(include_replay=False))
-        assert without_replay["state"].replay is None and without_replay["transitions_added"] == added
+        assert ray.get(service.actor.remote()).tobytes() == actor.tobytes()
         with pytest.raises(ray.exceptions.RayTaskError, match="parents must be float32 of shape"):
             ray.get(service.vary.remote(genotypes[:, :10], key))
     finally:

@@ -13,47 +13,12 @@ import time
 
 import numpy as np
 import pytest
-from processes import gacqd, kill_tree, wait_for_rows
-from test_run import TINY, B, T
+from processes import kill_tree
+from test_run import TINY, B
 
-from archive_store.store import ArchiveStore
 from services.common import config as cfg
 from services.run.run_dir import RunDirectory
 from services.run.session import execute
-
-
-def test_resume_after_the_insert_of_the_generation_in_flight_had_landed(ray_session, tmp_path, caplog):
-    """Killed between a generation's insert and its checkpoint: on resume generation 0 is re-run identically
-    (its repeated insert is answered as the first one), a later one differently (it selects from an archive
-    that already holds it): that insert is refused by its request id, and the archive keeps one per generation."""
-    import shutil
-
-    settings = [s for s in TINY if not s.startswith("budget.")] + ['archive.grid="10"', "budget.evaluations=0"]
-    config = cfg.resolve("map-elites", settings + ["budget.generations=2"])
-    run = RunDirectory(execute(config, str(tmp_path / "run"), quiet=True)["run_dir"])
-    first = run.rows()
-    shutil.copytree(run.checkpoints, tmp_path / "at-2")
-    longer = cfg.resolve("map-elites", settings + ["budget.generations=3"])
-    execute(longer, run.path, resume=True, quiet=True)  # generation 2 reaches the archive ...
-    seq = ArchiveStore(run.archive).seq
-    shutil.rmtree(run.checkpoints)
-    shutil.copytree(tmp_path / "at-2", run.checkpoints)  # ... and its checkpoint is lost
-    with caplog.at_level("WARNING", logger="gacqd.run"):
-        summary = execute(longer, run.path, resume=True, quiet=True)
-    rows = run.rows()
-    assert [r["generation"] for r in rows] == [0, 1, 2] and summary["evaluations"] == 3 * B
-    assert rows[:2] == first and "added_ga" not in rows[2] and rows[2]["offspring_ga"] == B
-    assert "generation 2 had reached the archive before the interruption" in caplog.text
-    store = ArchiveStore(run.archive)
-    assert store.seq == seq == 3  # one insert per generation
-    store.close()
-
-    shutil.rmtree(run.checkpoints)  # no checkpoint at all: generation 0 again, the very same batch
-    os.makedirs(run.checkpoints)
-    again = execute(cfg.resolve("map-elites", settings + ["budget.generations=1"]), run.path, resume=True, quiet=True)
-    assert again["evaluations"] == B and run.rows()[0]["added_init"] == first[0]["added_init"]
-    assert ArchiveStore(run.archive).seq == 3
-
 
 # `gacqd run`, held in the window between a generation's checkpoint and its metrics row (argv: the run's).
 HELD_BETWEEN_CHECKPOINT_AND_ROW = """
@@ -120,44 +85,61 @@ def test_sigterm_between_the_checkpoint_and_the_metrics_row_keeps_the_row(ray_se
     _resume_and_check_every_row(run_dir, 3)
 
 
-def test_killed_between_the_replay_buffer_and_the_checkpoint_the_older_buffer_is_restored(tmp_path, monkeypatch):
-    """The replay buffer is written before its checkpoint: a kill between the two leaves a buffer newer than
-    the checkpoint, which would hold the transitions of generations that run again. Resume takes the newest
-    buffer at or before the checkpoint, and the next complete checkpoint removes the others."""
-    import services.run.run_dir as run_dir
-    from learner.replay import Batch, ReplayState
+def test_the_replay_saved_by_increments_comes_back_as_the_buffer_it_was(tmp_path, monkeypatch):
+    """Checkpoints each save the rows a replay took since the one before (`newest_rows`); loading gives the very
+    buffer (rows in their slots, position, size) at each, across wrap-arounds and an append larger than the
+    capacity. A kill between a segment's write and its checkpoint leaves a segment the checkpoint does not hold:
+    loading passes over it, and the next checkpoint removes it with those the buffer has overwritten."""
+    import jax
+    import jax.numpy as jnp
 
+    import services.run.run_dir as run_dir
+    from learner.replay import Batch, FIFOReplay, newest_rows
+
+    capacity, rng = 10, np.random.default_rng(0)
+    replay, state = FIFOReplay(capacity), FIFOReplay(capacity).init(2, 1)
     run = RunDirectory(str(tmp_path / "run"))
     run.create(cfg.resolve("pga-me-td3", TINY))
-    replay = {g: ReplayState(Batch(*[np.full((4, 2), g, np.float32)] * 5), g, g) for g in (2, 4)}
-    run.save_checkpoint({"generation": 2}, replay[2])
-    run.save_checkpoint({"generation": 3}, None)
-    write = run_dir.atomic_write
+    total = saved = 0
+    for generation, appended in enumerate([4, 0, 7, 3, 13, 2], 1):
+        rows = Batch(*(jnp.asarray(rng.normal(size=(appended, *shape)), jnp.float32)
+                       for shape in ((2,), (1,), (), (2,), ())))
+        state = replay.add(state, rows, jnp.ones(appended, bool))
+        total += appended
+        new = min(total - saved, capacity)
+        increment = jax.device_get(newest_rows(state, new)) if new else None
+        checkpoint = {"generation": generation, "transitions": total, "replay_capacity": capacity}
+        if generation == 5:  # killed in between: the segment is on disk, the checkpoint is not
+            write = run_dir.atomic_write
 
-    def killed_before_the_checkpoint(path, data):
-        if path.endswith(run_dir.CHECKPOINT):
-            raise KeyboardInterrupt  # as a kill: the replay file is on disk, the checkpoint is not
-        write(path, data)
+            def killed_before_the_checkpoint(path, data, write=write):
+                if path.endswith(run_dir.CHECKPOINT):
+                    raise KeyboardInterrupt
+                write(path, data)
 
-    monkeypatch.setattr(run_dir, "atomic_write", killed_before_the_checkpoint)
-    with pytest.raises(KeyboardInterrupt):
-        run.save_checkpoint({"generation": 4}, replay[4])
-    monkeypatch.undo()
-    checkpoint, restored = run.load_checkpoint()
-    assert checkpoint["generation"] == 3 and restored["generation"] == 2
-    assert [int(np.asarray(x).flat[0]) for x in restored["leaves"]] == [2] * 7
-    run.save_checkpoint({"generation": 4}, replay[4])
-    assert run.load_checkpoint()[1]["generation"] == 4
-    assert sorted(os.listdir(run.checkpoints)) == [run_dir.CHECKPOINT, "replay_buffer-4.msgpack"]
+            monkeypatch.setattr(run_dir, "atomic_write", killed_before_the_checkpoint)
+            with pytest.raises(KeyboardInterrupt):
+                run.save_checkpoint(checkpoint, increment)
+            monkeypatch.undo()
+            loaded, buffer = run.load_checkpoint()
+            assert loaded["generation"] == 4 and int(buffer.position) == saved % capacity
+            assert f"{run_dir.SEGMENT_PREFIX}{total - new:015d}.msgpack" in os.listdir(run.checkpoints)
+        run.save_checkpoint(checkpoint, increment)
+        saved = total
+        loaded, buffer = run.load_checkpoint()
+        assert loaded["generation"] == generation
+        for a, b in zip(jax.tree.leaves(buffer), jax.tree.leaves(state)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        held = sorted(n for n in os.listdir(run.checkpoints) if n.startswith(run_dir.SEGMENT_PREFIX))
+        firsts = [int(n[len(run_dir.SEGMENT_PREFIX):-len(".msgpack")]) for n in held]
+        assert firsts[0] <= max(total - capacity, 0) and (len(firsts) < 2 or firsts[1] > total - capacity)
 
 
-@pytest.mark.parametrize("preset, replay_every", [("pga-me-td3", None), ("pga-me-td3", 1), ("pga-me-crossq", 1)],
-                         ids=["default", "replay-every-1", "crossq"])
-def test_checkpoint_then_restore_brings_the_learner_back_bit_for_bit(ray_session, tmp_path, preset, replay_every):
-    """`RunState.checkpoint` after two generations, `restore` into a fresh learner of another seed: the
-    networks, optimizer states, RNG key and counters come back bit for bit (CrossQ's batch renormalization
-    statistics too); the replay buffer (data, position, size) too where the checkpoint holds it, and otherwise
-    (the default, replay_every = 0) the fresh learner keeps its own empty one."""
+@pytest.mark.parametrize("preset", ["pga-me-td3", "pga-me-crossq"])
+def test_checkpoint_then_restore_brings_the_learner_back_bit_for_bit(ray_session, tmp_path, preset):
+    """`RunState.checkpoint` after two generations (each a checkpoint: its replay rows by increments), `restore`
+    into a fresh learner of another seed: the networks, optimizer states, RNG key, counters and replay buffer
+    (data, position, size) come back bit for bit (CrossQ's batch renormalization statistics too)."""
     import jax
     import ray
 
@@ -167,9 +149,7 @@ def test_checkpoint_then_restore_brings_the_learner_back_bit_for_bit(ray_session
     from services.run.state import RunState
     from services.run.sync_loop import SyncLoop
 
-    settings = TINY + ([f"checkpoint.replay_every={replay_every}"] if replay_every else [])
-    config = cfg.resolve(preset, settings)
-    assert config.checkpoint.replay_every == (replay_every or 0)
+    config = cfg.resolve(preset, TINY)
     run = RunDirectory(str(tmp_path / "run"))
     info = run.create(config)
     services = Services(config, run, PIPELINES["sync"])
@@ -179,80 +159,40 @@ def test_checkpoint_then_restore_brings_the_learner_back_bit_for_bit(ray_session
         loop.step()
         loop.step()  # each step ends with its checkpoint (checkpoint.every = 1)
         saved = ray.get(services.learner.state.remote())
+        whole = ray.get(services.learner.state.remote(replay_rows=config.learner.replay_capacity))["replay_rows"]
         ray.kill(services.learner)  # as a resumed run's, the learner is a new process
         policy = services.pool.policy
         fresh = services.learner = start_learner(config.learner, policy.obs_size, policy.action_size, seed=99)
-        empty_replay = ray.get(fresh.state.remote())["state"].replay
         again = RunState(config, run, info, services.archive, fresh)
         assert again.restore() == 2 and (again.generation, again.evaluations) == (2, 2 * B)
         restored = ray.get(fresh.state.remote())
         assert restored["transitions_added"] == saved["transitions_added"] == sum(r["env_steps"] for r in run.rows())
-        expected = saved["state"] if replay_every else saved["state"]._replace(replay=empty_replay)
-        assert int(saved["state"].replay.size) > 0 and int(saved["state"].replay.position) > 0
-        assert jax.tree.structure(restored["state"]) == jax.tree.structure(expected)
-        for a, b in zip(jax.tree.leaves(restored["state"]), jax.tree.leaves(expected)):
+        held = int(saved["transitions_added"])
+        assert 0 < held < config.learner.replay_capacity
+        assert jax.tree.structure(restored["state"]) == jax.tree.structure(saved["state"])
+        for a, b in zip(jax.tree.leaves(restored["state"]), jax.tree.leaves(saved["state"])):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        again_whole = ray.get(fresh.state.remote(replay_rows=config.learner.replay_capacity))["replay_rows"]
+        for a, b in zip(again_whole, whole):  # the ring, all of it, in its order (zeros past the rows added)
+            np.testing.assert_array_equal(a, b)
     finally:
         services.close()
 
 
-def test_kill_9_then_resume_loses_at_most_the_generation_in_flight(tmp_path):
-    run_dir = str(tmp_path / "killed")
-    generations = 6
-    settings = [a for s in TINY + ["checkpoint.replay_every=2"] if not s.startswith("budget.") for a in ("--set", s)]
-    command = gacqd("run", "--preset", "pga-me-td3", "--task", "ant_uni", "--generations", str(generations),
-                     "--run-dir", run_dir, "--quiet", *settings)
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    proc = subprocess.Popen(command, env=env, start_new_session=True, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
-    run = RunDirectory(run_dir)
-    wait_for_rows(proc, run, 3)
-    kill_tree(proc)  # the run's own processes (driver, Ray's, workers), by id
-    before = run.rows()
-    checkpoint_at = RunDirectory(run_dir).load_checkpoint()[0]["generation"]
-    config_before = open(os.path.join(run_dir, "config.toml")).read()
-    assert 3 <= len(before) < generations
-
-    resumed = subprocess.run(gacqd("resume", run_dir, "--quiet"), env=env, capture_output=True, text=True,
-                             timeout=600)
-    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
-    after = run.rows()
-    assert [r["generation"] for r in after] == list(range(generations))
-    assert [r["evaluations"] for r in after] == [B * (g + 1) for g in range(generations)]  # none counted twice
-    checkpoint = RunDirectory(run_dir).load_checkpoint()[0]
-    assert checkpoint["generation"] == generations and checkpoint["evaluations"] == generations * B
-    kept = [r for r in before if r["generation"] < len(before) - 1]  # at most the one in flight is redone
-    assert after[:len(kept)] == kept
-    saved = checkpoint_at // 2 * 2  # the replay buffer came back from its checkpoint (every 2 generations)
-    restored = sum(r["env_steps"] for r in after[:saved])
-    assert after[checkpoint_at]["replay_size"] == restored + after[checkpoint_at]["env_steps"]
-    assert open(os.path.join(run_dir, "config.toml")).read() == config_before
-    assert "resuming" in resumed.stderr and f"{generations} generations" in resumed.stdout
-    assert (f"compiling the ant_uni rollout ({B} policies x {T} steps) and the learner's train() and vary(); "
-            f"cached in {os.environ['GACQD_JAX_CACHE']}") in resumed.stderr and "compiled in" in resumed.stderr
-    store = ArchiveStore(run.archive)
-    assert store.seq <= generations  # at most one insert per generation (none when nothing could enter), none twice
-    assert store.archive.num_elites == after[-1]["num_elites"]
-    store.close()
-
-
-
-
 def test_offspring_are_all_ga_until_the_learner_replay_holds_a_training_batch(ray_session, tmp_path):
     """PG variation and the greedy actor train on the replay: before it holds a training batch (a fresh run's
-    first generation here, where B x T = 80 transitions < 100, and the first generations after a resume
-    without a replay checkpoint) every offspring is GA, and from then on the batch is split as configured."""
+    first generation here, where B x T = 80 transitions < 100) every offspring is GA, and from then on the batch is
+    split as configured, a resumed run's first generation included (its replay comes back with the checkpoint)."""
     settings = [s for s in TINY if not s.startswith("budget.")] + ["learner.batch_size=100", "budget.evaluations=0"]
     run_dir = execute(cfg.resolve("pga-me-td3", settings + ["budget.generations=3"]), str(tmp_path / "run"),
                       quiet=True)["run_dir"]
     execute(cfg.resolve("pga-me-td3", settings + ["budget.generations=6"]), run_dir, resume=True, quiet=True)
     rows = RunDirectory(run_dir).rows()
     assert [r["generation"] for r in rows] == list(range(6))
-    for lifetime in (rows[:3], rows[3:]):  # a learner's life: the first session's, then the resumed one's
-        held = 0
-        for row in lifetime:
-            if row["generation"] > 0:
-                varied = row.get("offspring_pg", 0) + row.get("offspring_actor", 0)
-                assert (varied > 0) == (held >= 100) and row["offspring_ga"] == B - varied, (row["generation"], held)
-            held += row["env_steps"]
-    assert any(r.get("offspring_pg", 0) for r in rows[:3]) and any(r.get("offspring_pg", 0) for r in rows[3:])
+    held = 0
+    for row in rows:
+        if row["generation"] > 0:
+            varied = row.get("offspring_pg", 0) + row.get("offspring_actor", 0)
+            assert (varied > 0) == (held >= 100) and row["offspring_ga"] == B - varied, (row["generation"], held)
+        held += row["env_steps"]
+    assert rows[0].get("offspring_pg", 0) == 0 and rows[3].get("offspring_pg", 0) > 0

@@ -113,7 +113,7 @@ class ArchiveClient:
     def insert(self, genotypes, fitness, descriptors, origin="ga", metadata: dict | None = None,
                request_id: str | None = None) -> dict:
         """Insert a batch in one request; returns `status` (archive_store.Status values), `cells` and `ids`
-        per candidate.
+        per candidate, and `archive`: the archive's metrics just after it (None where nothing was sent).
 
         `origin`: one origin for the batch (`"ga"`), or one per candidate (names or codes), so that a whole
         generation is one insert and each addition is counted for the operator that made it. `metadata`
@@ -143,7 +143,8 @@ class ArchiveClient:
         send = np.flatnonzero(np.isin(status, (Status.NEW, Status.IMPROVED)))
         status[send] = Status.NOT_ADDED  # until the service answers
         ids = np.full(b, -1, np.int64)
-        if len(send):
+        archive = None
+        if len(send) or request_id is not None:  # a request id: sent even empty, so its answer is kept for a repeat
             generation = int(metadata.get("generation", 0))
             request = {"request_id": request_id or uuid.uuid4().hex, "genotypes": genotypes[send],
                        "fitness": fitness[send], "descriptors": descriptors[send], "origins": origins[send],
@@ -163,7 +164,8 @@ class ArchiveClient:
             np.maximum.at(self._thresholds, reply["cells"], reply["cell_fitness"])
             for i in answered[ids[answered] >= 0]:
                 self._remember(int(cells[i]), int(ids[i]), genotypes[i])
-        return {"status": status, "cells": cells, "ids": ids, "sent": len(send)}
+            archive = reply.get("archive")
+        return {"status": status, "cells": cells, "ids": ids, "sent": len(send), "archive": archive}
 
     def _remember(self, cell: int, elite_id: int, genotype: np.ndarray | None = None) -> None:
         """Track the elite of `cell`; a replaced elite's genotype is dropped from the cache."""

@@ -180,6 +180,8 @@ class ArchiveService:
                  "cell_fitness": cell_fitness.astype(np.float32), "duplicate": duplicate, "seq": self.store.seq}
         if result.index is not None:
             reply["batch_index"] = result.index
+        if result.metrics is not None:
+            reply["archive"] = result.metrics  # as just after the insert (a repeat: after its first time)
         return reply
 
     def select(self, req: Message) -> dict:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.resources
+import logging
 import math
 import re
 import tomllib
@@ -107,7 +108,6 @@ class EvaluationConfig:
 class CheckpointConfig:
     every: int = 1  # generations between checkpoints of the networks, optimizers, RNG and counters
     every_seconds: float = 0.0  # also one when this many seconds passed since the last (0: by generations only)
-    replay_every: int = 0  # generations between checkpoints that include the replay buffer (0: never)
     archive_snapshot_every: int = 50  # generations between archive snapshots (the journal covers the rest)
 
     def __post_init__(self) -> None:
@@ -302,13 +302,21 @@ def coerce(value: Any, hint: Any, key: str) -> Any:
     raise ConfigError(f"{key}: unsupported field type {hint!r}")
 
 
+# keys a config once had, read (in the config.toml of an older run) and passed over: key -> why
+RETIRED_KEYS = {"checkpoint.replay_every": "every checkpoint holds the replay buffer now, by increments"}
+
+
 def from_dict(cls, data: dict, prefix: str = ""):
-    """A `cls` from nested dicts (TOML), rejecting unknown keys; missing fields keep their defaults."""
+    """A `cls` from nested dicts (TOML), rejecting unknown keys (passing over `RETIRED_KEYS`, with a warning);
+    missing fields keep their defaults."""
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
     values = {}
     for name, value in data.items():
         key = prefix + name
+        if key in RETIRED_KEYS:
+            logging.getLogger("gacqd").warning("%s is no longer a setting (%s): passed over", key, RETIRED_KEYS[key])
+            continue
         if name not in fields:
             raise ConfigError(f"unknown key {key!r}: {cls.__name__} has no field {name!r} "
                               f"(fields: {', '.join(sorted(fields))})")

@@ -5,27 +5,25 @@ no Ray, nothing through an object store.
               for the host (on an accelerator; a CPU's backend would queue the read behind generation g + 1)
     read      g's report, the one read of a generation (under `jax.transfer_guard("disallow")`): its offspring's
               results, kilobytes, and the genotypes of the elites its mirror took
-    ledger    the report appended (fsync) to the run's ledger (`RUN_DIR/ledger/`) before the archive sees it
-    archive   its added elites posted to the archive service, the durable store of record, from a thread:
-              one insert per generation, request id RUN:GENERATION, so a resend is applied once
-    row       the generation's metrics row (the mirror's metrics); a checkpoint every `checkpoint.every`
-              generations (counters, the learner's state copied on the device before the next generation took
-              it, the ledger's position), written on that thread after the posts before it
+    row       the generation's metrics row (the mirror's metrics)
+    checkpoint every `checkpoint.every` generations, on a thread: the counters, the learner's state and its
+              replay's rows added since the last (copied on the device before the next generation took them),
+              and the reports since the last checkpoint, their outbox
+    archive   then, on that thread, the outbox's added elites posted to the archive service, the durable store
+              of record: one insert per generation, request id RUN:GENERATION, so a resend is applied once
 
-Resume (also after kill -9): the checkpoint's counters and learner state, then every ledger record after it
-posted again (a landed one is answered as a duplicate) and its row written, then the mirror read back from the
-archive. A generation dispatched but not read at the stop is run again, never counted twice. A run whose archive
-other runs write too (`--archive`) reads it back into the mirror every `archive.refresh_seconds`.
+So the archive never holds a generation its checkpoint does not. Resume (also after kill -9): the checkpoint's
+counters, learner and replay, its outbox posted again (a landed insert is answered as a duplicate), the mirror
+read back from the archive: the state the run had at the checkpoint, from which the generations after it run
+again as they ran before. A run whose archive other runs write too (`--archive`) reads it back into the mirror
+every `archive.refresh_seconds`.
 """
 
 from __future__ import annotations
 
 import concurrent.futures
-import contextlib
 import functools
 import logging
-import signal
-import threading
 import time
 
 import jax
@@ -38,36 +36,17 @@ from archive_store.tessellation import Tessellation
 from evaluators.evaluation import EvaluatorConfig
 from evaluators.generation import GenerationSpec, generation, initial_state, merge_mirror
 from evaluators.rollout import build_episode
-from learner import transfers
+from learner import faults, transfers
 from learner.emitters import Emitters
 from learner.gac import Learner
-from services.run import faults
+from learner.replay import Batch, newest_rows, rows_bucket
 from services.run import metrics as M
 from services.run.budget import budget_reached
-from services.run.ledger import Ledger
 from services.run.offspring import batch_split
-from services.run.state import RunState, saved_learner_state
+from services.run.state import RunState, interrupts_between_generations, saved_learner_state
 
 log = logging.getLogger("gacqd.run")
 _ELITE_FIELDS = ("fitness", "descriptors", "origin", "parents", "eval_key", "cell", "ids")
-
-
-@contextlib.contextmanager
-def _interrupts_between_steps():
-    """SIGINT and SIGTERM noted while inside (the main thread's: elsewhere none arrive), then KeyboardInterrupt
-    raised on the way out; yields a function that says whether one came."""
-    if threading.current_thread() is not threading.main_thread():
-        yield lambda: False
-        return
-    got: list[int] = []
-    previous = {s: signal.signal(s, lambda signum, frame: got.append(signum)) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield lambda: bool(got)
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
-    if got:
-        raise KeyboardInterrupt
 
 
 class DeviceLoop:
@@ -87,9 +66,8 @@ class DeviceLoop:
         cells = mirrors.DeviceCells.of(Tessellation.from_dict(info["tessellation"]))
         self.spec = GenerationSpec(episode, emitters, cells, float(info["qd_offset"]),
                                    self.learner.config.num_loops if self.learner else 0, start_key=evaluator.start_key)
-        self.ledger = Ledger(state.run.ledger)
-        self.ledger_seq = state.loop_state.get("ledger_seq", 0)
-        state.checkpoint_extra = lambda: {"ledger_seq": self.ledger_seq}
+        self.outbox: list[dict] = []  # the reports since the last checkpoint, posted once it is written
+        state.checkpoint_extra = lambda: {"outbox": list(self.outbox)}
         state.learner_part = self._learner_part if self.learner is not None else None
         self.device = None  # the GenerationState
         self.program = None  # the generation, compiled
@@ -104,10 +82,14 @@ class DeviceLoop:
         # the posts to the archive and the checkpoints' writes, in order, on one thread
         self.writer = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="archive-posts")
         self.writes: list[concurrent.futures.Future] = []
-        self.copies: dict[bool, object] = {}  # with the replay or not -> a copy of the learner state, compiled
+        self.copy = None  # a copy of the learner state but its replay, compiled
+        self.rows = None  # a chunk of the replay's newest rows (the chunk's position from the newest), compiled
+        self.chunk = 0  # its rows: those of a generation, rounded up to a power of two (at most the capacity)
+        self.snapshot_at = state.generation  # the generations the last snapshot (or checkpoint) holds
         self._merge = jax.jit(merge_mirror, donate_argnums=0)
         self.refreshed = time.monotonic()
-        self._replay_ledger()
+        for record in state.loop_state.get("outbox", []):  # the checkpoint's, perhaps not all posted before the stop
+            self._post(record)
 
     @staticmethod
     def describe(config) -> str:
@@ -120,18 +102,6 @@ class DeviceLoop:
 
     # ---- start: the ledger, the device state, the program --------------------------------------
 
-    def _replay_ledger(self) -> None:
-        """Post the records after the checkpoint again (a landed one is answered as a duplicate) and count them."""
-        records = self.ledger.records_after(self.ledger_seq)
-        if records:
-            log.info("the ledger holds %d generations after the checkpoint: posted to the archive again and counted",
-                     len(records))
-        for record in records:
-            self._post(record)
-            self.ledger_seq = record["seq"]
-            self._close(record, checkpoint=False)
-        self.dispatched = self.state.generation
-
     def _initial_state(self):
         """The archive's elites as the mirror, the learner's state of the checkpoint (or a fresh one)."""
         c, archive = self.state.config, self.state.archive
@@ -142,14 +112,11 @@ class DeviceLoop:
         learner_state = None
         if self.learner is not None:
             learner_state = self.learner.init(jax.random.PRNGKey(c.seed))
-            checkpoint, replay_buffer = self.state.restored
+            checkpoint, replay = self.state.restored
             if checkpoint is not None and "learner" in checkpoint:
-                saved = saved_learner_state(checkpoint, replay_buffer, learner_state)
-                if saved.replay is None:
-                    log.info("the checkpoint holds no replay buffer (checkpoint.replay_every): the learner's replay "
-                             "starts empty, and generations are GA-only until it holds a training batch again")
-                    saved = saved._replace(replay=learner_state.replay)
-                learner_state = transfers.to_device(saved)
+                saved = saved_learner_state(checkpoint, replay, learner_state)
+                learner_state = transfers.to_device(saved if replay is not None else
+                                                    saved._replace(replay=learner_state.replay))
         return initial_state(self.spec, mirror, learner_state, self.state.generation, c.seed)
 
     def compile(self) -> dict[str, float]:
@@ -167,10 +134,13 @@ class DeviceLoop:
         shape = jax.eval_shape(step, self.device)[1].genotypes
         sizes = sorted({min(1 << k, shape.shape[0]) for k in range(shape.shape[0].bit_length() + 1)})
         self.heads = {n: jax.jit(lambda rows, n=n: rows[:n]).lower(shape).compile() for n in sizes}
-        if self.learner is not None:  # the checkpoints' copies of the learner state
-            state, copy = self.device.learner, jax.jit(lambda tree: jax.tree.map(jnp.copy, tree))
-            for with_buffer in {False, self.state.config.checkpoint.replay_every > 0}:
-                self.copies[with_buffer] = copy.lower(state if with_buffer else state._replace(replay=None)).compile()
+        if self.learner is not None:  # the checkpoints' copy: the learner state, the replay's newest rows by chunks
+            c, state = self.state.config, self.device.learner
+            self.chunk = rows_bucket(c.batch_size * c.task.episode_length, c.learner.replay_capacity)
+            self.copy = jax.jit(lambda s: jax.tree.map(jnp.copy, s)).lower(state._replace(replay=None)).compile()
+            chunk = functools.partial(newest_rows, count=self.chunk)
+            self.rows = jax.jit(lambda replay, skip: chunk(replay, skip=skip)).lower(
+                state.replay, jax.ShapeDtypeStruct((), jnp.int32)).compile()
 
         return seconds
 
@@ -183,7 +153,7 @@ class DeviceLoop:
         pending = None
         self.clock = time.perf_counter()
         try:
-            with _interrupts_between_steps() as interrupted, jax.transfer_guard("disallow"):
+            with interrupts_between_generations() as interrupted, jax.transfer_guard("disallow"):
                 try:
                     while self._may_dispatch() and not interrupted():
                         self._refresh_mirror()
@@ -201,11 +171,10 @@ class DeviceLoop:
                 finally:
                     if pending is not None:
                         self._take(*pending)
+                    if self.state.checkpointed != self.state.generation:  # the generations since, and their posts
+                        self._checkpoint(None)
         finally:
             self._wait_writes(shutdown=True)
-            self.ledger.close()
-        if self.state.generation % self.state.config.checkpoint.every:
-            self.state.checkpoint()
         return self.state.done() or "the budget"
 
     def _may_dispatch(self) -> bool:
@@ -216,13 +185,10 @@ class DeviceLoop:
     def _snapshot_if_due(self) -> tuple[bool, object]:
         """Whether a checkpoint is due once the generation just dispatched is read, and then a copy of the learner's
         state after it (the next generation takes the state)."""
-        c = self.state.config.checkpoint
         if not self.state.checkpoint_due(self.dispatched):
             return False, None
-        if self.learner is None:
-            return True, None
-        with_buffer = c.replay_every > 0 and self.dispatched % c.replay_every == 0
-        return True, self._copy_learner(with_buffer)
+        generations, self.snapshot_at = self.dispatched - self.snapshot_at, self.dispatched
+        return True, self._copy_learner(generations) if self.learner is not None else None
 
     def _take(self, report, checkpoint: bool, snapshot) -> None:
         """Read a generation's report (the blocking read), journal it, post its elites, write its row."""
@@ -242,11 +208,7 @@ class DeviceLoop:
                   "archive": {k: int(v) if k == M.NUM_ELITES else float(v)
                               for k, v in small.archive._asdict().items()},
                   "losses": {k: float(v) for k, v in small.losses.items()}, "replay_size": int(small.replay_size)}
-        self.ledger.append(record)
-        self.ledger_seq = self.ledger.seq
-        record["seq"] = self.ledger_seq
-        faults.point("ledger-appended", record["generation"])
-        self.writes.append(self.writer.submit(self._post, record))
+        self.outbox.append(record)
         now = time.perf_counter()
         seconds, self.clock = now - self.clock, now
         # evaluate: the device's time the host waited for (the read, and a dispatch held by the generation before)
@@ -265,6 +227,7 @@ class DeviceLoop:
             request_id=f"{self.state.run_id}:{record['generation']}",
             metadata={"generation": record["generation"], "parents": record["parents"].astype(np.int64),
                       "eval_key": record["eval_key"]})
+        faults.point("inserted", record["generation"])
         agree = (reply["status"] <= Status.IMPROVED) & (reply["cells"] == record["cell"])
         if not np.all(agree):
             log.warning("the archive decided %d of %d elites of generation %d otherwise than the device mirror "
@@ -282,7 +245,7 @@ class DeviceLoop:
         if self.learner is not None:
             columns.update(M.learner_columns(record["losses"]))
             columns[M.REPLAY_SIZE] = record["replay_size"]
-            self.state.replay_rows = record["replay_size"]
+            self.state.add_transitions(record["env_steps"])  # the rows the generation added to the replay
         phases = {"evaluate": 0.0, "insert": 0.0, **(phases or {}), "checkpoint": 0.0}
         self.state.close_generation(columns, seconds, phases, checkpoint=checkpoint, archive=record["archive"])
 
@@ -302,39 +265,50 @@ class DeviceLoop:
 
     # ---- checkpoints ---------------------------------------------------------------------------------
 
-    def _learner_part(self, with_buffer: bool):
-        """The learner's state for a checkpoint: the copy made for it, or (a stop's checkpoint, nothing in flight)
-        a copy of the state now, read on the writer's thread."""
+    def _learner_part(self, new_rows: int):
+        """The learner's part of a checkpoint, read on the writer's thread: the copy made for it, or (a stop's
+        checkpoint, nothing in flight) a copy of the state now; the last `new_rows` rows of its replay's copy."""
         copy = self.snapshot
         if copy is None:
-            if with_buffer not in self.copies:  # stopped before the programs were compiled
+            if self.copy is None:  # stopped before the programs were compiled
                 return None
-            copy = self._copy_learner(with_buffer)
+            copy = self._copy_learner(self.state.generation - self.snapshot_at)
+            self.snapshot_at = self.state.generation
 
         def fetch() -> dict:
-            host = transfers.to_host(copy)
-            return {"state": host if with_buffer else host._replace(replay=None), "transitions_added": 0}
+            state, chunks = transfers.to_host(copy)
+            held = sum(len(c.rewards) for c in chunks)
+            if new_rows > held:
+                raise RuntimeError(f"{new_rows:,} rows since the last checkpoint, its copy holds {held:,}")
+            rows = [np.concatenate(x)[held - new_rows:] for x in zip(*chunks)] if new_rows else None
+            return {"state": state, "replay_rows": Batch(*rows) if rows else None}
 
         return fetch
 
-    def _copy_learner(self, with_buffer: bool):
-        """A copy on the device of the learner's state now (with its replay or not), for a checkpoint to read."""
-        state = self.device.learner
-        return self.copies[with_buffer](state if with_buffer else state._replace(replay=None))
+    def _copy_learner(self, generations: int):
+        """A copy on the device of the learner state now and of the rows its replay took over the last
+        `generations` generations (at most B x T each), in chunks, oldest first (at most the capacity)."""
+        c, state = self.state.config, self.device.learner
+        rows = min(generations * c.batch_size * c.task.episode_length, c.learner.replay_capacity)
+        skips = [k * self.chunk for k in reversed(range(-(-rows // self.chunk)))]
+        return self.copy(state._replace(replay=None)), [self.rows(state.replay, jax.device_put(np.int32(skip)))
+                                                        for skip in skips]
 
     def _checkpoint(self, snapshot) -> None:
+        """A checkpoint of the generations taken (its learner part `snapshot`, or a copy of now), then the posts of
+        its outbox, on the writer's thread."""
         start = time.perf_counter()
         self.snapshot = snapshot
         try:
             checkpoint, learner_part = self.state.start_checkpoint()
         finally:
             self.snapshot = None
-        self.ledger.rotate()
-        seq = self.ledger_seq
+        posts, self.outbox = self.outbox, []
 
         def write() -> None:
             self.state.write_checkpoint(checkpoint, learner_part)
-            self.ledger.drop_through(seq)
+            for record in posts:
+                self._post(record)
 
         self._wait_writes(done_only=True)
         self.writes.append(self.writer.submit(write))

@@ -24,7 +24,6 @@ ENV_STEPS, ENV_STEPS_PER_S, LEARNER_STEPS_PER_S = "env_steps", "env_steps_per_s"
 CRITIC_LOSS, ACTOR_LOSS, ALPHA, REPLAY_SIZE = "critic_loss", "actor_loss", "alpha", "replay_size"
 LEARNER = (CRITIC_LOSS, ACTOR_LOSS, ALPHA, REPLAY_SIZE)
 TRAIN_RETURN = "train_return"  # single-policy: the mean return of the training episodes
-LEARNER_STEPS_LOST = "learner_steps_lost"  # sync: critic steps a lost learner process took with it
 
 def phase(name: str) -> str:
     """The column of a phase's seconds: `time_select`, ..."""
@@ -43,7 +42,7 @@ def added(origin: str) -> str:
 
 COLUMNS = (GENERATION, EVALUATIONS, TIME, *ARCHIVE, *map(offspring, ORIGINS), *map(added, ORIGINS),
            *map(phase, PHASES), TIME_GENERATION, ENV_STEPS, ENV_STEPS_PER_S, LEARNER_STEPS_PER_S, *LEARNER,
-           TRAIN_RETURN, LEARNER_STEPS_LOST)
+           TRAIN_RETURN)
 REQUIRED = (GENERATION, EVALUATIONS, TIME)  # numbers on every row
 NULLABLE = (QD_SCORE, COVERAGE, MAX_FITNESS, MEAN_FITNESS)  # numbers, or null while the archive is empty
 

@@ -96,12 +96,13 @@ def make_offspring(state: RunState, policy: PolicyNetwork, learner, index: int) 
 
 
 def insert_offspring(state: RunState, g: int, groups: dict, parent_ids: dict, evaluation, keys: np.ndarray,
-                     slots: np.ndarray | None) -> dict:
+                     slots: np.ndarray | None) -> tuple[dict, dict | None]:
     """Generation `g`'s one insert (as QDax adds a whole batch at once): offspring of several operators
     competing for a cell are decided together, and each addition counts for its own origin. `evaluation` has
     the batch's fitness and descriptors (in the order of `groups`), `keys` its evaluation keys and `slots` its
     (slot, batch size), where a playback can repeat them bit for bit (None for streamed episodes). Returns
-    the row's offspring and additions per origin."""
+    the row's offspring and additions per origin, and the archive's metrics just after the insert (those of
+    its first time, for a generation run again after a stop; None where the archive refused it)."""
     genotypes = np.concatenate(list(groups.values())).astype(np.float32)
     origins = np.concatenate([np.full(len(v), ORIGINS.index(o), np.uint8) for o, v in groups.items()])
     metadata = {"generation": g, "parents": np.concatenate(list(parent_ids.values())), "eval_key": keys}
@@ -113,12 +114,13 @@ def insert_offspring(state: RunState, g: int, groups: dict, parent_ids: dict, ev
         reply = state.archive.insert(genotypes, evaluation.fitness, evaluation.descriptors, origins,
                                      request_id=request_id, metadata=metadata)
     except RequestIdReused:
-        # Resumed after this generation's insert had landed: its re-run selected from an archive that
-        # already held it, so its offspring differ. The archive keeps the first batch (one per generation).
-        log.warning("generation %d had reached the archive before the interruption (request %s): its re-run's "
-                    "offspring are not inserted again, and its additions are not counted", g, request_id)
-        return columns
+        # A generation run again after a stop is its journaled batch, evaluated again: the archive holds it already
+        # and answers it as before. Another batch under its id means the evaluation was not repeatable here.
+        log.warning("generation %d was run again after a stop and its batch differs from the one the archive holds "
+                    "(request %s): the archive keeps the first, and the re-run's additions are not counted", g,
+                    request_id)
+        return columns, None
     new = reply["status"] <= Status.IMPROVED
     for origin in groups:
         columns[M.added(origin)] = int(np.sum(new & (origins == ORIGINS.index(origin))))
-    return columns
+    return columns, reply["archive"]

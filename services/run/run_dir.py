@@ -6,10 +6,12 @@
                          its embedded archive)
     metrics.jsonl/.csv   one row per generation (`services.run.metrics`)
     archive/             the embedded archive's store (snapshot + journal), unless the run used a remote one
-    archive.address      while the run runs: HOST:PORT of its embedded archive service (`gacqd view` follows it)
-    checkpoints/         checkpoint.msgpack (counters, the last row, the learner's networks and optimizers) and
-                         replay_buffer-G.msgpack (the learner's replay buffer at generation G, every `replay_every`)
-    ledger/              pipeline device: every generation's report, journaled before the archive sees it
+    archive.address      while the run runs: HOST:PORT of its embedded archive service (`gacqd view` follows it),
+                         the run's process id and host (a file a kill -9 left is known as stale)
+    checkpoints/         checkpoint.msgpack (counters, the last row, the learner's networks, optimizers and key,
+                         what the loop keeps) and replay-FIRST.msgpack: the learner's replay by increments, each
+                         the rows appended from the FIRST-th on until a checkpoint (those it still holds)
+    ledger/              pipeline sync: each generation's offspring, journaled before they are evaluated
                          (`services.run.ledger.Ledger`); the files a checkpoint covers are removed
     tensorboard/         the metrics rows as TensorBoard scalars (`tensorboard --logdir RUN_DIR`)
     transfers.json       per session that ran to its budget: its evaluations and the bytes each process moved
@@ -24,6 +26,7 @@ import csv
 import json
 import os
 import shutil
+import socket
 import time
 import tomllib
 import uuid
@@ -36,7 +39,7 @@ from services.run.metrics import COLUMNS
 
 CHECKPOINT = "checkpoint.msgpack"
 ARCHIVE_ADDRESS = "archive.address"  # HOST:PORT of the run's embedded archive service while the run runs
-BUFFER_PREFIX = "replay_buffer-"  # replay_buffer-GENERATION.msgpack: the learner's replay buffer
+SEGMENT_PREFIX = "replay-"  # replay-FIRST.msgpack: rows of the learner's replay from its FIRST append on
 
 
 def default_run_dir(config: RunConfig) -> str:
@@ -204,17 +207,21 @@ class RunDirectory:
             raise ValueError(f"{self.config_file}: not valid TOML: {err}") from None
 
     def live_archive_address(self) -> str | None:
-        """HOST:PORT of the run's embedded archive service while the run runs (None: no such service)."""
+        """HOST:PORT of the run's embedded archive service while the run runs (None: no such service, or the file a
+        run killed with SIGKILL left behind, its process gone from this machine)."""
         try:
             with open(self.archive_address) as f:
-                return f.read().strip() or None
+                address, pid, host = (f.read().split() + ["", "", ""])[:3]
         except FileNotFoundError:
             return None
+        if pid.isdigit() and host == socket.gethostname() and not _alive(int(pid)):
+            return None
+        return address or None
 
     def write_archive_address(self, address: str) -> None:
-        """Say where the run's embedded archive service listens, for `gacqd view RUN_DIR`, while the run runs."""
-        with open(self.archive_address, "w") as f:
-            f.write(address)
+        """Say where the run's embedded archive service listens, for `gacqd view RUN_DIR`, while the run runs: with
+        the process id and host of the run, so a file left by a killed run is known as stale."""
+        atomic_write(self.archive_address, f"{address}\n{os.getpid()}\n{socket.gethostname()}\n".encode())
 
     def remove_archive_address(self) -> None:
         with contextlib.suppress(FileNotFoundError):
@@ -246,52 +253,80 @@ class RunDirectory:
 
     # ---- checkpoints -------------------------------------------------------------------------------
 
-    def save_checkpoint(self, checkpoint: dict, replay_buffer: Any | None) -> None:
-        """The checkpoint, and with it (every `replay_every`) the replay buffer in a file of its generation.
-        The buffer's file is written first and the older ones removed only once the checkpoint is: a run killed
-        in between leaves a buffer newer than its checkpoint, which `load_checkpoint` passes over."""
-        generation = checkpoint["generation"]
-        if replay_buffer is not None:
-            atomic_write(self._buffer_path(generation),
-                         pack({"generation": generation, "leaves": _leaves(replay_buffer)}))
+    def save_checkpoint(self, checkpoint: dict, replay_rows: Any | None = None) -> None:
+        """The checkpoint, and before it `replay_rows` (a `Batch` of host arrays): the rows the learner's replay
+        took since the checkpoint before, the last of the `checkpoint["transitions"]` ever appended, in a segment
+        file of their own. Segments no longer needed go once the checkpoint is written: those whose rows the
+        buffer has overwritten since (`checkpoint["replay_capacity"]` rows back), and any a checkpoint killed in
+        its writing left after its own, which `load_checkpoint` passes over."""
+        total = checkpoint.get("transitions", 0)
+        if replay_rows is not None and len(replay_rows.rewards):
+            first = total - len(replay_rows.rewards)
+            atomic_write(self._segment_path(first), pack({"first": first, "leaves": _leaves(replay_rows)}))
         atomic_write(os.path.join(self.checkpoints, CHECKPOINT), pack(checkpoint))
-        kept = self._buffer_generation(generation)
-        for g in self._buffer_generations():
-            if g != kept:
-                os.remove(self._buffer_path(g))
+        capacity = checkpoint.get("replay_capacity", 0)
+        segments = self._segments()
+        for (first, path), following in zip(segments, [f for f, _ in segments[1:]] + [None]):
+            overwritten = following is not None and following <= total - capacity  # a later one starts early enough
+            if first >= total or overwritten:
+                os.remove(path)
 
     def checkpoint_counters(self) -> dict | None:
         """The last checkpoint's generations, evaluations and elapsed seconds (where a resume continues from),
         read without its networks' arrays being used; None without a checkpoint."""
+        checkpoint = self._read_checkpoint()
+        return None if checkpoint is None else {k: checkpoint[k] for k in ("generation", "evaluations", "elapsed")}
+
+    def _read_checkpoint(self) -> dict | None:
         path = os.path.join(self.checkpoints, CHECKPOINT)
         if not os.path.exists(path):
             return None
         with open(path, "rb") as f:
-            checkpoint = unpack_trusted(f.read())
-        return {k: checkpoint[k] for k in ("generation", "evaluations", "elapsed")}
+            return unpack_trusted(f.read())
 
-    def load_checkpoint(self) -> tuple[dict | None, dict | None]:
-        """The last checkpoint and the newest replay buffer saved at or before it (None for either missing)."""
-        def read(path):
+    def load_checkpoint(self) -> tuple[dict | None, Any | None]:
+        """The last checkpoint and the learner's replay buffer at it (a `ReplayState` of host arrays, rebuilt from
+        the segments: `learner.replay.ring_from_rows`); None for either missing (no checkpoint; no transitions)."""
+        checkpoint = self._read_checkpoint()
+        total = 0 if checkpoint is None else checkpoint.get("transitions", 0)
+        if not total:
+            return checkpoint, None
+        from learner.replay import Batch, ring_from_rows
+
+        capacity, segments = checkpoint["replay_capacity"], []
+        low, covered = max(total - capacity, 0), total  # it holds appends [low, total); segments read: [covered, ...)
+        for first, path in reversed([s for s in self._segments() if s[0] < total]):
+            if covered <= low:
+                break
             with open(path, "rb") as f:
-                return unpack_trusted(f.read())
+                rows = Batch(*unpack_trusted(f.read())["leaves"])
+            if first + len(rows.rewards) < covered:
+                break  # a gap
+            segments.insert(0, (first, rows))
+            covered = first
+        if covered > low:
+            raise ValueError(f"{self.checkpoints}: the replay segments do not hold the checkpoint's last "
+                             f"{total - low:,} transitions (appends {low:,} to {total:,}): the run's folder is "
+                             "incomplete")
+        return checkpoint, ring_from_rows(segments, total, capacity)
 
-        path = os.path.join(self.checkpoints, CHECKPOINT)
-        if not os.path.exists(path):
-            return None, None
-        checkpoint = read(path)
-        generation = self._buffer_generation(checkpoint["generation"])
-        return checkpoint, None if generation is None else read(self._buffer_path(generation))
+    def _segment_path(self, first: int) -> str:
+        return os.path.join(self.checkpoints, f"{SEGMENT_PREFIX}{first:015d}.msgpack")
 
-    def _buffer_path(self, generation: int) -> str:
-        return os.path.join(self.checkpoints, f"{BUFFER_PREFIX}{generation}.msgpack")
+    def _segments(self) -> list[tuple[int, str]]:
+        """(index of the first row, path) of the replay segments, in order."""
+        names = (n for n in os.listdir(self.checkpoints) if n.startswith(SEGMENT_PREFIX) and n.endswith(".msgpack"))
+        return sorted((int(n[len(SEGMENT_PREFIX):-len(".msgpack")]), os.path.join(self.checkpoints, n)) for n in names)
 
-    def _buffer_generations(self) -> list[int]:
-        names = (n for n in os.listdir(self.checkpoints) if n.startswith(BUFFER_PREFIX) and n.endswith(".msgpack"))
-        return sorted(int(n[len(BUFFER_PREFIX):-len(".msgpack")]) for n in names)
 
-    def _buffer_generation(self, at: int) -> int | None:
-        return max((g for g in self._buffer_generations() if g <= at), default=None)
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
 
 
 def _leaves(tree) -> list:

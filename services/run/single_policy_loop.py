@@ -33,6 +33,9 @@ class SinglePolicyLoop(SyncLoop):
         trainer = self.trainer.compile.remote()
         return {"rollout": max(self.pool.warmup(1)), "trainer": ray.get(trainer)}
 
+    def close(self) -> None:
+        """Nothing to close: its generations are not journaled (a resumed trainer restarts its episodes)."""
+
     def step(self) -> dict:
         state, g, phases = self.state, self.state.generation, Phases()
         trained = ray.get(self.trainer.train.remote())
@@ -40,10 +43,11 @@ class SinglePolicyLoop(SyncLoop):
         phases.lap("train")
         result = self.pool.evaluate(actor, state.keys(g).evaluation)  # the greedy actor, measured
         phases.lap("evaluate")
-        columns = insert_offspring(state, g, {"actor": actor}, {"actor": np.full((1, 2), -1, np.int64)},
-                                   result.evaluation, result.keys, result.slots)
+        columns, archive = insert_offspring(state, g, {"actor": actor}, {"actor": np.full((1, 2), -1, np.int64)},
+                                            result.evaluation, result.keys, result.slots)
         phases.lap("insert")
         columns.update(M.learner_columns(trained))
         columns.update({M.TRAIN_RETURN: trained["mean_return"], M.ENV_STEPS: trained["env_steps"]})
+        state.add_transitions(trained["env_steps"])
         return state.close_generation(columns, phases.total, {**phases.seconds, "checkpoint": 0.0},
-                                      busy_phase="train")
+                                      busy_phase="train", archive=archive)

@@ -14,6 +14,7 @@ from jax.flatten_util import ravel_pytree
 
 from evaluators.tasks import make_task
 from learner.gac import Learner
+from learner.replay import saved_rows
 from learner.single_policy import SinglePolicyTrainer
 from services.common.config import RunConfig
 
@@ -65,12 +66,10 @@ class SinglePolicyService:
         """The greedy actor's genotype."""
         return np.asarray(ravel_pytree(self._state.learner.ac.actor)[0])
 
-    def state(self, include_replay: bool = True) -> dict:
-        """Host copy of the learner's state (the environments restart their episodes on restore)."""
-        learner = self._state.learner
-        learner = learner if include_replay else learner._replace(replay=None)
-        return {"state": jax.device_get(learner), "transitions_added": self.transitions_added,
-                "step": int(self._state.step)}
+    def state(self, replay_rows: int = 0) -> dict:
+        """What a checkpoint saves of the learner (`learner.replay.saved_rows`: the replay's newest `replay_rows`
+        rows) and the step count; the environments restart their episodes on restore."""
+        return {**saved_rows(self._state.learner, replay_rows, self.transitions_added), "step": int(self._state.step)}
 
     def restore(self, saved: dict) -> None:
         learner = saved["state"]

@@ -2,11 +2,15 @@
 
     select    2 n_ga + n_pg parents from the archive service (uniform over filled cells)
     vary      GA iso+line on n_ga pairs (here), PG variation of n_pg parents (learner), the greedy actor
+    journal   the offspring into the run's ledger (`services.run.ledger`, fsynced)
     evaluate  all B offspring on the evaluator pool (transitions stay in Ray's object store)
     insert    the whole batch into the archive service in one request (request id RUN:GENERATION)
     learn     the pool's transition references to the learner, then train(): G loops of G_critic / G_actor
 
-Generation 0 evaluates B random policies. Reproducible for a seed.
+Generation 0 evaluates B random policies. Reproducible for a seed, and across any stop: a generation after the
+last checkpoint runs again from its journaled offspring (its insert may have landed, so selecting again could
+give others), and a restarted learner is given the checkpoint, then trained again on the generations since
+(their offspring evaluated again: the pool gives the same transitions for the same batch and key).
 """
 
 from __future__ import annotations
@@ -17,9 +21,11 @@ import numpy as np
 import ray
 
 from evaluators.evaluation import Transitions
+from learner import faults
 from services.run import metrics as M
+from services.run.ledger import Ledger
 from services.run.offspring import batch_split, compile_random_policies, insert_offspring, make_offspring
-from services.run.state import RunState
+from services.run.state import RunState, interrupts_between_generations
 
 
 class Phases:
@@ -46,6 +52,9 @@ class SyncLoop:
     def __init__(self, state: RunState, pool, learner=None):
         self.state, self.pool, self.learner = state, pool, learner
         self.policy = pool.policy
+        self.ledger = Ledger(state.run.ledger)
+        self.journaled = self.ledger.records_from(state.generation)  # generation -> its offspring, after the checkpoint
+        state.on_checkpoint = self._checkpointed
 
     @staticmethod
     def describe(config) -> str:
@@ -68,38 +77,64 @@ class SyncLoop:
 
     def run(self) -> str:
         """Run to the budget; returns what stopped it."""
-        while (reason := self.state.done()) is None:
-            self.step()
-        if self.state.generation % self.state.config.checkpoint.every:
-            self.state.checkpoint()
+        with interrupts_between_generations() as interrupted:  # Ctrl-C and SIGTERM: at the end of a generation
+            try:
+                while (reason := self.state.done()) is None and not interrupted():
+                    self.step()
+                self.state.checkpoint()
+            finally:
+                self.close()
         return reason
+
+    def close(self) -> None:
+        self.ledger.close()
+
+    def _checkpointed(self, generation: int) -> None:
+        """A checkpoint of `generation` generations is written: their offspring are no longer needed."""
+        self.ledger.rotate()
+        self.ledger.drop_before(generation)
+        self.journaled = {g: r for g, r in self.journaled.items() if g >= generation}
 
     def step(self) -> dict:
         """One generation; returns its metrics row."""
         state, g, phases = self.state, self.state.generation, Phases()
-        lost = 0
-        try:
-            groups, parent_ids = self._offspring(g, phases)
-        except ray.exceptions.RayActorError as err:  # the learner was lost while it made them
-            lost += state.learner_lost(err).steps_lost
-            groups, parent_ids = make_offspring(state, self.policy, self.learner, g).wait()  # the same parents
+        record = self.journaled.get(g)
+        if record is None:
+            try:
+                groups, parent_ids = self._offspring(g, phases)
+            except ray.exceptions.RayActorError as err:  # the learner was lost while it made them
+                self._learner_lost(err)
+                groups, parent_ids = make_offspring(state, self.policy, self.learner, g).wait()  # the same parents
+            self.journaled[g] = record = {"generation": g, "groups": groups, "parent_ids": parent_ids}
+            self.ledger.append(record)
+        groups, parent_ids = record["groups"], record["parent_ids"]
         phases.lap("vary")
-        result = self.pool.evaluate(np.concatenate(list(groups.values())).astype(np.float32), state.keys(g).evaluation)
+        result = self._evaluate(record)
         phases.lap("evaluate")
-        columns = insert_offspring(state, g, groups, parent_ids, result.evaluation, result.keys, result.slots)
+        columns, archive = insert_offspring(state, g, groups, parent_ids, result.evaluation, result.keys,
+                                            result.slots)
+        faults.point("inserted", g)
         phases.lap("insert")
         columns[M.ENV_STEPS] = int(np.sum(result.evaluation.episode_lengths))
         if self.learner is not None:
             try:
                 trained = self._learn(result.transitions)
             except ray.exceptions.RayActorError as err:
-                lost += state.learner_lost(err).steps_lost
+                self._learner_lost(err)
                 trained = self._learn(result.transitions)  # the transitions are still in the object store
             state.add_transitions(columns[M.ENV_STEPS])
             columns.update(M.learner_columns(trained))
-            columns[M.LEARNER_STEPS_LOST] = lost
         phases.lap("learn")
-        return state.close_generation(columns, phases.total, {**phases.seconds, "checkpoint": 0.0})
+        return state.close_generation(columns, phases.total, {**phases.seconds, "checkpoint": 0.0}, archive=archive)
+
+    def _evaluate(self, record: dict):
+        genotypes = np.concatenate(list(record["groups"].values())).astype(np.float32)
+        return self.pool.evaluate(genotypes, self.state.keys(record["generation"]).evaluation)
+
+    def _learner_lost(self, err: Exception) -> None:
+        """The restarted learner, given the last checkpoint, trained again on each generation since: what it was."""
+        for g in range(self.state.learner_lost(err), self.state.generation):
+            self._learn(self._evaluate(self.journaled[g]).transitions)
 
     def _offspring(self, g: int, phases: Phases):
         offspring = make_offspring(self.state, self.policy, self.learner, g)
