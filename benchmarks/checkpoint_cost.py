@@ -8,8 +8,10 @@ G = 150) and `paper` the paper's B = 128, T = 1000 (G = 150). Each is a real `ga
 checkpointing every generation (the default), with extra `--set` overrides after the configs. A checkpoint's
 seconds are `RunState.write_checkpoint`'s (the learner's part read from its device or process, the files written
 and synced), wherever it runs (the device loop writes on a thread of its own), and its bytes the sizes of the
-files it wrote or rewrote in RUN_DIR/checkpoints/. Only interfaces that were there before the replay went into
-every checkpoint are used, so an older checkout measures its own cost: `--label` names which.
+files it wrote or rewrote in RUN_DIR/checkpoints/. The record also holds the run's bytes moved per evaluation
+(`benchmarks.transfers.per_evaluation`: host <-> device and between processes, the checkpoints' reads included).
+Only interfaces that were there before the replay went into every checkpoint are used, so an older checkout
+measures its own cost: `--label` names which.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ import sys
 import tempfile
 import time
 
-from benchmarks.common import card_name, in_own_process, versions, write_records
+from benchmarks.common import add_job_argument, answered_job, card_name, in_own_process, versions, write_records
 
 SETTINGS = {
     "makerun": ["task.episode_length=100", "batch_size=32", "learner.num_loops=150"],
@@ -42,6 +44,7 @@ def _files(folder: str) -> dict[str, tuple[int, int]]:
 
 def one(args, spec: str, root: str) -> dict:
     """Run one configuration in this process with its checkpoints timed and weighed; its record."""
+    from benchmarks.transfers import per_evaluation
     from services.common import config as cfg
     from services.run.run_dir import RunDirectory
     from services.run.session import execute
@@ -65,7 +68,10 @@ def one(args, spec: str, root: str) -> dict:
                                         f"budget.generations={args.generations}", f"seed={args.seed}", *args.set],
                          task="ant_uni")
     summary = execute(config, os.path.join(root, spec.replace(":", "_")), quiet=True)
-    rows = RunDirectory(summary["run_dir"]).rows()
+    run = RunDirectory(summary["run_dir"])
+    rows = run.rows()
+    with open(run.transfers) as f:
+        moved = per_evaluation(json.load(f))
     steady = [m for m in measured if m["generation"] >= 2]  # past the first generations' warm-up
     generation = statistics.median(r["time_generation"] for r in rows[1:])
     seconds = statistics.median(m["seconds"] for m in steady)
@@ -74,7 +80,10 @@ def one(args, spec: str, root: str) -> dict:
             "generations": args.generations, "card": card_name(), "devices": summary["devices"],
             "median_generation_seconds": generation, "median_checkpoint_seconds": seconds,
             "median_checkpoint_bytes": statistics.median(m["bytes"] for m in steady),
-            "checkpoint_share_of_generation": seconds / generation, "checkpoints": measured, "versions": versions()}
+            "checkpoint_share_of_generation": seconds / generation,
+            "host_device_bytes_per_evaluation": moved["host_device_bytes_per_evaluation"],
+            "between_processes_bytes_per_evaluation": moved["bytes_per_evaluation"]["from_process"],
+            "checkpoints": measured, "versions": versions()}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -86,11 +95,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--set", action="append", default=[], help="a config override for every configuration")
     parser.add_argument("--label", default="", help="what the checkout measured is (e.g. before, after)")
     parser.add_argument("--out", default=None, help="records file; records of other labels in it are kept")
-    parser.add_argument("--one", default=None, help=argparse.SUPPRESS)  # a child process: one configuration
+    add_job_argument(parser)
     args = parser.parse_args(argv)
-    if args.one:
-        job = json.loads(args.one)
-        print(json.dumps(one(args, job["spec"], job["root"])))
+    if answered_job(args, one):
         return 0
     root = tempfile.mkdtemp(prefix="gacqd-checkpoint-cost-")
     records = []

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import platform
@@ -45,6 +46,20 @@ def versions() -> dict[str, str]:
         except metadata.PackageNotFoundError:
             found[name] = "missing"
     return {"python": platform.python_version(), **found}
+
+
+def add_job_argument(parser) -> None:
+    """The hidden `--one JOB` of a benchmark's child process (`in_own_process`)."""
+    parser.add_argument("--one", default=None, help=argparse.SUPPRESS)
+
+
+def answered_job(args, one: Callable[..., dict]) -> bool:
+    """In a child process (`--one JOB` given): print `one(args, **JOB)`, the record its parent reads; whether it
+    was one."""
+    if not args.one:
+        return False
+    print(json.dumps(one(args, **json.loads(args.one))))
+    return True
 
 
 def in_own_process(module: str, argv: list[str], job: dict) -> dict:

@@ -24,7 +24,6 @@ run; runs that would start past `--deadline` seconds are left out.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import sys
@@ -182,7 +181,7 @@ def plot(records: list[dict], path: str) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from benchmarks.common import in_own_process, write_records
+    from benchmarks.common import add_job_argument, answered_job, in_own_process, write_records
 
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -204,11 +203,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="refuse to record a run whose evaluators computed on another backend")
     parser.add_argument("--out", default=None)
     parser.add_argument("--plot", default=None, help="a PNG of QD-score against wall-clock and evaluations")
-    parser.add_argument("--one", default=None, help=argparse.SUPPRESS)  # a child process: one configuration
+    add_job_argument(parser)
     args = parser.parse_args(argv)
-    if args.one:
-        job = json.loads(args.one)
-        print(json.dumps(one(args, job["task"], job["spec"], job["loops"], job["seed"], job["root"])))
+    if answered_job(args, one):
         return 0
     root = args.runs or tempfile.mkdtemp(prefix="gacqd-ttq-")
     os.makedirs(root, exist_ok=True)

@@ -21,7 +21,7 @@ import os
 import sys
 import tempfile
 
-from benchmarks.common import in_own_process, write_records
+from benchmarks.common import add_job_argument, answered_job, in_own_process, write_records
 from benchmarks.time_to_quality import parse_config, pipeline_overrides
 
 KINDS = ("to_device", "to_host", "from_process")
@@ -85,11 +85,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--evaluations", type=int, default=320)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=None)
-    parser.add_argument("--one", default=None, help=argparse.SUPPRESS)  # a child process: one configuration
+    add_job_argument(parser)
     args = parser.parse_args(argv)
-    if args.one:
-        job = json.loads(args.one)
-        print(json.dumps(one(args, job["spec"], job["root"])))
+    if answered_job(args, one):
         return 0
     root = tempfile.mkdtemp(prefix="gacqd-transfers-")
     records = []

@@ -83,6 +83,7 @@ def _assert_same(got: tuple[list[dict], dict], want: tuple[list[dict], dict]) ->
     ("sync", "inserted:3"),  # generation 3 in the archive, its learning and checkpoint (at 4) not done
     ("sync", "any-time"),
     ("sync", "sigterm"),  # noted, and the run stops at the end of the generation under way
+    ("device", "inserted:3"),  # generation 3 posted to the archive, after the checkpoint that holds it
     ("device", "checkpointed:4"),  # the checkpoint of generation 3 written, its posts and row not done
     ("device", "any-time"),
     ("device", "sigterm"),
