@@ -3,15 +3,16 @@
     python -m benchmarks.checkpoint_cost --configs makerun:device paper:device --generations 6 \
         --label after --out benchmarks/results/checkpoint_cost_cpu.json
 
-A configuration is SETTINGS:PIPELINE; SETTINGS `makerun` is `make run`'s (pga-me-td3 on ant_uni, B = 32, T = 100,
-G = 150) and `paper` the paper's B = 128, T = 1000 (G = 150). Each is a real `gacqd run` in a process of its own,
-checkpointing every generation (the default), with extra `--set` overrides after the configs. A checkpoint's
-seconds are `RunState.write_checkpoint`'s (the learner's part read from its device or process, the files written
-and synced), wherever it runs (the device loop writes on a thread of its own), and its bytes the sizes of the
-files it wrote or rewrote in RUN_DIR/checkpoints/. The record also holds the run's bytes moved per evaluation
-(`benchmarks.transfers.per_evaluation`: host <-> device and between processes, the checkpoints' reads included).
-Only interfaces that were there before the replay went into every checkpoint are used, so an older checkout
-measures its own cost: `--label` names which.
+A configuration is SETTINGS:PIPELINE; SETTINGS `makerun` is `make run`'s (pga-me-td3 on ant_uni, B = 32, T = 100, G
+= 150), `paper` the paper's B = 128, T = 1000 (G = 150) and `large` a GPU's one-program generation, B = 16,384, T =
+1000 (G = 150 a generation: its B x T rows exceed the replay's 10^6, so each checkpoint writes the whole buffer).
+Each is a real `gacqd run` in a process of its own, checkpointing every generation (the default), with the `--set`
+overrides given. A checkpoint's seconds are `RunState.write_checkpoint`'s (the learner's part read from its device
+or process, the files written and synced), wherever it runs (the device loop writes on a thread of its own), and
+its bytes the sizes of the files it wrote or rewrote in RUN_DIR/checkpoints/. The record also holds the run's bytes
+moved per evaluation (`benchmarks.transfers.per_evaluation`: host <-> device and between processes, the
+checkpoints' reads included). Only interfaces that were there before the replay went into every checkpoint are
+used, so an older checkout measures its own cost: `--label` names which.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from benchmarks.common import add_job_argument, answered_job, card_name, in_own_
 SETTINGS = {
     "makerun": ["task.episode_length=100", "batch_size=32", "learner.num_loops=150"],
     "paper": ["task.episode_length=1000", "batch_size=128", "learner.num_loops=150"],
+    "large": ["task.episode_length=1000", "batch_size=16384", "learner.num_loops=150"],  # a GPU's one program
 }
 
 

@@ -24,6 +24,8 @@
 #                       128 evaluations, seed 0, QD-score at 30/60/120 s, each configuration in its own process and
 #                       refused unless it ran on the GPU (CONFIGS, default "device:16384:150 sync:4096 qdax:4096"):
 #                       one_program.json and .png; a configuration that would end past DEADLINE is left out
+#   checkpoint_cost     a checkpoint's seconds and bytes against the generation's, ant_uni, T = 1000, the device
+#                       pipeline at B = 128 and 16,384 (CONFIGS, default "paper:device large:device"): checkpoint_cost.json
 #   runs                the PGA-ME presets on ant_uni, GENERATIONS each: runs.tar.gz
 #   crossq              PGA-ME (CrossQ) beside PGA-ME (TD3) at the paper's sizes (ant_uni, T = 1000, CrossQ's
 #                       2048-wide critics, 300 critic steps a generation, EVALUATIONS each (default 1,280: ten
@@ -94,6 +96,12 @@ job_one_program() {
     --G 150 --batch-size 128 --seeds 0 --marks 30 60 120 --episode-length 1000 --require-backend gpu \
     --deadline $(( $(left) - 150 )) --runs /tmp/one-program-runs --out "$OUT/one_program.json" \
     --plot "$OUT/one_program.png"
+}
+
+job_checkpoint_cost() {
+  # shellcheck disable=SC2086
+  timeout "$(left)" python3 -m benchmarks.checkpoint_cost --configs ${CONFIGS:-paper:device large:device} \
+    --generations 5 --label gpu --out "$OUT/checkpoint_cost.json"
 }
 
 job_learner() {
