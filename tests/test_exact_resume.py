@@ -21,12 +21,16 @@ from services.run.run_dir import RunDirectory
 
 GENERATIONS = 6
 # checkpoint.every = 2: a kill can land generations after the last checkpoint, one of them already in the archive
-COMMON = ["learner.num_loops=3", "learner.pg_steps=3", "learner.replay_capacity=5000", "learner.batch_size=32",
+COMMON = ["learner.num_loops=3", "learner.pg_steps=3", "learner.batch_size=32",
           "learner.actor_critic.critic_hidden=[32, 32]", "archive.cvt_cells=32", "checkpoint.every=2",
           "budget.evaluations=0"]
-SETTINGS = {"sync": ["pipeline=sync", "task.name=ant_uni", "task.episode_length=10", "batch_size=8", *COMMON],
+# replays that wrap around: sync's of 200 rows takes up to 80 a generation, device's of 100 up to 160 (a checkpoint
+# saves its last 100)
+SETTINGS = {"sync": ["pipeline=sync", "task.name=ant_uni", "task.episode_length=10", "batch_size=8",
+                     "learner.replay_capacity=200", *COMMON],
             # test_device.py's task: the one program's rollout on hopper
-            "device": ["pipeline=device", "task.name=hopper_uni", "task.episode_length=20", "batch_size=8", *COMMON]}
+            "device": ["pipeline=device", "task.name=hopper_uni", "task.episode_length=20", "batch_size=8",
+                       "learner.replay_capacity=100", *COMMON]}
 
 
 def _args(pipeline: str) -> list[str]:

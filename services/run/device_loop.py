@@ -310,17 +310,16 @@ class DeviceLoop:
             for record in posts:
                 self._post(record)
 
-        self._wait_writes(done_only=True)
+        self._wait_writes()  # the checkpoint before: one at a time, so slow writes hold the loop, not its memory
         self.writes.append(self.writer.submit(write))
         self.state.elapsed += time.perf_counter() - start
 
-    def _wait_writes(self, done_only: bool = False, shutdown: bool = False) -> None:
-        """The posts and writes sent so far (or those done): one that failed fails the run here."""
-        if not done_only:
-            concurrent.futures.wait(self.writes)
-        for done in [w for w in self.writes if w.done()]:
+    def _wait_writes(self, shutdown: bool = False) -> None:
+        """The checkpoints and posts sent so far: one that failed fails the run here."""
+        concurrent.futures.wait(self.writes)
+        for done in self.writes:
             done.result()
-        self.writes = [w for w in self.writes if not w.done()]
+        self.writes = []
         if shutdown:
             self.writer.shutdown()
 

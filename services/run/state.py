@@ -140,7 +140,9 @@ class RunState:
         learner's `state()` (it runs after the learner calls sent before it), or the loop's `learner_part`.
         `write_checkpoint` saves it."""
         self._last_checkpoint = time.monotonic()
-        new_rows, self.transitions_saved = self.transitions - self.transitions_saved, self.transitions
+        # the replay's rows since the last checkpoint, of which it holds the last `replay_capacity`
+        new_rows = min(self.transitions - self.transitions_saved, self.config.learner.replay_capacity)
+        self.transitions_saved = self.transitions
         self.checkpointed = self.generation
         checkpoint = {"generation": self.generation, "evaluations": self.evaluations, "elapsed": self.elapsed,
                       "run_id": self.run_id, "time": time.time(), "row": self.last_row, "loop": self.checkpoint_extra(),
