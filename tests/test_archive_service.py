@@ -246,6 +246,26 @@ def test_oversized_auth_and_unknown_method(server, client):
     assert _state(server) == before and client.health() == "SERVING"
 
 
+def test_a_request_with_more_than_one_authorization_header_is_refused(server, client):
+    """Two `authorization` headers, the wrong one first or last, are refused on every method, and nothing
+    changes (the last header used to decide: wrong-then-right was let in)."""
+    before = _state(server)
+    channel = grpc.insecure_channel(server.address)
+    try:
+        for headers in [("Bearer wrong", f"Bearer {TOKEN}"), (f"Bearer {TOKEN}", "Bearer wrong"),
+                        (f"Bearer {TOKEN}", f"Bearer {TOKEN}")]:
+            metadata = tuple(("authorization", h) for h in headers)
+            for method, body in [("Insert", _insert_body()), ("Metrics", {}), ("Info", {}), ("Select", {"n": 1}),
+                                 ("Query", {"by": "top", "k": 1})]:
+                with pytest.raises(grpc.RpcError) as err:
+                    channel.unary_unary(f"/{SERVICE}/{method}")(pack(body), timeout=10, metadata=metadata)
+                assert err.value.code() == grpc.StatusCode.UNAUTHENTICATED, (headers, method)
+                assert "exactly one authorization header" in err.value.details()
+    finally:
+        channel.close()
+    assert _state(server) == before
+
+
 def test_bad_select_query_and_watch_requests(server, client):
     for method, body, field in [
         ("Select", {"n": 0}, "n"), ("Select", {"n": 5, "seed": "x"}, "seed"),

@@ -54,6 +54,25 @@ def test_expected_errors_are_one_line_and_leave_nothing_behind(tmp_path):
     _one_line_error(result, "archive serve", f"could not listen on 127.0.0.1:{port}")
     assert not os.path.exists(tmp_path / "archive")
 
+    a_file = tmp_path / "a-file"
+    a_file.write_text("")
+    served = _run("archive", "serve", "--dir", str(a_file))
+    _one_line_error(served, "archive serve", "is a file, not a folder")
+    assert served.returncode == 2
+    resumed = _run("resume", str(a_file))
+    _one_line_error(resumed, "resume", "is a file, not a run's folder")
+    for command in ("compare", "playback"):  # refusals exit 2, as every command's
+        missing = _run(command, str(tmp_path / "nope"))
+        _one_line_error(missing, command, "nope")
+        assert missing.returncode == 2, (command, missing.returncode)
+    unreachable = ["--archive", "127.0.0.1:1", "--token", "t"]  # refused before anything connects
+    for selectors, message in [([], "give exactly one of --cells, --nearest, --top or --box-low with --box-high"),
+                               (["--box-high", "1,1"], "--box-high needs --box-low"),
+                               (["--top", "2", "--cells", "1"], "give exactly one of")]:
+        query = _run("archive", "query", *unreachable, *selectors, timeout=30)
+        _one_line_error(query, "archive query", message)
+        assert query.returncode == 2
+
 
 def test_help_shows_defaults_and_examples_and_show_config_only_what_a_run_reads():
     def shown(*command: str) -> str:  # the help, its lines joined as argparse wraps them

@@ -30,6 +30,9 @@ def serve(args: argparse.Namespace) -> int:
     from services.common import config as cfg
 
     check_listen(args, "--token", "read and write the archive")
+    if os.path.exists(args.dir) and not os.path.isdir(args.dir):
+        raise CommandError(f"--dir {args.dir} is a file, not a folder: give the archive's folder (made if missing)",
+                           code=2)
     config = cfg.resolve(args.preset or cfg.DEFAULT_PRESET, config_overrides(args), task=args.task)
     described = bool(args.preset or args.task or args.set or args.episode_length or args.seed is not None)
     existed = ArchiveStore.exists(args.dir)
@@ -62,8 +65,19 @@ def serve(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_query(args: argparse.Namespace) -> None:
+    """A query's selector, checked before anything connects: exactly one, a box with both corners."""
+    if (args.box_low is None) != (args.box_high is None):
+        raise CommandError(f"--{'box-high' if args.box_low is None else 'box-low'} needs "
+                           f"--{'box-low' if args.box_low is None else 'box-high'} (the box's two corners)", code=2)
+    if sum(x is not None for x in (args.cells, args.nearest, args.top, args.box_low)) != 1:
+        raise CommandError("give exactly one of --cells, --nearest, --top or --box-low with --box-high", code=2)
+
+
 def read(args: argparse.Namespace) -> int:
     """`gacqd archive info | metrics | query | export | plot` of a running service."""
+    if args.archive_command == "query":
+        _check_query(args)
     with client_from_args(args) as client:
         if args.archive_command == "info":
             info = client.info()

@@ -83,9 +83,10 @@ class ArchiveService:
     def _authorize(self, context: grpc.ServicerContext) -> None:
         if self.token is None:
             return
-        metadata = dict(context.invocation_metadata())
-        given = metadata.get("authorization", "")
-        if not hmac.compare_digest(given.encode(), f"Bearer {self.token}".encode()):
+        given = [value for key, value in context.invocation_metadata() if key == "authorization"]
+        if len(given) > 1:  # which one would count is the proxy's guess: refused, as strict servers do
+            context.abort(grpc.StatusCode.UNAUTHENTICATED, "exactly one authorization header, got several")
+        if not hmac.compare_digest((given or [""])[0].encode(), f"Bearer {self.token}".encode()):
             context.abort(grpc.StatusCode.UNAUTHENTICATED, "missing or wrong bearer token")
 
     def _request(self, body: bytes, context: grpc.ServicerContext, method: str) -> Message:

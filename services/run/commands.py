@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 
@@ -162,11 +163,12 @@ def _vector(values) -> str:
 
 
 def playback(args: argparse.Namespace) -> int:
-    from services.run.playback import find_elite, play
-
     if (args.run_dir is None) == (args.archive is None):
         raise CommandError("give exactly one source: a RUN_DIR or --archive HOST:PORT", code=2)
+    if args.run_dir is not None and not os.path.isdir(args.run_dir):
+        raise CommandError(f"{args.run_dir} is not a folder: give a run's folder or an archive's", code=2)
     from services.archive.client import client_from_args
+    from services.run.playback import find_elite, play
 
     client = client_from_args(args) if args.archive is not None else None
     try:

@@ -376,7 +376,10 @@ def command(args: argparse.Namespace) -> int:
     """`gacqd compare` (its arguments: services.cli); returns the exit code."""
     try:
         result = compare(args.run_dirs, args.out, args.metrics or DEFAULT_METRICS)
-    except (ValueError, OSError) as err:
+    except ValueError as err:  # a folder or file refused, before anything is computed
+        print(f"gacqd compare: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:
         print(f"gacqd compare: {err}", file=sys.stderr)
         return 1
     if args.json:

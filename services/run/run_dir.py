@@ -126,6 +126,9 @@ class RunDirectory:
 
     def open(self) -> tuple[RunConfig, dict]:
         """The run's config and run.json; RunDirectoryError where the folder holds no run."""
+        if os.path.exists(self.path) and not os.path.isdir(self.path):
+            raise RunDirectoryError(f"{self.path} is a file, not a run's folder: give the folder of a run "
+                                    "(`gacqd run --run-dir`)")
         if not os.path.isdir(self.path):
             raise RunDirectoryError(f"{self.path} does not exist: give the folder of a run (`gacqd run --run-dir`)")
         if not self.is_run:
