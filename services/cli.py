@@ -36,6 +36,14 @@ class Formatter(argparse.RawDescriptionHelpFormatter):
         return text
 
 
+class Parser(argparse.ArgumentParser):
+    """A usage error in one line naming the help (argparse prints the whole usage first); exit code 2. Its
+    subcommands' parsers are of this class too."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: {message} (see {self.prog} --help)\n")
+
+
 def _parser(sub, name: str, help_text: str, handler: str, description: str | None = None,
             epilog: str | None = None) -> argparse.ArgumentParser:
     p = sub.add_parser(name, help=help_text, description=description or help_text, epilog=epilog,
@@ -67,9 +75,9 @@ def _service_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="gacqd", formatter_class=Formatter, epilog=EXAMPLES,
-                                     description="Generalized Actor-Critic QD-RL (PGA-ME with TD3 / SAC / DroQ) "
-                                                 "as distributed services on Ray, MJX and gRPC.")
+    parser = Parser(prog="gacqd", formatter_class=Formatter, epilog=EXAMPLES,
+                    description="Generalized Actor-Critic QD-RL (PGA-ME with TD3 / SAC / DroQ) as distributed "
+                                "services on Ray, MJX and gRPC.")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = _parser(sub, "run", "a QD-RL run of a preset (a local Ray and archive unless given addresses)",

@@ -298,9 +298,9 @@ def test_compare_command_reports_a_bad_run_dir(run_dirs, tmp_path, capsys):
     empty = tmp_path / "not-a-run"
     empty.mkdir()
     (empty / "config.toml").write_text('preset = "x"\nseed = 0\n[task]\nname = "ant_uni"\n')
-    assert main(["compare", run_dirs[0], str(empty), "--out", str(tmp_path / "report")]) == 1
+    assert main(["compare", run_dirs[0], str(empty), "--out", str(tmp_path / "report")]) == 2  # a refusal: exit 2
     assert f"{empty / 'metrics.jsonl'}: missing" in capsys.readouterr().err
-    assert main(["compare", *run_dirs, "--out", str(tmp_path / "r2"), "--metrics", "bogus"]) == 1
+    assert main(["compare", *run_dirs, "--out", str(tmp_path / "r2"), "--metrics", "bogus"]) == 2
     assert "no numeric metric 'bogus'" in capsys.readouterr().err
     assert not os.path.exists(tmp_path / "r2")  # refused before writing anything
 

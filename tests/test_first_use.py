@@ -74,6 +74,33 @@ def test_expected_errors_are_one_line_and_leave_nothing_behind(tmp_path):
         assert query.returncode == 2
 
 
+@pytest.mark.parametrize("argv, command, message", [
+    (["run", "--generations", "-5"], "run", "argument --generations: must be a positive integer, got -5"),
+    (["run", "--task", "nope"], "run", "argument --task: invalid choice: 'nope'"),
+    (["run", "--evaluations", "abc"], "run", "argument --evaluations"),
+    (["evaluate", "--batch-size", "0"], "evaluate", "argument --batch-size"),
+    (["archive", "query", "--archive", "127.0.0.1:1", "--top", "x"], "archive query", "argument --top"),
+])
+def test_a_usage_error_is_one_line_naming_the_help(argv, command, message):
+    """argparse's errors: one line, `see gacqd CMD --help`, exit 2 (they printed 8 lines of usage first)."""
+    result = _run(*argv, timeout=30)
+    assert result.returncode == 2 and result.stdout == ""
+    _one_line_error(result, command, re.escape(message) + f".*\\(see gacqd {command} --help\\)")
+
+
+def test_an_unreachable_ray_address_is_refused_in_one_line_at_once(tmp_path):
+    """`--address HOST:PORT` where no Ray cluster listens: one line and exit 2 within 2 s, nothing made (it hung,
+    Ray's 'Failed to connect to GCS' every ~35 s); an address without a port is refused as well."""
+    start = time.monotonic()
+    result = _run("run", "--address", "127.0.0.1:1", "--set", "pipeline=sync", "--run-dir", str(tmp_path / "r"),
+                  timeout=30)
+    assert time.monotonic() - start < 2.0 and result.returncode == 2
+    _one_line_error(result, "run", "no Ray cluster answers at 127.0.0.1:1")
+    assert not os.path.exists(tmp_path / "r")
+    portless = _run("run", "--address", "somewhere", "--set", "pipeline=sync", "--run-dir", str(tmp_path / "r"))
+    _one_line_error(portless, "run", "HOST:PORT")
+
+
 def test_help_shows_defaults_and_examples_and_show_config_only_what_a_run_reads():
     def shown(*command: str) -> str:  # the help, its lines joined as argparse wraps them
         return " ".join(_run(*command, "--help").stdout.split())

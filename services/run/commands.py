@@ -111,11 +111,14 @@ def tasks(args: argparse.Namespace) -> int:
 
 
 def evaluate(args: argparse.Namespace) -> int:
+    from services.run.preflight import check_ray
     from services.run.runtime import connect_ray, start_local_ray
 
     if args.stochastic and args.policy_head != "gaussian":
         raise CommandError("--stochastic samples Gaussian-head actions: add --policy-head gaussian")
     if args.address:
+        if args.address != "auto":
+            check_ray(args.address)
         connect_ray(args.address, log_to_driver=not args.json)
     else:
         start_local_ray(log_to_driver=not args.json)

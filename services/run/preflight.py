@@ -1,11 +1,12 @@
-"""The checks a run makes before it starts anything: the pipeline against `--address`, the run directory,
-the archive's address, token and TLS, and the archive's settings against the run's (one `Info` call, or
-the embedded archive's metadata on a resume). Each refusal is one line and exit code 2 (`CommandError`),
-in about a second: this module imports no JAX, MuJoCo or Ray (tests/test_cli.py times it)."""
+"""The checks a run makes before it starts anything: the pipeline against `--address` (and a Ray cluster there),
+the run directory, the archive's address, token and TLS, and the archive's settings against the run's (one
+`Info` call, or the embedded archive's metadata on a resume). Each refusal is one line and exit code 2
+(`CommandError`), in about a second: this module imports no JAX, MuJoCo or Ray (tests/test_cli.py times it)."""
 
 from __future__ import annotations
 
 import os
+import socket
 
 from archive_store.store import ArchiveStore
 from services.archive import stores
@@ -16,6 +17,7 @@ from services.run.pipelines import pipeline_of
 from services.run.run_dir import RunDirectory
 
 INFO_TIMEOUT_S = 5.0  # the one Info call's deadline: an archive that answers answers in milliseconds
+RAY_CONNECT_TIMEOUT_S = 1.5  # reaching a Ray cluster's head: a head that listens accepts in milliseconds
 
 
 def check(config: RunConfig, run: RunDirectory, resume: bool = False, address: str | None = None,
@@ -25,6 +27,8 @@ def check(config: RunConfig, run: RunDirectory, resume: bool = False, address: s
     if pipeline_of(config).in_process and address:
         _refuse(f"pipeline {config.pipeline!r} runs in this process on its one device and uses no Ray cluster: "
                 "leave out --address, or choose pipeline=sync to spread a run over one")
+    if address and address != "auto":
+        check_ray(address)
     if resume:  # a RunDirectoryError where the folder is not a run (exit code 2 too)
         run.open()
         problem = resume_problem(run, config)
@@ -55,6 +59,20 @@ def resume_problem(run: RunDirectory, config: RunConfig) -> str | None:
     return (f"{run.path} has finished: {reason} is reached ({at['generation']:,} generations, "
             f"{at['evaluations']:,} evaluations). Give a larger budget to go on: gacqd resume {run.path} "
             "--generations N (or --evaluations N, --time-limit T)")
+
+
+def check_ray(address: str) -> None:
+    """A Ray cluster's address (its GCS, HOST:PORT, or ray://HOST:PORT for Ray Client) must accept a connection
+    within RAY_CONNECT_TIMEOUT_S: Ray itself would retry it for minutes."""
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit():
+        _refuse(f"--address {address!r}: give a Ray cluster's HOST:PORT (its head's GCS, 6379 by default), "
+                "ray://HOST:PORT or auto")
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=RAY_CONNECT_TIMEOUT_S).close()
+    except OSError as err:
+        _refuse(f"no Ray cluster answers at {address} ({err.strerror or type(err).__name__}): start one with "
+                "`ray start --head`, or give its head's address")
 
 
 def _check_served(config: RunConfig, address: str, token: str | None, tls: bool | str | None) -> None:
