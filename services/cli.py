@@ -76,8 +76,8 @@ def _service_arguments(p: argparse.ArgumentParser) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = Parser(prog="gacqd", formatter_class=Formatter, epilog=EXAMPLES,
-                    description="Generalized Actor-Critic QD-RL (PGA-ME with TD3 / SAC / DroQ) as distributed "
-                                "services on Ray, MJX and gRPC.")
+                    description="Generalized Actor-Critic QD-RL (PGA-ME with TD3 / SAC / DroQ / CrossQ) as "
+                                "distributed services on Ray, MJX and gRPC.")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = _parser(sub, "run", "a QD-RL run of a preset (a local Ray and archive unless given addresses)",
@@ -212,12 +212,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = _parser(sub, "evaluate", "evaluate random policies through the evaluator pool",
                 "services.run.commands:evaluate")
-    p.add_argument("--task", required=True, choices=list(TASKS))
-    p.add_argument("--batch-size", type=positive_int, default=8)
-    p.add_argument("--episode-length", type=positive_int, default=1000)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--task", required=True, choices=list(TASKS), help="the task")
+    p.add_argument("--batch-size", type=positive_int, default=8, help="random policies evaluated")
+    p.add_argument("--episode-length", type=positive_int, default=1000, help="T: steps of each episode")
+    p.add_argument("--seed", type=int, default=0, help="of the policies and their evaluation keys")
     p.add_argument("--workers", type=positive_int, default=1, help="evaluator workers (Ray actors)")
-    p.add_argument("--policy-head", choices=["deterministic", "gaussian"], default="deterministic")
+    p.add_argument("--policy-head", choices=["deterministic", "gaussian"], default="deterministic",
+                   help="the policies' output")
     p.add_argument("--stochastic", action="store_true", help="sample actions of Gaussian-head policies")
     p.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray)")
     p.add_argument("--json", action="store_true", help="print one JSON object")

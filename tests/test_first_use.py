@@ -88,6 +88,31 @@ def test_a_usage_error_is_one_line_naming_the_help(argv, command, message):
     _one_line_error(result, command, re.escape(message) + f".*\\(see gacqd {command} --help\\)")
 
 
+def test_the_help_names_every_algorithm_and_each_options_default():
+    assert "CrossQ" in _run("--help").stdout  # one of the four actor-critic modules
+    shown = _run("evaluate", "--help").stdout
+    for option, default in [("--batch-size", "8"), ("--episode-length", "1000"), ("--policy-head", "deterministic")]:
+        assert re.search(rf"{option} \S+\s+.*\(default: {default}\)", shown), (option, shown)
+
+
+def test_the_views_ssh_hint_names_its_port(tmp_path):
+    """`gacqd view`'s tunnel hint gives the port it listens on (it printed a literal PORT)."""
+    run = RunDirectory(str(tmp_path / "run"))
+    run.create(cfg.resolve("map-elites", TINY))
+    proc = subprocess.Popen(gacqd("view", run.path, "--port", "0"), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env=ENV)
+    try:
+        url = proc.stdout.readline().split(" at ")[-1].strip()
+        port = url.rstrip("/").rsplit(":", 1)[-1]
+        hint = proc.stderr.readline()
+        while "ssh -L" not in hint and hint:
+            hint = proc.stderr.readline()
+        assert port.isdigit() and f"ssh -L {port}:127.0.0.1:{port} " in hint, (url, hint)
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+
+
 def test_an_unreachable_ray_address_is_refused_in_one_line_at_once(tmp_path):
     """`--address HOST:PORT` where no Ray cluster listens: one line and exit 2 within 2 s, nothing made (it hung,
     Ray's 'Failed to connect to GCS' every ~35 s); an address without a port is refused as well."""

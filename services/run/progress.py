@@ -76,9 +76,9 @@ def generations_without_pg(config: RunConfig) -> int:
     return max(1, math.ceil(config.learner.batch_size / (config.batch_size * config.task.episode_length)))
 
 
-def generation_cost(config: RunConfig) -> str:
+def generation_cost(config: RunConfig, first: int = 0) -> str:
     """What one generation computes, in words: evaluations and env steps, the learner's steps, and which
-    generations are GA-only."""
+    generations from the `first` this session runs (0-based: a resume's checkpoint) are random or GA-only."""
     c, t, B = config.learner.for_batch(config.batch_size), config.task, config.batch_size
     words = f"{B} evaluations of up to {t.episode_length:,} steps"
     if config.mode == "single-policy":
@@ -89,10 +89,17 @@ def generation_cost(config: RunConfig) -> str:
         from services.run.offspring import batch_split
 
         pg, k = batch_split(config).pg, generations_without_pg(config)
-        ga_only = f"generations 2-{k:,} are GA-only" if k > 2 else "generation 2 is GA-only" if k == 2 else ""
+        low = max(first + 1, 2)  # 1-based, as the progress line counts them
+        ga_only = (f"generations {low}-{k:,} are GA-only" if k > low else f"generation {k} is GA-only" if k == low
+                   else "")
         words += (f"; the learner's train() of G = {c.num_loops:,} loops: {c.num_loops * c.critic_steps:,} critic and "
                   f"{c.num_loops * c.actor_steps:,} actor steps of {c.batch_size} transitions, and PG variation: "
-                  f"{pg} offspring x {c.pg_steps} steps. Generation 1 is random"
-                  + (f" and {ga_only} (more where episodes end early): PG variation waits for the replay to hold a "
-                     f"training batch ({c.batch_size} transitions)" if ga_only else ""))
+                  f"{pg} offspring x {c.pg_steps} steps")
+        random = "Generation 1 is random" if first == 0 else ""
+        if random or ga_only:
+            words += ". " + (f"{random} and {ga_only}" if random and ga_only else (random or ga_only[0].upper() +
+                                                                                   ga_only[1:]))
+        if ga_only:
+            words += (f" (more where episodes end early): PG variation waits for the replay to hold a training batch "
+                      f"({c.batch_size} transitions)")
     return words

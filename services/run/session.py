@@ -134,7 +134,7 @@ def compile_ahead(loop: Loop, config: RunConfig, with_learner: bool, with_actors
     seconds = time.perf_counter() - start
     log.info("compiled in %.1f s%s (%s)", seconds, ", the actors' start included" * with_actors,
              ", ".join(f"{name} {seconds:.1f} s" for name, seconds in parts.items()))
-    log.info("each generation: %s", generation_cost(config))
+    log.info("each generation: %s", generation_cost(config, loop.state.generation))
     return seconds
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import socket
 import sys
 
 from services.common.arguments import CommandError, check_listen
@@ -38,8 +39,9 @@ def view(args: argparse.Namespace) -> int:
 
     def ready(url: str) -> None:
         print(f"view of {source.label} at {url}", flush=True)
-        print("(Ctrl-C to stop; through an SSH tunnel: ssh -L PORT:127.0.0.1:PORT HOST, then open it here)",
-              file=sys.stderr, flush=True)
+        port = url.rstrip("/").rsplit(":", 1)[-1].split("/")[0]
+        print(f"(Ctrl-C to stop; from another machine through an SSH tunnel: ssh -L {port}:127.0.0.1:{port} "
+              f"{socket.gethostname()}, then open {url} there)", file=sys.stderr, flush=True)
 
     try:
         serve(source, args.host, args.port, token=args.view_token, ssl_context=ssl_context, ready=ready)
