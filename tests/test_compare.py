@@ -278,7 +278,7 @@ def test_compare_command_end_to_end(run_dirs, tmp_path, capsys):
     assert "Wilcoxon rank-sum" in printed and "pga-me-droq" in printed
     with open(os.path.join(out, "compare.json")) as f:
         saved = json.load(f)
-    assert set(saved) == {"summary", "tests", "utility", "plots"}
+    assert set(saved) == {"summary", "tests", "utility", "plots", "skipped"} and saved["skipped"] == {}
     assert len(saved["summary"]) == len(FINALS) * 2 and len(saved["tests"]) == 4 * 2
     assert sorted(saved["plots"]) == sorted(os.path.join(out, f"{t}_T1000_{m}.png") for t in ("ant_uni", "hopper_uni")
                                             for m in ("qd_score", "coverage"))
@@ -292,6 +292,24 @@ def test_compare_command_end_to_end(run_dirs, tmp_path, capsys):
     with open(os.path.join(out, "compare.json")) as f:
         assert printed == json.load(f)
     assert len(printed["plots"]) == 2 * 3
+
+
+def test_compare_takes_the_runs_among_what_it_is_given_and_names_the_rest(run_dirs, tmp_path, capsys):
+    """`gacqd compare runs/*` beside `gacqd archive serve --dir runs/archive` (the README's two lines): the archive's
+    folder and a stray file are passed over, each named with why; the runs are compared (it refused them all)."""
+    archive = tmp_path / "runs" / "archive"
+    archive.mkdir()
+    (archive / "archive.meta").write_bytes(b"")
+    stray = tmp_path / "runs" / "notes.txt"
+    stray.write_text("")
+    out = str(tmp_path / "report")
+    assert main(["compare", *run_dirs, str(archive), str(stray), "--out", out, "--json"]) == 0
+    captured = capsys.readouterr()
+    assert json.loads(captured.out)["skipped"] == {str(archive): "not a run (no config.toml)",
+                                                    str(stray): "not a folder"}
+    assert f"passed over {archive}: not a run (no config.toml)" in captured.err
+    assert main(["compare", str(archive), "--out", out]) == 2  # nothing to compare
+    assert "none of the 1 paths given is a run" in capsys.readouterr().err
 
 
 def test_compare_command_reports_a_bad_run_dir(run_dirs, tmp_path, capsys):

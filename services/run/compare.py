@@ -68,6 +68,15 @@ class Run:
         return float(self.column(metric)[-1])
 
 
+def _not_a_run(path: str | os.PathLike) -> str | None:
+    """Why `path` is no run's folder (compare passes it over), or None."""
+    if not os.path.isdir(path):
+        return "not a folder" if os.path.exists(path) else "does not exist"
+    if not RunDirectory(os.fspath(path)).is_run:
+        return "not a run (no config.toml)"
+    return None
+
+
 def load_run(run_dir: str | os.PathLike) -> Run:
     """Read a run directory; a ValueError names the file and what is wrong with it."""
     path = os.fspath(run_dir)
@@ -358,14 +367,20 @@ def compare(run_dirs: Sequence[str | os.PathLike], out_dir: str,
             metrics: Sequence[str] = DEFAULT_METRICS) -> dict:
     """Load, group, summarize, test and plot; also writes `out_dir/compare.json` (NaN as null).
 
-    Returns {"summary": summary rows, "tests": test rows, "utility": variation-utility rows, "plots": PNG paths}.
+    Returns {"summary": summary rows, "tests": test rows, "utility": variation-utility rows, "plots": PNG paths,
+    "skipped": path -> why, for those given that are no run (a shell's `runs/*` holds an archive's folder, say)}.
     """
     if not run_dirs:
         raise ValueError("no run directories given")
     metrics = tuple(dict.fromkeys(metrics))
-    groups = group_runs(load_run(d) for d in run_dirs)
+    skipped = {os.fspath(d): why for d in run_dirs if (why := _not_a_run(d))}
+    runs = [d for d in run_dirs if os.fspath(d) not in skipped]
+    if not runs:
+        raise ValueError(f"none of the {len(run_dirs)} paths given is a run: "
+                         + "; ".join(f"{path}: {why}" for path, why in skipped.items()))
+    groups = group_runs(load_run(d) for d in runs)
     result = {"summary": summary(groups, metrics), "tests": pairwise_tests(groups, metrics),
-              "utility": variation_utility(groups)}
+              "utility": variation_utility(groups), "skipped": skipped}
     result["plots"] = plot_curves(groups, out_dir, metrics)
     with open(os.path.join(out_dir, "compare.json"), "w", encoding="utf-8") as f:
         json.dump(jsonable(result), f, indent=2, allow_nan=False)
@@ -382,6 +397,8 @@ def command(args: argparse.Namespace) -> int:
     except OSError as err:
         print(f"gacqd compare: {err}", file=sys.stderr)
         return 1
+    for path, why in result["skipped"].items():
+        print(f"gacqd compare: passed over {path}: {why}", file=sys.stderr)
     if args.json:
         print(json.dumps(jsonable(result), indent=2, allow_nan=False))
         return 0
