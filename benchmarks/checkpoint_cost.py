@@ -25,7 +25,7 @@ import sys
 import tempfile
 import time
 
-from benchmarks.common import add_job_argument, answered_job, card_name, in_own_process, versions, write_records
+from benchmarks.common import add_job_argument, answered_job, card_name, run_each, versions
 
 SETTINGS = {
     "makerun": ["task.episode_length=100", "batch_size=32", "learner.num_loops=150"],
@@ -106,13 +106,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.out and os.path.exists(args.out):
         with open(args.out) as f:
             records = [r for r in json.load(f) if r["label"] != args.label]
-    for spec in args.configs:
-        records.append(in_own_process("benchmarks.checkpoint_cost", argv, {"spec": spec, "root": root}))
-        r = records[-1]
-        print(f"{args.label} {spec}: a checkpoint {r['median_checkpoint_seconds'] * 1e3:.0f} ms and "
-              f"{r['median_checkpoint_bytes'] / 1e6:.2f} MB, a generation {r['median_generation_seconds']:.2f} s "
-              f"({100 * r['checkpoint_share_of_generation']:.1f} %)", file=sys.stderr, flush=True)
-        write_records(args.out, records)
+    def describe(spec: str, r: dict) -> str:
+        return (f"{args.label} {spec}: a checkpoint {r['median_checkpoint_seconds'] * 1e3:.0f} ms and "
+                f"{r['median_checkpoint_bytes'] / 1e6:.2f} MB, a generation {r['median_generation_seconds']:.2f} s "
+                f"({100 * r['checkpoint_share_of_generation']:.1f} %)")
+
+    run_each("benchmarks.checkpoint_cost", argv, args.configs, root, args.out, records, describe)
     return 0
 
 

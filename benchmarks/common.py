@@ -72,6 +72,17 @@ def in_own_process(module: str, argv: list[str], job: dict) -> dict:
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
+def run_each(module: str, argv: list[str], specs: list[str], root: str, out: str | None, records: list[dict],
+             describe: Callable[[str, dict], str]) -> list[dict]:
+    """Each configuration `spec` of `specs` in a process of its own (`in_own_process`, job {spec, root}), its record
+    added to `records` and written to `out` as it comes, and `describe(spec, record)` printed to stderr."""
+    for spec in specs:
+        records.append(in_own_process(module, argv, {"spec": spec, "root": root}))
+        print(describe(spec, records[-1]), file=sys.stderr, flush=True)
+        write_records(out, records)
+    return records
+
+
 def write_records(path: str | None, records: list[dict]) -> None:
     """Write the records as a JSON list (no-op without a path)."""
     if path:

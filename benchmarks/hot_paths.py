@@ -16,23 +16,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import sys
 import tempfile
-import time
 
 import jax
 import numpy as np
 
-
-def median_seconds(fn, repeats: int) -> float:
-    fn()  # warm-up: compilation and first-call costs
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+from benchmarks.common import median_seconds
 
 
 def rollout(repeats: int) -> float:

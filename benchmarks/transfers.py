@@ -21,7 +21,7 @@ import os
 import sys
 import tempfile
 
-from benchmarks.common import add_job_argument, answered_job, in_own_process, write_records
+from benchmarks.common import add_job_argument, answered_job, run_each
 from benchmarks.time_to_quality import parse_config, pipeline_overrides
 
 KINDS = ("to_device", "to_host", "from_process")
@@ -90,15 +90,14 @@ def main(argv: list[str] | None = None) -> int:
     if answered_job(args, one):
         return 0
     root = tempfile.mkdtemp(prefix="gacqd-transfers-")
-    records = []
-    for spec in args.configs:
-        records.append(in_own_process("benchmarks.transfers", argv, {"spec": spec, "root": root}))
-        r = records[-1]
-        print(f"{spec}: {r['evaluations']} evaluations, host<->device "
-              f"{r['host_device_bytes_per_evaluation'] / 1e3:.1f} kB and between processes "
-              f"{r['bytes_per_evaluation']['from_process'] / 1e3:.1f} kB per evaluation; {r['programs_compiled']} "
-              f"programs compiled in {r['compile_seconds']:.1f} s", file=sys.stderr, flush=True)
-        write_records(args.out, records)
+
+    def describe(spec: str, r: dict) -> str:
+        return (f"{spec}: {r['evaluations']} evaluations, host<->device "
+                f"{r['host_device_bytes_per_evaluation'] / 1e3:.1f} kB and between processes "
+                f"{r['bytes_per_evaluation']['from_process'] / 1e3:.1f} kB per evaluation; "
+                f"{r['programs_compiled']} programs compiled in {r['compile_seconds']:.1f} s")
+
+    run_each("benchmarks.transfers", argv, args.configs, root, args.out, [], describe)
     return 0
 
 

@@ -17,6 +17,9 @@ import dataclasses
 from collections.abc import Callable
 from typing import Any
 
+import jax
+import optax
+
 from learner.networks import PolicyNetwork
 
 
@@ -30,3 +33,18 @@ class ActorCritic:
     pg_loss: Callable[..., Any]
     q_values: Callable[..., Any]
 
+
+
+def target_critic_update(critic_loss: Callable[..., Any], critic_tx, tau: float) -> Callable[..., tuple[Any, dict]]:
+    """The `update_critic` of an actor-critic with target critics (TD3's, SAC's, DroQ's): one optimizer step of
+    `critic_loss(critic_params, state, batch, key)` on `state.critic`, then the targets' Polyak average at `tau`."""
+
+    def update_critic(state, batch, key):
+        loss, grads = jax.value_and_grad(critic_loss)(state.critic, state, batch, key)
+        updates, critic_opt = critic_tx.update(grads, state.critic_opt)
+        critic = optax.apply_updates(state.critic, updates)
+        return state.replace(critic=critic, critic_opt=critic_opt,
+                             target_critic=optax.incremental_update(critic, state.target_critic, tau)), {
+            "critic_loss": loss}
+
+    return update_critic

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from learner.algorithm import ActorCritic
+from learner.algorithm import ActorCritic, target_critic_update
 from learner.config import ActorCriticConfig
 from learner.networks import PolicyNetwork, TwinCritic
 from learner.replay import Batch
@@ -81,13 +81,7 @@ def make_sac(config: ActorCriticConfig, obs_size: int, action_size: int) -> Acto
         q = q_values(critic_params, batch.obs, batch.actions, k_q)
         return jnp.sum(jnp.mean(jnp.square(q - target), axis=1))
 
-    def update_critic(state: SACState, batch: Batch, key: jax.Array) -> tuple[SACState, dict]:
-        loss, grads = jax.value_and_grad(critic_loss)(state.critic, state, batch, key)
-        updates, critic_opt = critic_tx.update(grads, state.critic_opt)
-        critic_params = optax.apply_updates(state.critic, updates)
-        return state.replace(critic=critic_params, critic_opt=critic_opt,
-                             target_critic=optax.incremental_update(critic_params, state.target_critic, config.tau)), {
-            "critic_loss": loss}
+    update_critic = target_critic_update(critic_loss, critic_tx, config.tau)
 
     def actor_terms(actor_params, state: SACState, batch: Batch, key: jax.Array):
         k_action, k_q = jax.random.split(key)

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from learner.algorithm import ActorCritic
+from learner.algorithm import ActorCritic, target_critic_update
 from learner.config import ActorCriticConfig
 from learner.networks import PolicyNetwork, TwinCritic, first_critic
 from learner.replay import Batch
@@ -57,13 +57,7 @@ def make_td3(config: ActorCriticConfig, obs_size: int, action_size: int) -> Acto
         q = critic.apply(critic_params, batch.obs, batch.actions)  # [2, N]
         return jnp.sum(jnp.mean(jnp.square(q - target), axis=1))
 
-    def update_critic(state: TD3State, batch: Batch, key: jax.Array) -> tuple[TD3State, dict]:
-        loss, grads = jax.value_and_grad(critic_loss)(state.critic, state, batch, key)
-        updates, critic_opt = critic_tx.update(grads, state.critic_opt)
-        critic_params = optax.apply_updates(state.critic, updates)
-        return state.replace(critic=critic_params, critic_opt=critic_opt,
-                             target_critic=optax.incremental_update(critic_params, state.target_critic, config.tau)), {
-            "critic_loss": loss}
+    update_critic = target_critic_update(critic_loss, critic_tx, config.tau)
 
     def pg_loss(actor_params, state: TD3State, batch: Batch, key: jax.Array | None = None) -> jax.Array:
         return -jnp.mean(q1.apply(first_critic(state.critic), batch.obs, policy.act(actor_params, batch.obs))[0])

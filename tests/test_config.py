@@ -239,6 +239,15 @@ def test_the_eta_is_taken_from_the_generations_with_pg_variation():
     assert not ga_only._ga_only({**row, "offspring_ga": 128})  # no learner: GA is its whole cost
 
 
+def test_the_description_names_the_overrides_of_the_presets_settings():
+    """config.toml's description said "G = 5,000" after `--set learner.num_loops=150`."""
+    preset = cfg.resolve("pga-me-td3").description
+    changed = cfg.resolve("pga-me-td3", ["learner.num_loops=150", "budget.generations=3", "seed=2"]).description
+    assert changed == f"{preset} (here with learner.num_loops=150)"
+    assert cfg.resolve("pga-me-td3", ["budget.generations=3"]).description == preset
+    assert cfg.resolve("pga-me-td3", ["description=mine", "batch_size=8"]).description == "mine"
+
+
 def test_the_generation_cost_says_which_generations_are_ga_only():
     from services.run.progress import generation_cost
 

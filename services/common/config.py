@@ -205,15 +205,23 @@ def load_preset(name: str) -> RunConfig:
 
 
 def resolve(preset: str, overrides: list[str] = (), task: str | None = None) -> RunConfig:
-    """A preset, then `--task`, then each `key=value` override in order."""
+    """A preset, then `--task`, then each `key=value` override in order. The preset's description names the
+    overrides of its settings (not of the budget or seed), so config.toml does not claim the preset's values
+    alone: `... (here with learner.num_loops=150)`."""
     config = load_preset(preset)
     if task is not None:
         config = override(config, "task.name", task)
+    changed = []
     for item in overrides:
         key, sep, value = item.partition("=")
         if not sep or not key:
             raise ConfigError(f"--set expects key=value, got {item!r}")
         config = override(config, key.strip(), value.strip())
+        if not key.strip().startswith(("budget.", "seed", "description")):
+            changed.append(f"{key.strip()}={value.strip()}")
+    described = config.description == load_preset(preset).description
+    if changed and described and config.description:
+        config = dataclasses.replace(config, description=f"{config.description} (here with {', '.join(changed)})")
     return config
 
 

@@ -37,7 +37,7 @@ GRID_POINTS = 200
 
 Setting = tuple[str, int]  # (task, episode length T): the problem a run solves
 Groups = dict[tuple[str, Setting], list["Run"]]  # (group name, setting) -> replications
-_NOT_SETTINGS = ("preset", "seed", "task.name", "task.episode_length", "budget.", "checkpoint.")
+_NOT_SETTINGS = ("preset", "description", "seed", "task.name", "task.episode_length", "budget.", "checkpoint.")
 
 
 @dataclass
