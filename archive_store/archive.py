@@ -37,9 +37,10 @@ class InsertResult:
         return int(np.sum(self.status == status))
 
 
-def origin_names(codes) -> list[str]:
-    """The names (`ORIGINS`) of origin codes: what an elite's origin is called wherever a person reads it."""
-    return [ORIGINS[int(code)] for code in codes]
+def origin_names(codes) -> np.ndarray:
+    """The names (`ORIGINS`) of origin codes, a str array: what an elite's origin is called wherever a person
+    (or a user's code) reads it."""
+    return np.array([ORIGINS[int(code)] for code in codes], dtype=f"<U{max(map(len, ORIGINS))}")
 
 
 def origin_codes(origin: str | Sequence[str] | np.ndarray, b: int) -> np.ndarray:
@@ -65,7 +66,7 @@ def origin_codes(origin: str | Sequence[str] | np.ndarray, b: int) -> np.ndarray
 def table_of(rows: dict) -> list[dict]:
     """Elite rows (as `Archive.rows` or a remote query gives them) as records: cell, id, fitness, d0..,
     generation, origin, parent_0, parent_1, inserted_at, eval_key_0, eval_key_1, eval_slot, eval_batch."""
-    table, origins = [], origin_names(rows["origin"])
+    table, origins = [], origin_names(origin_codes(rows["origin"], len(rows["cells"])))
     for i in range(len(rows["cells"])):
         record = {"cell": int(rows["cells"][i]), "id": int(rows["ids"][i]), "fitness": float(rows["fitness"][i])}
         record.update({f"d{j}": float(v) for j, v in enumerate(rows["descriptors"][i])})

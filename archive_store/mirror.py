@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from archive_store.archive import Status
+from archive_store.archive import Status, origin_codes
 from archive_store.tessellation import CVT, Grid, Tessellation
 
 
@@ -191,6 +191,7 @@ def from_rows(rows: dict, num_cells: int, genotype_size: int, descriptor_size: i
     cells = np.asarray(rows["cells"], np.int64)
     fields = {"genotypes": "genotypes", "fitness": "fitness", "descriptors": "descriptors", "ids": "ids",
               "origin": "origin", "generation": "generation", "parents": "parents", "eval_key": "eval_key"}
+    rows = {**rows, "origin": origin_codes(rows["origin"], len(cells))}  # names (a service's query) or codes
     arrays = {}
     for name, key in fields.items():
         array = np.array(getattr(m, name))

@@ -97,11 +97,11 @@ def main() -> int:
 
     from evaluators.rollout import EvaluatorConfig
     from evaluators.task_specs import SolverSettings
-    from services.run.runtime import use_compilation_cache
+    from learner.runtime.cluster import use_compilation_cache
 
     use_compilation_cache()
     if not args.no_pool:
-        from services.run.runtime import start_local_ray
+        from learner.runtime.cluster import start_local_ray
 
         start_local_ray(log_to_driver=False)
     workers = args.workers or max(1, len([d for d in jax.devices() if d.platform == "gpu"]))

@@ -15,7 +15,7 @@ BRAX_VERSION=${BRAX_VERSION:-0.14.2}
 QDAX_VERSION=${QDAX_VERSION:-0.5.0}
 TENSORBOARDX_VERSION=${TENSORBOARDX_VERSION:-2.6.5}  # every run writes TensorBoard scalars
 PROTOBUF_VERSION=${PROTOBUF_VERSION:-7.37.0}
-FLATBUFFERS_VERSION=${FLATBUFFERS_VERSION:-26.12.11}  # jax.export's serialization (learner/programs.py)
+FLATBUFFERS_VERSION=${FLATBUFFERS_VERSION:-26.12.11}  # jax.export's serialization (learner/runtime/programs.py)
 out=.gpu
 grep -qxF '/.gpu/' .git/info/exclude 2>/dev/null || grep -qxF '/.gpu/' .gitignore || echo '/.gpu/' >> .git/info/exclude
 rm -rf "$out" && mkdir -p "$out/whl"

@@ -27,7 +27,7 @@ from benchmarks.common import card_name, median_seconds, versions, write_records
 from learner.config import ActorCriticConfig, LearnerConfig
 from learner.gac import Learner
 from learner.replay import Batch
-from services.run.runtime import use_compilation_cache
+from learner.runtime.cluster import use_compilation_cache
 
 SIZES = {"ant_uni": (27, 8), "humanoid_uni": (276, 17)}
 CRITIC_HIDDEN = {"crossq": (2048, 2048)}  # the paper's widths: CrossQ's own, the others' 256

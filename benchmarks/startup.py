@@ -1,13 +1,14 @@
 """How fast the commands start, as a user meets them: `gacqd archive serve` to its `listening` line, a run's
-refusals (an archive of another episode length, a wrong token, an unreachable address), and a warm tiny run
-(T = 10, B = 8, 3 generations) to each of its lines.
+refusals (an archive of another episode length, a wrong token, an unreachable address), a warm tiny run
+(T = 10, B = 8, 3 generations) to each of its lines, and a resume of a finished one for 2 more generations.
 
     python -m benchmarks.startup --out benchmarks/results/startup_cpu.json
 
 Each figure is wall-clock seconds from the process's start (`subprocess.Popen`) to the line, on this
 machine as it is (other processes count): serve's is the median of `--starts` new archives of one cached
 tessellation (the first start, which computes it, is left out), the refusals' the median of 3 each, the run's
-each of `--runs` warm starts after a first that fills the compilation caches (their median and maximum).
+each of `--runs` warm starts after a first that fills the compilation caches (their median and maximum), the
+resume's each of `--runs` resumes (`--generations 5`) of a finished warm run.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ import time
 from benchmarks.common import card_name, versions, write_records
 
 TINY = ["--set", "task.episode_length=10", "--set", "batch_size=8", "--set", "archive.cvt_cells=32", "--set",
-        "learner.num_loops=3", "--set", "learner.pg_steps=3", "--set", "learner.batch_size=32", "--set",
+        "learner.num_loops=3", "--set", "learner.pg_steps=3", "--set", "learner.minibatch_size=32", "--set",
         "learner.actor_critic.critic_hidden=[32,32]", "--generations", "3", "--quiet"]
 
 
@@ -96,25 +97,38 @@ def tiny_run(env: dict, folder: str, runs: int) -> dict:
             raise RuntimeError(f"the tiny run exited with {code}: {lines[-5:]}")
         first_generation.append(next(t for t, line in lines if line.startswith("gen ")))
         exits.append(lines[-1][0])
+    resumed_first, resumed_exits = [], []
+    for i in range(runs):
+        resumed, code = timed_lines(gacqd("resume", os.path.join(folder, f"run-warm{i}"), "--generations", "5",
+                                          "--quiet"), env)
+        if code != 0:
+            raise RuntimeError(f"the resume exited with {code}: {resumed[-5:]}")
+        resumed_first.append(next(t for t, line in resumed if line.startswith("gen ")))
+        resumed_exits.append(resumed[-1][0])
     return {"first_generation_line_s": first_generation, "first_generation_median_s":
             statistics.median(first_generation), "first_generation_max_s": max(first_generation), "exit_s": exits,
-            "exit_code": code, "lines": [[t, line[:140]] for t, line in lines]}
+            "exit_code": code, "resume_first_generation_line_s": resumed_first,
+            "resume_first_generation_median_s": statistics.median(resumed_first),
+            "resume_first_generation_max_s": max(resumed_first), "resume_exit_s": resumed_exits,
+            "lines": [[t, line[:140]] for t, line in lines], "resume_lines": [[t, line[:140]] for t, line in resumed]}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--starts", type=int, default=5, help="new archives of serve's median")
-    parser.add_argument("--runs", type=int, default=7, help="warm tiny runs")
+    parser.add_argument("--runs", type=int, default=7, help="warm tiny runs, and resumes of them")
+    parser.add_argument("--only-runs", action="store_true", help="the tiny runs and resumes only")
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="gacqd-startup-") as folder:
         env = {**os.environ, "PYTHONUNBUFFERED": "1", "GACQD_JAX_CACHE": os.environ.get("GACQD_JAX_CACHE", "")
                or os.path.join(os.path.expanduser("~"), ".cache", "gacqd", "jax")}
         record = {"benchmark": "startup", "card": card_name(), "versions": versions(),
-                  "serve": serve_starts(env, folder, args.starts), "refusals": refusals(env, folder),
+                  **({} if args.only_runs else {"serve": serve_starts(env, folder, args.starts),
+                                                "refusals": refusals(env, folder)}),
                   "tiny_run": tiny_run(env, folder, args.runs)}
     print(json.dumps({k: v for k, v in record.items() if k != "tiny_run"} | {
-        "tiny_run": {k: v for k, v in record["tiny_run"].items() if k != "lines"}}, indent=2))
+        "tiny_run": {k: v for k, v in record["tiny_run"].items() if not k.endswith("lines")}}, indent=2))
     write_records(args.out, [record])
 
 

@@ -124,7 +124,7 @@ def one_qdax(args, task: str, spec: str, loops: int, seed: int) -> dict:
 
     from benchmarks.common import card_name, versions
     from benchmarks.parity import run_qdax
-    from learner.transfers import device_name
+    from learner.runtime.transfers import device_name
 
     batch = int(spec.split(":")[1])
     evaluations = args.evaluations or batch * 10**6

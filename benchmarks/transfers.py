@@ -7,7 +7,7 @@ evaluation; the programs a run compiles and the seconds its compile takes.
 Each configuration (`device:B` or `sync:B`, as in `benchmarks.time_to_quality`) is a real `gacqd run`
 (pga-me-td3) to `--evaluations`, in a process of its own with an empty compilation cache that keeps every program
 (so its files count the programs the run's processes compiled, the Ray workers' included, and the compile is a
-cold one); its processes count the bytes where they move them (`learner.transfers`) and the run writes them to
+cold one); its processes count the bytes where they move them (`learner.runtime.transfers`) and the run writes them to
 `RUN_DIR/transfers.json`. Checkpoints are off (they move the learner state once a generation in every pipeline
 alike), so the figures are the pipeline's own. On a CPU the "device" is the host's memory, but the copies and
 their sizes are those a GPU would make.
@@ -52,7 +52,7 @@ def per_evaluation(transfers: dict) -> dict:
 def one(args, spec: str, root: str) -> dict:
     """Run one configuration in this process (a cold cache of its own); its record."""
     cache = tempfile.mkdtemp(prefix="cache-", dir=root)
-    from services.run.runtime import use_compilation_cache
+    from learner.runtime.cluster import use_compilation_cache
 
     use_compilation_cache(cache)
     os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"  # keep every program: its files count them

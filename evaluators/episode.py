@@ -59,7 +59,7 @@ class Episode:
 
     @property
     def identity(self) -> str:
-        """Everything that fixes this episode's programs (`learner.programs.cached_jit`)."""
+        """Everything that fixes this episode's programs (`learner.runtime.programs.cached_jit`)."""
         return (f"{self.task.identity} policy {self.policy.spec!r} length {self.length} stochastic {self.stochastic} "
                 f"substep_unroll {self.substep_unroll}")
 

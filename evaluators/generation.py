@@ -14,7 +14,7 @@ run's key. One generation, in sync's order and with sync's randomness (`learner.
     learn     the episodes' valid steps into the replay, then G loops of G_critic critic and G_actor actor steps
 
 Masks where a branch depends on data and static loop counts, so the program holds no conditional and no
-while loop (on a GPU each would be a blocking predicate read: `learner.transfers.program_counts`). It returns a
+while loop (on a GPU each would be a blocking predicate read: `learner.runtime.transfers.program_counts`). It returns a
 fixed-size `Report` (the offspring's results, kilobytes, and the genotypes of those the mirror took), which the
 host reads while the next generation runs (`services.run.device_loop`).
 """
@@ -22,10 +22,13 @@ host reads while the next generation runs (`services.run.device_loop`).
 from __future__ import annotations
 
 import dataclasses
+import functools
+import hashlib
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from archive_store import mirror as mirrors
 from archive_store.archive import Status
@@ -35,6 +38,7 @@ from evaluators.evaluation import check_start_key
 from evaluators.rollout import rollout_function
 from learner.emitters import Emitters, generation_keys, selection_uniforms
 from learner.gac import Learner, LearnerState
+from learner.runtime.programs import cached_jit
 
 
 class GenerationState(NamedTuple):
@@ -88,6 +92,21 @@ class GenerationSpec:
         return self.emitters.batch_size
 
     @property
+    def identity(self) -> str:
+        """Everything that fixes the generation's program (`learner.runtime.programs.cached_jit`)."""
+        cells = hashlib.sha256(repr([None if x is None else (np.shape(x), np.asarray(x).tobytes())
+                                     for x in self.cells]).encode()).hexdigest()
+        e, learner = self.emitters, self.learner
+        return (f"generation of {self.episode.identity} split {e.split} iso {e.iso_sigma!r} line {e.line_sigma!r} "
+                f"{learner.identity if learner else 'no learner'} cells {cells} qd_offset {self.qd_offset!r} "
+                f"loops {self.num_loops} start_key {self.start_key}")
+
+    def program(self):
+        """The generation, jitted with its state donated, its trace kept on disk (a run of this spec traced before
+        loads it: seconds of Python tracing an MJX episode and the learner saved)."""
+        return cached_jit(functools.partial(generation, self), self.identity, donate_argnums=(0,))
+
+    @property
     def learner(self) -> Learner | None:
         return self.emitters.learner
 
@@ -95,8 +114,8 @@ class GenerationSpec:
 def initial_state(spec: GenerationSpec, mirror: Mirror, learner: LearnerState | None, generation: int,
                   seed: int) -> GenerationState:
     """The state of a run at `generation` (its mirror and learner as given), its start state made here."""
-    start = None if spec.start_key is None else jax.jit(spec.episode.start_state)(jnp.asarray(spec.start_key,
-                                                                                             jnp.uint32))
+    start_state = cached_jit(spec.episode.start_state, f"start state of {spec.episode.identity}")
+    start = None if spec.start_key is None else start_state(jnp.asarray(spec.start_key, jnp.uint32))
     return GenerationState(mirror, learner, jnp.asarray(generation, jnp.int32), jax.random.PRNGKey(seed), start)
 
 
@@ -109,7 +128,7 @@ def generation(spec: GenerationSpec, state: GenerationState) -> tuple[Generation
         cells = mirrors.select_at(mirror, selection_uniforms(keys.select, n))
         return mirror.genotypes[cells], mirror.ids[cells]
 
-    ready = learner is not None and state.learner.replay.size >= learner.config.batch_size
+    ready = learner is not None and state.learner.replay.size >= learner.config.minibatch_size
     offspring = spec.emitters.ask(keys, select, state.learner, state.generation == 0, ready)
     eval_keys = jax.random.split(keys.evaluation, b)
     start = state.start if spec.start_key is not None else None

@@ -18,7 +18,7 @@ import numpy as np
 import ray
 
 from evaluators.evaluation import Evaluation, EvaluatorConfig, Transitions, policy_keys
-from learner import actors, faults, transfers
+from learner.runtime import actors, faults, transfers
 
 log = logging.getLogger("gacqd.evaluators")
 PLACEMENTS = ("spread", "pack")
@@ -41,7 +41,7 @@ class EvaluatorWorker:
 
         self.config = config
         self.evaluator = build_evaluator(config)
-        self.calls = 0  # evaluate() calls in this process (`learner.faults`)
+        self.calls = 0  # evaluate() calls in this process (`learner.runtime.faults`)
 
     @ray.method(num_returns=3)
     def evaluate(self, genotypes: np.ndarray, keys: np.ndarray) -> tuple[Evaluation, Transitions, tuple[int, str]]:
@@ -52,7 +52,7 @@ class EvaluatorWorker:
         return *transfers.to_host(self.evaluator(genotypes, keys)), self.where()
 
     def transfers(self) -> dict[str, int]:
-        """This process's bytes moved (`learner.transfers`)."""
+        """This process's bytes moved (`learner.runtime.transfers`)."""
         return transfers.counts()
 
     def where(self) -> tuple[int, str]:
@@ -110,7 +110,7 @@ class EvaluatorPool:
         if num_workers < 1:
             raise ValueError(f"num_workers must be >= 1, got {num_workers}")
         if not ray.is_initialized():
-            raise RuntimeError("EvaluatorPool needs a running Ray: call services.run.runtime.start_local_ray() "
+            raise RuntimeError("EvaluatorPool needs a running Ray: call learner.runtime.cluster.start_local_ray() "
                                "or ray.init(address=...) first")
         if gpus_per_worker is None:
             gpus_per_worker = actors.gpus_per_worker(num_workers)
@@ -187,7 +187,7 @@ class EvaluatorPool:
         return ray.get([w.pid.remote() for w in self._workers])
 
     def transfers(self) -> list[dict[str, int]]:
-        """Each worker's bytes moved (`learner.transfers`)."""
+        """Each worker's bytes moved (`learner.runtime.transfers`)."""
         return ray.get([w.transfers.remote() for w in self._workers])
 
     def worker_devices(self) -> list[str]:

@@ -11,15 +11,15 @@ import numpy as np
 from evaluators.episode import Episode, episode_keys
 from evaluators.evaluation import Evaluation, EvaluatorConfig, Transitions, check_start_key, policy_keys
 from evaluators.tasks import Task, make_task
-from learner import transfers
 from learner.networks import PolicyNetwork
-from learner.programs import cached_jit
+from learner.runtime import transfers
+from learner.runtime.programs import cached_jit
 
 RolloutFn = Callable[[jax.Array, jax.Array, jax.Array | None], tuple[Evaluation, Transitions]]
 
 
 def make_rollout(episode: Episode, record_qpos: bool = False) -> RolloutFn:
-    """`rollout_function` jitted (its trace cached on disk: `learner.programs.cached_jit`)."""
+    """`rollout_function` jitted (its trace cached on disk: `learner.runtime.programs.cached_jit`)."""
     return cached_jit(rollout_function(episode, record_qpos),
                       f"rollout of {episode.identity} record_qpos {record_qpos}")
 

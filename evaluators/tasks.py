@@ -77,7 +77,7 @@ class Task:
         path = model_path(spec.model_file)
         with _compiler_warnings_logged():
             self.mj_model = mujoco.MjModel.from_xml_path(path)
-        with open(path, "rb") as f:  # what fixes this task's programs (learner.programs)
+        with open(path, "rb") as f:  # what fixes this task's programs (learner.runtime.programs)
             self.identity = f"{spec!r} {solver!r} model sha256 {hashlib.sha256(f.read()).hexdigest()}"
         solver.apply(self.mj_model)
         self.model = mjx.put_model(self.mj_model)

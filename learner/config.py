@@ -157,7 +157,7 @@ class LearnerConfig:
     actor_steps: int = 1  # G_actor
     pg_steps: int = 100  # G_PG
     pg_lr: float = 1e-3
-    batch_size: int = 256  # transitions per update
+    minibatch_size: int = 256  # transitions per critic or actor update (B, `batch_size`, is offspring)
     replay_capacity: int = 1_000_000
     unroll: int = 5  # unrolling of the critic-step scan (speed only: H100, TD3 ant, 10 steps a loop: 22.4k vs 16.9k/s)
 
@@ -165,8 +165,8 @@ class LearnerConfig:
         for name in ("num_loops", "loops_batch", "critic_steps", "actor_steps", "pg_steps"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if self.batch_size < 1 or self.replay_capacity < 1:
-            raise ValueError("batch_size and replay_capacity must be >= 1")
+        if self.minibatch_size < 1 or self.replay_capacity < 1:
+            raise ValueError("minibatch_size and replay_capacity must be >= 1")
 
     def for_batch(self, batch_size: int) -> LearnerConfig:
         """This config with `num_loops` the loops of a generation of `batch_size` offspring (`loops_batch`)."""

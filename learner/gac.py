@@ -20,8 +20,8 @@ from jax.flatten_util import ravel_pytree
 from learner.algorithm import ActorCritic
 from learner.config import ActorCriticConfig, LearnerConfig
 from learner.crossq import make_crossq
-from learner.programs import cached_jit
 from learner.replay import Batch, FIFOReplay, ReplayState, batch_from_transitions
+from learner.runtime.programs import cached_jit
 from learner.sac import make_sac
 from learner.td3 import make_td3
 
@@ -55,10 +55,10 @@ class Learner:
         self.replay = FIFOReplay(config.replay_capacity)
         # each call one program, its trace kept on disk (`cached_jit`: a learner process of a config traced before
         # loads it); train() and vary() one per value of their static step counts
-        self._identity = f"learner {config!r} obs {obs_size} actions {action_size}"
-        self.init = cached_jit(self.initial_state, f"{self._identity} init")
-        self.add = cached_jit(self.add_transitions, f"{self._identity} add", donate_argnums=(0,))
-        self.add_episodes = cached_jit(self.add_episode_transitions, f"{self._identity} add_episodes",
+        self.identity = f"learner {config!r} obs {obs_size} actions {action_size}"  # what fixes its programs
+        self.init = cached_jit(self.initial_state, f"{self.identity} init")
+        self.add = cached_jit(self.add_transitions, f"{self.identity} add", donate_argnums=(0,))
+        self.add_episodes = cached_jit(self.add_episode_transitions, f"{self.identity} add_episodes",
                                        donate_argnums=(0,))
         self._compiled: dict[tuple, Any] = {}
 
@@ -87,7 +87,7 @@ class Learner:
         key = (name, *static.items())
         if key not in self._compiled:
             fn, donate = (self.update, (0,)) if name == "train" else (self.pg_offspring, ())
-            self._compiled[key] = cached_jit(functools.partial(fn, **static), f"{self._identity} {name} {static}",
+            self._compiled[key] = cached_jit(functools.partial(fn, **static), f"{self.identity} {name} {static}",
                                              donate_argnums=donate)
         return self._compiled[key]
 
@@ -107,7 +107,7 @@ class Learner:
         return self.add_transitions(state, *batch_from_transitions(transitions))
 
     def _sample(self, replay: ReplayState, key: jax.Array) -> Batch:
-        return self.replay.sample(replay, key, self.config.batch_size)
+        return self.replay.sample(replay, key, self.config.minibatch_size)
 
     def update(self, state: LearnerState, num_loops: jax.Array | int | None = None, critic_steps: int | None = None,
                actor_steps: int | None = None) -> tuple[LearnerState, dict]:
@@ -122,7 +122,7 @@ class Learner:
         actor_steps = c.actor_steps if actor_steps is None else actor_steps
         def loop(ac, key):  # a loop's batches in one gather (H100, TD3 ant: +5% over sampling per step)
             k_rows, k_critic, k_actor = jax.random.split(key, 3)
-            batches = self.replay.sample(state.replay, k_rows, c.batch_size, num_batches=critic_steps + actor_steps)
+            batches = self.replay.sample(state.replay, k_rows, c.minibatch_size, num_batches=critic_steps + actor_steps)
             critic_batches = jax.tree.map(lambda x: x[:critic_steps], batches)
             actor_batches = jax.tree.map(lambda x: x[critic_steps:], batches)
             ac, critic_metrics = jax.lax.scan(lambda ac, xs: self.algorithm.update_critic(ac, *xs), ac,

@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from learner import transfers
+from learner.runtime import transfers
 
 
 class Batch(NamedTuple):

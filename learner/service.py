@@ -13,9 +13,9 @@ from typing import Any
 import jax
 import numpy as np
 
-from learner import actors, faults, transfers
 from learner.gac import Learner, LearnerConfig, LearnerState
 from learner.replay import saved_rows
+from learner.runtime import actors, faults, transfers
 
 
 class LearnerService:
@@ -26,7 +26,7 @@ class LearnerService:
         self.learner = Learner(config, obs_size, action_size)
         self._state: LearnerState = self.learner.init(jax.random.PRNGKey(seed))
         self.transitions_added = 0
-        self.train_calls = 0  # in this process (`learner.faults`)
+        self.train_calls = 0  # in this process (`learner.runtime.faults`)
 
     def add_episodes(self, transitions: list[Any]) -> int:
         """Add the fixed rollout's `Transitions` ([B, T] steps of whole episodes), objects or Ray object
@@ -79,7 +79,7 @@ class LearnerService:
         return transfers.to_host(self.learner.actor_genotype(self._state))
 
     def transfers(self) -> dict[str, int]:
-        """This process's bytes moved (`learner.transfers`)."""
+        """This process's bytes moved (`learner.runtime.transfers`)."""
         return transfers.counts()
 
     def where(self) -> tuple[int, str]:

@@ -1,4 +1,5 @@
-"""The `gacqd` command line: the parser, and each subcommand a lazily imported `module:function`.
+"""The `gacqd` command line: each subcommand a `Command` (its name, help, handler and a function adding its
+flags), its handler a lazily imported `module:function`.
 
 Building the parser imports nothing heavy (`gacqd --help` answers at once). An expected failure (a bad
 config key, a folder that is not a run, a port in use, an archive service's refusal) is one line on stderr
@@ -10,6 +11,8 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+from collections.abc import Callable
+from typing import NamedTuple
 
 from evaluators.task_specs import TASKS
 from services.common.arguments import CommandError, add_archive_access, add_listen_arguments, floats, ints, positive_int
@@ -44,14 +47,6 @@ class Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: {message} (see {self.prog} --help)\n")
 
 
-def _parser(sub, name: str, help_text: str, handler: str, description: str | None = None,
-            epilog: str | None = None) -> argparse.ArgumentParser:
-    p = sub.add_parser(name, help=help_text, description=description or help_text, epilog=epilog,
-                       formatter_class=Formatter)
-    p.set_defaults(handler=handler)
-    return p
-
-
 def _config_arguments(p: argparse.ArgumentParser, preset_default: str | None,
                       preset_help: str = "a preset (see `gacqd run --list-presets`)") -> None:
     p.add_argument("--preset", default=preset_default, help=preset_help)
@@ -74,14 +69,9 @@ def _service_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="plain log lines instead of the live progress line")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = Parser(prog="gacqd", formatter_class=Formatter, epilog=EXAMPLES,
-                    description="Generalized Actor-Critic QD-RL (PGA-ME with TD3 / SAC / DroQ / CrossQ) as "
-                                "distributed services on Ray, MJX and gRPC.")
-    sub = parser.add_subparsers(dest="command", required=True)
+# ---- each command: its name, what it does, its handler (`module:function`, imported when it runs), its flags
 
-    p = _parser(sub, "run", "a QD-RL run of a preset (a local Ray and archive unless given addresses)",
-                "services.run.commands:run", epilog="example:\n" + EXAMPLES.split("\n", 2)[1])
+def run_flags(p: argparse.ArgumentParser) -> None:
     _config_arguments(p, preset_default=DEFAULT_PRESET)
     p.add_argument("--list-presets", action="store_true", help="list the presets and exit")
     _budget_arguments(p)
@@ -92,18 +82,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run-dir", default=None, help="a new or empty folder (default: runs/PRESET_TASK_sSEED_TIME)")
     _service_arguments(p)
 
-    p = _parser(sub, "resume", "continue a run from its last checkpoint, with its config (and a larger budget)",
-                "services.run.commands:resume")
+
+def resume_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("run_dir", metavar="RUN_DIR")
     _budget_arguments(p)
     _service_arguments(p)
 
-    p = _parser(sub, "compare", "compare runs: final-value statistics, rank-sum tests and learning curves",
-                "services.run.compare:command",
-                description="Group run directories by (preset, task, episode length); report the median and "
-                            "quartiles of the final values, Wilcoxon rank-sum tests between the presets of each task "
-                            "and episode length (Bonferroni-corrected), the variation utility of each operator, and "
-                            "plot median/interquartile curves against evaluations and wall-clock time.")
+
+def compare_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run directories (config.toml + metrics.jsonl)")
     p.add_argument("--out", default="compare", help="folder for the PNGs and compare.json")
     p.add_argument("--metrics", nargs="+", default=None, metavar="METRIC",
@@ -111,18 +97,13 @@ def build_parser() -> argparse.ArgumentParser:
                         "and max fitness)")
     p.add_argument("--json", action="store_true", help="print the result as JSON instead of tables")
 
-    p = _parser(sub, "profile", "where a run's time went: seconds per phase, idle services",
-                "services.run.profile:command")
+
+def profile_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("run_dir", metavar="RUN_DIR")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
 
-    p = _parser(sub, "playback", "roll out one elite of an archive again; print its return and descriptor, "
-                "optionally render a GIF", "services.run.commands:playback",
-                description="Roll out one elite (the fittest by default) of a run's archive or of an archive "
-                "service as it was evaluated (from the run's start, under its own key, in its own slot of a batch "
-                "of the same size: the stored fitness and descriptor again, exactly), print its return and "
-                "descriptor next to the stored ones, and optionally render the episode to a GIF (needs an "
-                "OpenGL context: EGL/OSMesa).")
+
+def playback_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("run_dir", nargs="?", default=None, metavar="RUN_DIR",
                    help="a run directory (its archive/ store) or an archive directory; or use --archive")
     add_archive_access(p, what="an archive service instead of a run directory")
@@ -145,28 +126,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fps", type=float, default=None, help="GIF frame rate (default: real time)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
-    p = _parser(sub, "view", "a live web page of a run and its archive (or of an archive service)",
-                "services.view.commands:view",
-                description="Serve a page that shows, as they change: the archive (a panel per pair of descriptor "
-                "dimensions, each cell coloured by its elite's fitness or origin; click one for its elite and the "
-                "command that plays it back), QD-score, coverage and max fitness against evaluations and wall-clock, "
-                "evaluations per second, the phases' seconds, each operator's variation utility and the "
-                "run's config. Nothing is fetched from the network.",
-                epilog="examples:\n  gacqd view runs/RUN_DIR\n  gacqd view --archive 127.0.0.1:50051 --token T\n"
-                       "  ssh -L 8050:127.0.0.1:8050 head   # then, on the head: gacqd view /data/runs/RUN_DIR")
+
+def view_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("run_dir", nargs="?", default=None, metavar="RUN_DIR", help="a run directory (live or finished)")
     add_archive_access(p, what="an archive service (with a RUN_DIR: the one the run used)")
     add_listen_arguments(p, 8050, "--view-token", "a token the page asks for (open it as /?token=TOKEN)",
-                      "serve the page over HTTPS", "allow a non-loopback --host with neither --view-token nor TLS")
+                         "serve the page over HTTPS", "allow a non-loopback --host with neither --view-token nor TLS")
 
-    archive = sub.add_parser("archive", help="the archive service: serve it, or read one",
-                             formatter_class=Formatter).add_subparsers(dest="archive_command", required=True)
-    p = _parser(archive, "serve", "serve a durable archive over gRPC (SIGTERM drains and snapshots)",
-                "services.archive.commands:serve",
-                description="Serve a durable archive over gRPC. A new DIR gets an archive made for a run config (a "
-                "preset, --task, --seed and --set, as `gacqd run` takes them: its tessellation, episode length, "
-                "policy definition, action sampling and start state), so that `gacqd run` of that config can use "
-                "it with --archive; an existing DIR is recovered as it is (and checked against a config given).")
+
+def serve_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dir", required=True, help="archive directory (created, or recovered if it exists)")
     _config_arguments(p, preset_default=None,
                       preset_help=f"the preset of the runs it is for (default: {DEFAULT_PRESET}; an existing DIR is "
@@ -175,7 +143,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=None,
                    help=f"the runs' seed, which draws their start state (default: the preset's, {RunConfig.seed})")
     add_listen_arguments(p, 50051, "--token", "bearer token clients must send", "serve TLS",
-                      "allow a non-loopback --host with neither --token nor TLS (anyone who can reach it may write)")
+                         "allow a non-loopback --host with neither --token nor TLS (anyone who can reach it may write)")
     p.add_argument("--max-streams", type=int, default=None,
                    help="open Watch streams at most (default: half the 16 worker threads, so unary calls are served)")
     shape = p.add_mutually_exclusive_group()
@@ -185,33 +153,40 @@ def build_parser() -> argparse.ArgumentParser:
                    f"(default: the preset's, {RunConfig().archive.cvt_seed})")
     p.add_argument("--episode-length", type=positive_int, default=None,
                    help=f"task.episode_length, T (default: the preset's, {RunConfig().task.episode_length})")
-    for name, help_text in (("info", "the archive's task, sizes, tessellation, policy definition and start"),
-                            ("metrics", "QD-score, coverage, max and mean fitness, number of elites"),
-                            ("query", "elites by cells, nearest to a descriptor, top-k or in a box (JSON)"),
-                            ("export", "all elites as a CSV table"),
-                            ("plot", "a PNG heatmap of the archive")):
-        p = _parser(archive, name, help_text, "services.archive.commands:read")
-        add_archive_access(p, required=True, flags=("--archive", "--address"), what="the archive service")
-        if name == "info":
-            p.add_argument("--full", action="store_true", help="print the CVT centroids too")
-        if name == "query":
-            p.add_argument("--cells", type=ints, default=None, help="comma-separated cell ids")
-            p.add_argument("--nearest", type=floats, default=None, help="descriptor d1,d2,... (with --k)")
-            p.add_argument("--k", type=positive_int, default=1)
-            p.add_argument("--top", type=positive_int, default=None, help="the k fittest elites")
-            p.add_argument("--box-low", type=floats, default=None, help="with --box-high: a descriptor box")
-            p.add_argument("--box-high", type=floats, default=None)
-            p.add_argument("--genotypes", action="store_true")
-            p.add_argument("--limit", type=positive_int, default=None)
-        if name in ("export", "plot"):
-            p.add_argument("--out", required=True, help="output file (.csv for export, .png for plot)")
 
-    p = _parser(sub, "tasks", "list the tasks with their sizes and solver settings", "services.run.commands:tasks")
+
+def _archive_access(p: argparse.ArgumentParser) -> None:
+    add_archive_access(p, required=True, flags=("--archive", "--address"), what="the archive service")
+
+
+def info_flags(p: argparse.ArgumentParser) -> None:
+    _archive_access(p)
+    p.add_argument("--full", action="store_true", help="print the CVT centroids too")
+
+
+def query_flags(p: argparse.ArgumentParser) -> None:
+    _archive_access(p)
+    p.add_argument("--cells", type=ints, default=None, help="comma-separated cell ids")
+    p.add_argument("--nearest", type=floats, default=None, help="descriptor d1,d2,... (with --k)")
+    p.add_argument("--k", type=positive_int, default=1)
+    p.add_argument("--top", type=positive_int, default=None, help="the k fittest elites")
+    p.add_argument("--box-low", type=floats, default=None, help="with --box-high: a descriptor box")
+    p.add_argument("--box-high", type=floats, default=None)
+    p.add_argument("--genotypes", action="store_true")
+    p.add_argument("--limit", type=positive_int, default=None)
+
+
+def written_flags(p: argparse.ArgumentParser) -> None:
+    _archive_access(p)
+    p.add_argument("--out", required=True, help="output file (.csv for export, .png for plot)")
+
+
+def tasks_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--episode-length", type=positive_int, default=1000, help="episode length T to show")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
 
-    p = _parser(sub, "evaluate", "evaluate random policies through the evaluator pool",
-                "services.run.commands:evaluate")
+
+def evaluate_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", required=True, choices=list(TASKS), help="the task")
     p.add_argument("--batch-size", type=positive_int, default=8, help="random policies evaluated")
     p.add_argument("--episode-length", type=positive_int, default=1000, help="T: steps of each episode")
@@ -222,6 +197,87 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stochastic", action="store_true", help="sample actions of Gaussian-head policies")
     p.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+class Command(NamedTuple):
+    name: str
+    help: str
+    handler: str  # module:function, imported only when the command runs
+    flags: Callable[[argparse.ArgumentParser], None]
+    description: str | None = None  # default: the help
+    epilog: str | None = None
+
+
+PLAYBACK = ("Roll out one elite (the fittest by default) of a run's archive or of an archive service as it was "
+            "evaluated (from the run's start, under its own key, in its own slot of a batch of the same size: the "
+            "stored fitness and descriptor again, exactly), print its return and descriptor next to the stored ones, "
+            "and optionally render the episode to a GIF (needs an OpenGL context: EGL/OSMesa).")
+VIEW = ("Serve a page that shows, as they change: the archive (a panel per pair of descriptor dimensions, each cell "
+        "coloured by its elite's fitness or origin; click one for its elite and the command that plays it back), "
+        "QD-score, coverage and max fitness against evaluations and wall-clock, evaluations per second, the phases' "
+        "seconds, each operator's variation utility and the run's config. Nothing is fetched from the network.")
+SERVE = ("Serve a durable archive over gRPC. A new DIR gets an archive made for a run config (a preset, --task, "
+         "--seed and --set, as `gacqd run` takes them: its tessellation, episode length, policy definition, action "
+         "sampling and start state), so that `gacqd run` of that config can use it with --archive; an existing DIR "
+         "is recovered as it is (and checked against a config given).")
+COMPARE = ("Group run directories by (preset, task, episode length); report the median and quartiles of the final "
+           "values, Wilcoxon rank-sum tests between the presets of each task and episode length "
+           "(Bonferroni-corrected), the variation utility of each operator, and plot median/interquartile curves "
+           "against evaluations and wall-clock time.")
+
+COMMANDS = (
+    Command("run", "a QD-RL run of a preset (a local Ray and archive unless given addresses)",
+            "services.run.commands:run", run_flags, epilog="example:\n" + EXAMPLES.split("\n", 2)[1]),
+    Command("resume", "continue a run from its last checkpoint, with its config (and a larger budget)",
+            "services.run.commands:resume", resume_flags),
+    Command("compare", "compare runs: final-value statistics, rank-sum tests and learning curves",
+            "services.run.compare:command", compare_flags, COMPARE),
+    Command("profile", "where a run's time went: seconds per phase, idle services", "services.run.profile:command",
+            profile_flags),
+    Command("playback", "roll out one elite of an archive again; print its return and descriptor, optionally render "
+            "a GIF", "services.run.commands:playback", playback_flags, PLAYBACK),
+    Command("view", "a live web page of a run and its archive (or of an archive service)",
+            "services.view.commands:view", view_flags, VIEW,
+            "examples:\n  gacqd view runs/RUN_DIR\n  gacqd view --archive 127.0.0.1:50051 --token T\n"
+            "  ssh -L 8050:127.0.0.1:8050 head   # then, on the head: gacqd view /data/runs/RUN_DIR"),
+    Command("tasks", "list the tasks with their sizes and solver settings", "services.run.commands:tasks", tasks_flags),
+    Command("evaluate", "evaluate random policies through the evaluator pool", "services.run.commands:evaluate",
+            evaluate_flags),
+)
+ARCHIVE_COMMANDS = (  # gacqd archive ...
+    Command("serve", "serve a durable archive over gRPC (SIGTERM drains and snapshots)",
+            "services.archive.commands:serve", serve_flags, SERVE),
+    Command("info", "the archive's task, sizes, tessellation, policy definition and start",
+            "services.archive.commands:read", info_flags),
+    Command("metrics", "QD-score, coverage, max and mean fitness, number of elites", "services.archive.commands:read",
+            _archive_access),
+    Command("query", "elites by cells, nearest to a descriptor, top-k or in a box (JSON)",
+            "services.archive.commands:read", query_flags),
+    Command("export", "all elites as a CSV table", "services.archive.commands:read", written_flags),
+    Command("plot", "a PNG heatmap of the archive", "services.archive.commands:read", written_flags),
+)
+
+
+def _add(sub, command: Command) -> None:
+    p = sub.add_parser(command.name, help=command.help, description=command.description or command.help,
+                       epilog=command.epilog, formatter_class=Formatter)
+    p.set_defaults(handler=command.handler)
+    command.flags(p)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The `gacqd` parser: `COMMANDS`, with `gacqd archive ...` (`ARCHIVE_COMMANDS`) after `view`."""
+    parser = Parser(prog="gacqd", formatter_class=Formatter, epilog=EXAMPLES,
+                    description="Generalized Actor-Critic QD-RL (PGA-ME with TD3 / SAC / DroQ / CrossQ) as "
+                                "distributed services on Ray, MJX and gRPC.")
+    sub = parser.add_subparsers(dest="command", required=True)
+    for command in COMMANDS:
+        _add(sub, command)
+        if command.name == "view":
+            archive = sub.add_parser("archive", help="the archive service: serve it, or read one",
+                                     formatter_class=Formatter).add_subparsers(dest="archive_command", required=True)
+            for archive_command in ARCHIVE_COMMANDS:
+                _add(archive, archive_command)
     return parser
 
 
@@ -242,7 +298,7 @@ def _expected_errors() -> tuple[tuple[type[BaseException], ...], tuple[type[Base
 
 
 def main(argv: list[str] | None = None) -> int:
-    from services.run.runtime import use_compilation_cache
+    from learner.runtime.cluster import use_compilation_cache
 
     args = build_parser().parse_args(argv)
     use_compilation_cache()  # before any subcommand imports JAX: the driver and its Ray workers share it

@@ -7,7 +7,7 @@ import os
 import pytest
 from hypothesis import settings
 
-from services.run.runtime import use_compilation_cache
+from learner.runtime.cluster import use_compilation_cache
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # The suite compiles many small programs and runs each for a few steps, so it is built for fast compiles: XLA's
@@ -44,7 +44,7 @@ def ray_session():
     """The session's Ray (2 CPUs, 127.0.0.1 only); every test that needs Ray shares it."""
     import ray
 
-    from services.run.runtime import start_local_ray
+    from learner.runtime.cluster import start_local_ray
 
     start_local_ray(num_cpus=2)
     yield ray

@@ -7,11 +7,11 @@ import json
 import sys
 import tempfile
 
+from learner.runtime.cluster import start_local_ray
 from services.common import config as cfg
 from services.run.pipelines import pipeline_of
 from services.run.processes import Services
 from services.run.run_dir import RunDirectory
-from services.run.runtime import start_local_ray
 
 gpus, workers = float(sys.argv[1]), int(sys.argv[2])
 start_local_ray(num_cpus=workers + 2, num_gpus=gpus, log_to_driver=False)

@@ -91,7 +91,7 @@ def test_one_insert_of_several_origins_counts_each_addition_for_the_operator_tha
     origins = np.array(["ga", "pg", "ga", "actor"])
     assert {o: int(np.sum(added & (origins == o))) for o in ("ga", "pg", "actor")} == {"ga": 1, "pg": 1, "actor": 1}
     rows = client.query(cells=reply["cells"][1:])
-    assert [info["origins"][o] for o in rows["origin"]] == ["pg", "ga", "actor"]
+    assert list(rows["origin"]) == ["pg", "ga", "actor"]  # names, as the CLI prints them (they were codes)
     np.testing.assert_array_equal(rows["eval_key"], keys[1:])  # how each elite was evaluated, for replays
     np.testing.assert_array_equal(rows["eval_slot"], slots[1:])
     assert list(rows["generation"]) == [7, 7, 7]

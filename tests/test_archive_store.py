@@ -186,6 +186,22 @@ def _same_state(a: Archive, b: Archive) -> None:
     assert a.next_id == b.next_id
 
 
+def test_the_archive_plot_panels_labels_stay_clear_of_each_other():
+    """ant_uni's 4 descriptors, 6 panels: each inner panel's y-label ran into the panel on its left."""
+    from services.archive.plot import archive_figure
+
+    rng = np.random.default_rng(0)
+    fig = archive_figure(rng.uniform(size=(50, 4)), rng.normal(size=50), [0.0] * 4, [1.0] * 4, "ant_uni")
+    renderer = fig.canvas.get_renderer()
+    fig.draw(renderer)
+    panels = [ax for ax in fig.axes if ax.get_label() != "<colorbar>" and ax.axison]
+    assert len(panels) == 6
+    boxes = [ax.get_tightbbox(renderer) for ax in panels]  # each panel with its ticks and labels
+    for a in range(len(boxes)):
+        for b in range(a + 1, len(boxes)):
+            assert not boxes[a].overlaps(boxes[b]), (panels[a].get_ylabel(), panels[b].get_ylabel())
+
+
 def test_journal_drops_a_torn_tail_and_a_corrupt_record(tmp_path):
     path = str(tmp_path / "j.log")
     journal = Journal(path)

@@ -11,7 +11,7 @@ from benchmarks import time_to_quality
 
 TINY = ["--tasks", "hopper_uni", "--G", "3", "--batch-size", "8", "--episode-length", "10", "--marks", "60",
         "--evaluations", "16", "--evaluation-marks", "8", "--set", "archive.cvt_cells=32", "learner.pg_steps=3",
-        "learner.batch_size=32", "learner.replay_capacity=5000", "learner.actor_critic.critic_hidden=[32, 32]"]
+        "learner.minibatch_size=32", "learner.replay_capacity=5000", "learner.actor_critic.critic_hidden=[32, 32]"]
 
 
 def test_each_configuration_runs_in_its_own_process_and_names_its_backend(tmp_path):

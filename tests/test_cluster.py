@@ -26,7 +26,7 @@ pytestmark = pytest.mark.skipif(REASON is not None, reason=f"no network namespac
 
 B, T = 8, 10
 TINY = [f"task.episode_length={T}", f"batch_size={B}", "archive.cvt_cells=32", "learner.num_loops=3",
-        "learner.pg_steps=3", "learner.replay_capacity=5000", "learner.batch_size=32",
+        "learner.pg_steps=3", "learner.replay_capacity=5000", "learner.minibatch_size=32",
         "learner.actor_critic.critic_hidden=[32, 32]",
         "evaluation.num_workers=2", "budget.evaluations=0"]
 

@@ -27,7 +27,7 @@ def test_presets_are_the_papers_algorithms_with_its_defaults():
     ac = td3.learner.actor_critic
     assert (ac.critic_hidden, ac.policy_hidden, ac.critic_lr, ac.actor_lr, ac.discount, ac.tau) == (
         (256, 256), (64, 64), 3e-4, 3e-4, 0.99, 0.005)
-    assert (td3.learner.pg_steps, td3.learner.pg_lr, td3.learner.replay_capacity, td3.learner.batch_size) == (
+    assert (td3.learner.pg_steps, td3.learner.pg_lr, td3.learner.replay_capacity, td3.learner.minibatch_size) == (
         100, 1e-3, 10**6, 256)
     me = cfg.load_preset("map-elites")
     assert me.variation.p_pg == 0 and not me.needs_learner

@@ -145,7 +145,7 @@ def test_pg_variation_reads_the_critic_in_evaluation_mode():
     np.testing.assert_allclose(q[:, :2], ac.q_values(state, batch.obs[:2], batch.actions[:2]), rtol=1e-5)
 
     learner = Learner(LearnerConfig(actor_critic=ActorCriticConfig(algorithm="crossq", critic_hidden=(8,)),
-                                    num_loops=2, batch_size=8, replay_capacity=64, pg_steps=3), OBS, ACT)
+                                    num_loops=2, minibatch_size=8, replay_capacity=64, pg_steps=3), OBS, ACT)
     learner_state = learner.init(jax.random.PRNGKey(0))
     learner_state = learner.add(learner_state, _batch(32), jnp.ones(32, bool))
     learner_state, _ = learner.train(learner_state)

@@ -17,7 +17,7 @@ import pytest
 
 from archive_store.store import ArchiveStore
 from evaluators.generation import generation
-from learner import transfers
+from learner.runtime import transfers
 from services.common import config as cfg
 from services.run import device_loop
 from services.run.run_dir import RunDirectory
@@ -30,7 +30,7 @@ B, T, GENERATIONS = 8, 20, 4
 # G = 3 loops per 4 evaluations (`learner.loops_batch`): 6 a generation, in both pipelines
 SETTINGS = ["task.name=hopper_uni", f"task.episode_length={T}", f"batch_size={B}", "archive.cvt_cells=32",
             "learner.num_loops=3", "learner.loops_batch=4", "learner.pg_steps=3", "learner.replay_capacity=20000",
-            "learner.batch_size=32",
+            "learner.minibatch_size=32",
             "learner.actor_critic.critic_hidden=[32, 32]", "checkpoint.archive_snapshot_every=1000",
             "budget.evaluations=0"]
 

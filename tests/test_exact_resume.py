@@ -1,5 +1,5 @@
 """A disturbed run ends as the undisturbed one, bit for bit: killed with SIGKILL at a chosen instant (a fault-injection
-point, `learner.faults`) or at any time, or stopped with SIGTERM, then resumed with `gacqd resume`; or with its
+point, `learner.runtime.faults`) or at any time, or stopped with SIGTERM, then resumed with `gacqd resume`; or with its
 learner's process or an evaluator worker's killed mid-run. Its metrics rows (all but the seconds) and its final archive
 (cells, ids, genotypes, fitness, descriptors, origins, inserts applied) equal the undisturbed run's, for both
 pipelines. Every run is a `gacqd` process of its own, as a user's.
@@ -16,12 +16,12 @@ import pytest
 from processes import UNBUFFERED, gacqd, resume, run_then_kill, wait_for_rows
 
 from archive_store.store import ArchiveStore
-from learner.faults import KILL_AT_ENV, KILL_ONCE_ENV
+from learner.runtime.faults import KILL_AT_ENV, KILL_ONCE_ENV
 from services.run.run_dir import RunDirectory
 
 GENERATIONS = 6
 # checkpoint.every = 2: a kill can land generations after the last checkpoint, one of them already in the archive
-COMMON = ["learner.num_loops=3", "learner.pg_steps=3", "learner.batch_size=32",
+COMMON = ["learner.num_loops=3", "learner.pg_steps=3", "learner.minibatch_size=32",
           "learner.actor_critic.critic_hidden=[32, 32]", "archive.cvt_cells=32", "checkpoint.every=2",
           "budget.evaluations=0"]
 # replays that wrap around: sync's of 200 rows takes up to 80 a generation, device's of 100 up to 160 (a checkpoint

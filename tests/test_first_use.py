@@ -44,6 +44,8 @@ def test_expected_errors_are_one_line_and_leave_nothing_behind(tmp_path):
     assert not os.path.exists(tmp_path / "nope")
     _one_line_error(_run("run", "--set", "task.name=nope", "--show-config"), "run", "task.name must be one of")
     _one_line_error(_run("run", "--set", "batch_size=0", "--show-config"), "run", "batch_size must be >= 1, got 0")
+    _one_line_error(_run("run", "--set", "learner.batch_size=64", "--show-config"), "run",
+                    "'learner.batch_size' is now 'learner.minibatch_size'")  # the minibatch's old name
     assert "batch_size: batch_size" not in _run("run", "--set", "batch_size=0", "--show-config").stderr
 
     with socket.socket() as taken:  # a port in use: refused before the archive's files are made
@@ -200,7 +202,8 @@ def test_sigterm_to_the_process_group_checkpoints_and_resume_takes_a_larger_budg
     assert time.monotonic() - start < 15  # no Ray, no compilation
 
 
-def test_the_progress_line_counts_generations_of_the_budget():
+def test_the_progress_line_names_the_metrics_rows_generation_and_counts_those_done():
+    """The line said `gen 10/50` of the row whose `generation` (metrics.csv, from 0) is 9."""
     import io
 
     from services.run.progress import Progress
@@ -209,7 +212,7 @@ def test_the_progress_line_counts_generations_of_the_budget():
     progress = Progress(cfg.resolve("pga-me-td3", ["budget.generations=50"]), stream=stream)
     progress({"generation": 9, "evaluations": 1280, "qd_score": 1.0, "coverage": 2.0, "max_fitness": 3.0,
               "time_generation": 1.5, "env_steps_per_s": 10.0, "time": 15.0})
-    assert re.match(r"gen +10/50 +evals +1,280", stream.getvalue())
+    assert re.match(r"gen +9 +\(10/50\) +evals +1,280", stream.getvalue())
 
 
 def test_the_package_license_is_an_spdx_expression():
@@ -228,3 +231,26 @@ def test_compare_prints_its_output_folder_as_given(relative, tmp_path):
                             env=ENV, cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     assert f"wrote {os.path.join(relative, 'compare.json')}" in result.stdout and str(tmp_path) not in result.stdout
+
+
+def test_make_run_gpu_installs_the_locked_jaxs_cuda_plugin_and_make_test_stays_on_the_cpu():
+    """A GPU user had no install step: `make` installed the locked CPU jax, CUDA only in Docker's image."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    with open(os.path.join(root, "requirements.lock")) as f:
+        jax_version = next(line.split("==")[1].strip() for line in f if line.startswith("jax=="))
+
+    def make(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run(["make", "-n", *args], cwd=root, capture_output=True, text=True, timeout=60)
+
+    run = make("run", "GPU=cuda12", "RUN_DIR=runs/x")
+    assert run.returncode == 0, run.stderr
+    lines = run.stdout.splitlines()
+    install = next(i for i, line in enumerate(lines) if f'"jax[cuda12]=={jax_version}"' in line)
+    assert lines[install].startswith(".venv/bin/python -m pip install") and "--constraint requirements.lock" in \
+        lines[install]
+    assert install < next(i for i, line in enumerate(lines) if "bin/gacqd run" in line)  # into .venv, before the run
+    assert "cuda13" in make("run", "GPU=cuda13").stdout
+    test = make("test", "GPU=cuda12")
+    assert "cuda" not in test.stdout and "JAX_PLATFORMS=cpu .venv/bin/python -m pytest" in test.stdout
+    wrong = make("run", "GPU=cuda11")
+    assert wrong.returncode != 0 and "GPU must be cuda12 or cuda13" in wrong.stderr and "'cuda11'" in wrong.stderr

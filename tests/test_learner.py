@@ -505,7 +505,7 @@ def test_fifo_replay_overwrites_the_oldest_rows_and_skips_padding():
 @pytest.mark.parametrize("loops, critic_steps, actor_steps", [(3, 2, 1), (2, 0, 3), (2, 3, 0)])
 def test_train_takes_num_loops_times_critic_and_actor_steps(algorithm, loops, critic_steps, actor_steps):
     config = LearnerConfig(ActorCriticConfig(algorithm, **SMALL), num_loops=loops, critic_steps=critic_steps,
-                           actor_steps=actor_steps, batch_size=8, replay_capacity=64, unroll=1)
+                           actor_steps=actor_steps, minibatch_size=8, replay_capacity=64, unroll=1)
     learner = Learner(config, OBS, ACT)
     state = learner.init(jax.random.PRNGKey(0))
     state = learner.add(state, _batch(7, n=64), np.ones(64, bool))
@@ -538,7 +538,7 @@ def test_train_soft_updates_the_target_critic_once_per_critic_step(algorithm):
     critic): after G = 3 loops of G_critic = 2, k is 6 (QDax's schedule), not 3 (once per actor step)."""
     tau, loops, critic_steps = 0.1, 3, 2
     ac = ActorCriticConfig(algorithm, tau=tau, critic_lr=0.0, **SMALL)
-    config = LearnerConfig(ac, num_loops=loops, critic_steps=critic_steps, actor_steps=1, batch_size=8,
+    config = LearnerConfig(ac, num_loops=loops, critic_steps=critic_steps, actor_steps=1, minibatch_size=8,
                            replay_capacity=64, unroll=1)
     learner = Learner(config, OBS, ACT)
     state = learner.init(jax.random.PRNGKey(0))
@@ -556,7 +556,7 @@ def test_pg_variation_draws_one_batch_per_step_for_every_offspring():
     """QDax's PG emitter: each of the G_PG steps samples one transition batch that all offspring use, so the
     same parent twice in a batch gives the same offspring twice, and an offspring does not depend on the
     other parents it is varied with."""
-    config = LearnerConfig(ActorCriticConfig("td3", **SMALL), num_loops=2, replay_capacity=256, batch_size=16,
+    config = LearnerConfig(ActorCriticConfig("td3", **SMALL), num_loops=2, replay_capacity=256, minibatch_size=16,
                            pg_steps=5)
     learner = Learner(config, OBS, ACT)
     state = learner.init(jax.random.PRNGKey(0))
@@ -575,7 +575,7 @@ def test_pg_variation_draws_one_batch_per_step_for_every_offspring():
 def test_pg_variation_raises_the_critics_value_of_the_offspring(algorithm):
     # A small temperature, so SAC's variation climbs mostly Q rather than entropy.
     config = LearnerConfig(ActorCriticConfig(algorithm, critic_hidden=(32, 32), alpha_init=0.01), num_loops=50,
-                           replay_capacity=4096, batch_size=64, pg_steps=30)
+                           replay_capacity=4096, minibatch_size=64, pg_steps=30)
     learner = Learner(config, OBS, ACT)
     state = learner.init(jax.random.PRNGKey(0))
     batch = _batch(5, n=2048)
@@ -600,7 +600,7 @@ def test_pg_variation_raises_the_critics_value_of_the_offspring(algorithm):
 def test_single_policy_training_improves_point_reach_returns(algorithm):
     """On PointReach (tests/point_env.py) a few seconds of training beats the initial policy by 4+."""
     env = PointReach()
-    learner = Learner(LearnerConfig(ActorCriticConfig(algorithm, critic_hidden=(64, 64)), batch_size=128,
+    learner = Learner(LearnerConfig(ActorCriticConfig(algorithm, critic_hidden=(64, 64)), minibatch_size=128,
                                     replay_capacity=50_000), env.obs_size, env.action_size)
     # TD3: 2 critic updates and 1 actor update after each step of the 8 environments; SAC: 1 and 1
     ratio, delay = (0.25, 2) if algorithm == "td3" else (0.125, 1)

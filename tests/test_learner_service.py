@@ -14,7 +14,7 @@ from learner.gac import Learner
 from learner.replay import batch_from_transitions
 from learner.service import start_learner
 
-CONFIG = LearnerConfig(ActorCriticConfig("td3", critic_hidden=(32, 32)), num_loops=5, pg_steps=3, batch_size=32,
+CONFIG = LearnerConfig(ActorCriticConfig("td3", critic_hidden=(32, 32)), num_loops=5, pg_steps=3, minibatch_size=32,
                        replay_capacity=10_000)
 
 

@@ -1,4 +1,4 @@
-"""Traced programs kept on disk (learner/programs.py): loaded instead of traced, with the traced bits."""
+"""Traced programs kept on disk (learner/runtime/programs.py): loaded instead of traced, with the traced bits."""
 
 from __future__ import annotations
 
@@ -13,10 +13,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from evaluators.rollout import EvaluatorConfig, build_episode, build_evaluator, policy_keys
-from learner import programs
 from learner.config import ActorCriticConfig, LearnerConfig
 from learner.gac import Learner
 from learner.replay import Batch
+from learner.runtime import programs
 
 CONFIG = EvaluatorConfig("ant_uni", episode_length=10, start_key=(0, 1))
 

@@ -182,11 +182,20 @@ def test_checkpoint_then_restore_brings_the_learner_back_bit_for_bit(ray_session
 def test_offspring_are_all_ga_until_the_learner_replay_holds_a_training_batch(ray_session, tmp_path):
     """PG variation and the greedy actor train on the replay: before it holds a training batch (a fresh run's
     first generation here, where B x T = 80 transitions < 100) every offspring is GA, and from then on the batch is
-    split as configured, a resumed run's first generation included (its replay comes back with the checkpoint)."""
-    settings = [s for s in TINY if not s.startswith("budget.")] + ["learner.batch_size=100", "budget.evaluations=0"]
+    split as configured, a resumed run's first generation included (its replay comes back with the checkpoint).
+    The run folder is made an older one's, whose config.toml names the minibatch `learner.batch_size`: it resumes
+    with that value."""
+    settings = [s for s in TINY if not s.startswith("budget.")] + ["learner.minibatch_size=100", "budget.evaluations=0"]
     run_dir = execute(cfg.resolve("pga-me-td3", settings + ["budget.generations=3"]), str(tmp_path / "run"),
                       quiet=True)["run_dir"]
-    execute(cfg.resolve("pga-me-td3", settings + ["budget.generations=6"]), run_dir, resume=True, quiet=True)
+    run = RunDirectory(run_dir)
+    with open(run.config_file) as f:
+        text = f.read()
+    with open(run.config_file, "w") as f:
+        f.write(text.replace("minibatch_size = 100", "batch_size = 100"))
+    config, _ = run.open()
+    assert config.learner.minibatch_size == 100
+    execute(cfg.override(config, "budget.generations", "6"), run_dir, resume=True, quiet=True)
     rows = RunDirectory(run_dir).rows()
     assert [r["generation"] for r in rows] == list(range(6))
     held = 0

@@ -34,7 +34,7 @@ from services.run.session import execute
 
 B, T, GENERATIONS = 8, 10, 3
 TINY = [f"task.episode_length={T}", f"batch_size={B}", "archive.cvt_cells=32", "learner.num_loops=3",
-        "learner.pg_steps=3", "learner.replay_capacity=5000", "learner.batch_size=32",
+        "learner.pg_steps=3", "learner.replay_capacity=5000", "learner.minibatch_size=32",
         "learner.actor_critic.critic_hidden=[32, 32]",
         "single_policy.warmup_steps=5", f"budget.generations={GENERATIONS}", "budget.evaluations=0",
         "pipeline=sync"]  # the Ray path; the default on a machine of one device or none is tests/test_device.py's

@@ -190,7 +190,7 @@ def test_each_shared_block_is_written_once():
     the listen checks, and archive creation."""
     sources = {path: path.read_text() for path in _project_modules().values()}
     once = {r"def _?jsonable\(": "archive_store/serialization.py",
-            r"\"XLA_PYTHON_CLIENT_PREALLOCATE\"": "learner/actors.py",
+            r"\"XLA_PYTHON_CLIENT_PREALLOCATE\"": "learner/runtime/actors.py",
             r"DEFAULT_PRESET = ": "services/common/config.py",
             r"def exposure_problem\(": "services/common/arguments.py",
             r"def create_store\(": "services/archive/stores.py",
@@ -200,15 +200,28 @@ def test_each_shared_block_is_written_once():
         assert found == [home], (pattern, found)
 
 
-def test_the_readmes_layout_names_every_module():
-    """README's layout lists each module of the packages and deploy/ (it left out learner/programs.py,
+def test_the_layout_names_every_module():
+    """docs/architecture.md's layout lists each module of the packages and deploy/ (it left out learner/programs.py,
     services/view/commands.py, deploy/check_configs.py and deploy/wait_for_cluster.py)."""
-    readme = (ROOT / "README.md").read_text()
+    readme = (ROOT / "docs" / "architecture.md").read_text()
     layout = readme.split("## Layout", 1)[1].split("```")[1]
     files = [p for package in ("archive_store", "evaluators", "learner", "services", "deploy")
              for p in (ROOT / package).rglob("*.py") if p.name != "__init__.py"]
     missing = [str(p.relative_to(ROOT)) for p in files if p.name not in layout]
     assert missing == []
+
+
+def test_the_readme_reads_in_two_minutes():
+    """No paragraph of the README longer than six lines (its first-run paragraph was fifteen), its two commands
+    first, with what they need in the paragraph after them, and a GPU install named."""
+    text = (ROOT / "README.md").read_text()
+    prose = re.sub(r"```.*?```", "", text, flags=re.S)  # code blocks are not paragraphs
+    paragraphs = [p.splitlines() for p in re.split(r"\n\s*\n", prose) if p.strip()]
+    longest = max((p for p in paragraphs if not p[0].startswith(("|", "#", "- "))), key=len)
+    assert len(longest) <= 6, longest
+    commands = text.split("```")[1]
+    assert "make run" in commands and "make test" in commands
+    assert "Python >= 3.11" in text.split("```")[2].split("\n\n")[1] and "make run GPU=cuda12" in text
 
 
 def test_the_run_layer_loads_jax_only_once_its_checks_passed():

@@ -60,8 +60,8 @@ class FakeClient:
 
     def query(self, cells):
         n = len(cells)
-        return {"cells": cells, "fitness": np.zeros(n), "descriptors": np.zeros((n, 2)), "origin": np.zeros(n),
-                "generation": np.zeros(n), "ids": np.arange(n)}
+        return {"cells": cells, "fitness": np.zeros(n), "descriptors": np.zeros((n, 2)),
+                "origin": np.zeros(n, np.uint8), "generation": np.zeros(n), "ids": np.arange(n)}
 
 
 def test_the_feed_passes_on_no_report_of_an_unchanged_archive():

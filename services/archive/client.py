@@ -17,7 +17,7 @@ from collections.abc import Iterator
 import grpc
 import numpy as np
 
-from archive_store.archive import Status, batch_digest, origin_codes, plan_insert
+from archive_store.archive import Status, batch_digest, origin_codes, origin_names, plan_insert
 from archive_store.serialization import unpack_trusted
 from archive_store.store import RequestIdReused
 from archive_store.tessellation import Tessellation
@@ -220,7 +220,8 @@ class ArchiveClient:
     def query(self, cells=None, nearest=None, k: int | None = None, top: int | None = None, box=None,
               genotypes: bool = False, limit: int | None = None) -> dict:
         """Elites by cell ids, the k nearest to a descriptor (`nearest=d, k=`), the `top` k by fitness, or in
-        a descriptor `box=(low, high)`. Exactly one selector; genotypes only if asked."""
+        a descriptor `box=(low, high)`. Exactly one selector; genotypes only if asked. Each elite's `origin` is
+        its name (`ga`, `pg`, `actor`, `init`), as the CLI prints it."""
         chosen = [x is not None for x in (cells, nearest, top, box)]
         if sum(chosen) != 1:
             raise ValueError("give exactly one of cells, nearest (with k), top or box")
@@ -239,7 +240,7 @@ class ArchiveClient:
                            high=np.asarray(high, np.float32).reshape(-1))
         reply = self._call("Query", request)
         self._see(reply)
-        return reply
+        return {**reply, "origin": origin_names(reply["origin"])}
 
     def snapshot(self) -> dict:
         """Ask the server to snapshot now (and compact its journal)."""

@@ -91,10 +91,6 @@ def read(args: argparse.Namespace) -> int:
             box = (args.box_low, args.box_high) if args.box_low is not None else None
             rows = client.query(cells=args.cells, nearest=args.nearest, k=args.k, top=args.top, box=box,
                                 genotypes=args.genotypes, limit=args.limit)
-            if "origin" in rows:
-                from archive_store.archive import origin_names
-
-                rows = {**rows, "origin": origin_names(rows["origin"])}  # as `archive export` writes them
             print(json.dumps(jsonable(rows)))
         elif args.archive_command == "export":
             info = client.info()

@@ -26,11 +26,21 @@ def plot_archive(descriptors: np.ndarray, fitness: np.ndarray, low, high, path: 
                  bins: int = 20) -> str:
     """Write a PNG heatmap of the elites' best fitness per descriptor bin (pairs of dimensions). The PNG's
     metadata says how many elites it shows (`Elites`)."""
+    fig = archive_figure(descriptors, fitness, low, high, title, bins)
+    fig.savefig(path, dpi=100, metadata={"Title": title, "Elites": str(len(fitness))})
+    plt.close(fig)
+    return path
+
+
+def archive_figure(descriptors: np.ndarray, fitness: np.ndarray, low, high, title: str = "",
+                   bins: int = 20) -> plt.Figure:
+    """The heatmaps' figure: a panel per pair of descriptor dimensions, laid out so that no panel's labels
+    run into the next one (matplotlib's constrained layout)."""
     d = descriptors.shape[1] if descriptors.ndim == 2 else len(low)
     pairs = [(0, 1)] if d == 2 else list(itertools.combinations(range(d), 2)) if d > 2 else [(0, 0)]
     cols = min(3, len(pairs))
     rows = -(-len(pairs) // cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.6 * rows), squeeze=False)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.6 * rows), squeeze=False, layout="constrained")
     finite = fitness[np.isfinite(fitness)]
     vmin, vmax = (float(finite.min()), float(finite.max())) if len(finite) else (0.0, 1.0)
     image = None
@@ -50,6 +60,4 @@ def plot_archive(descriptors: np.ndarray, fitness: np.ndarray, low, high, path: 
         ax.axis("off")
     fig.colorbar(image, ax=axes.ravel().tolist(), label="best fitness")
     fig.suptitle(title or f"{len(fitness)} elites")
-    fig.savefig(path, dpi=100, metadata={"Title": title, "Elites": str(len(fitness))})
-    plt.close(fig)
-    return path
+    return fig

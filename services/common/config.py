@@ -237,6 +237,8 @@ def parse_value(text: str) -> Any:
 
 def override(config, key: str, text: str):
     """`config` with the field at dotted `key` set to the parsed `text`."""
+    if key in RENAMED_KEYS:
+        raise ConfigError(f"{key!r} is now {RENAMED_KEYS[key]!r}: set that")
     return _set(config, key.split("."), text, key)
 
 
@@ -312,16 +314,21 @@ def coerce(value: Any, hint: Any, key: str) -> Any:
 
 # keys a config once had, read (in the config.toml of an older run) and passed over: key -> why
 RETIRED_KEYS = {"checkpoint.replay_every": "every checkpoint holds the replay buffer now, by increments"}
+# keys renamed: old -> new. An older run's config.toml is read under the new name; `--set OLD=...` is refused.
+RENAMED_KEYS = {"learner.batch_size": "learner.minibatch_size"}
 
 
 def from_dict(cls, data: dict, prefix: str = ""):
-    """A `cls` from nested dicts (TOML), rejecting unknown keys (passing over `RETIRED_KEYS`, with a warning);
-    missing fields keep their defaults."""
+    """A `cls` from nested dicts (TOML), rejecting unknown keys (passing over `RETIRED_KEYS`, with a warning,
+    and reading `RENAMED_KEYS` under their new names); missing fields keep their defaults."""
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
     values = {}
     for name, value in data.items():
         key = prefix + name
+        if key in RENAMED_KEYS:
+            key = RENAMED_KEYS[key]
+            name = key.rpartition(".")[2]
         if key in RETIRED_KEYS:
             logging.getLogger("gacqd").warning("%s is no longer a setting (%s): passed over", key, RETIRED_KEYS[key])
             continue

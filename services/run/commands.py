@@ -43,40 +43,33 @@ def run(args: argparse.Namespace) -> int:
     if args.show_config:
         print(cfg.to_toml(config), end="")
         return 0
-    from services.run.run_dir import default_run_dir
-    from services.run.session import Session
+    from services import api
 
-    run_dir = args.run_dir or default_run_dir(config)
-    session = Session(config, run_dir, address=args.address, archive=args.archive, token=args.token,
-                      tls=tls_from_args(args), quiet=args.quiet)
-    log_to_stderr()
-    _log(f"gacqd run: {config.preset} on {config.task.name} (T={config.task.episode_length}, B={config.batch_size})"
-         f" -> {run_dir}")
-    return _report(session.execute())
+    def started(config, run_dir: str) -> None:
+        log_to_stderr()
+        _log(f"gacqd run: {config.preset} on {config.task.name} (T={config.task.episode_length}, "
+             f"B={config.batch_size}) -> {run_dir}")
+
+    run = api.run(config, args.run_dir, address=args.address, archive=args.archive, token=args.token,
+                  tls=tls_from_args(args), quiet=args.quiet, on_start=started)
+    return _report(run.summary)
 
 
 def resume(args: argparse.Namespace) -> int:
-    from services.common import config as cfg
-    from services.run.run_dir import RunDirectory, RunDirectoryError
-    from services.run.session import Session
+    from services import api
 
-    run = RunDirectory(args.run_dir)
-    try:
-        config, _ = run.open()
-    except RunDirectoryError as err:
-        raise CommandError(str(err), code=2) from None
     budget = config_overrides(args, only=("generations", "evaluations", "time_limit"))
-    for item in budget:
-        key, _, value = item.partition("=")
-        config = cfg.override(config, key, value)
-    session = Session(config, args.run_dir, resume=True, address=args.address, archive=args.archive,
-                      token=args.token, tls=tls_from_args(args), quiet=args.quiet)
-    if budget:
-        run.write_config(config)
-        _log(f"gacqd resume: the budget is now {', '.join(budget)}")
-    log_to_stderr()
-    _log(f"gacqd resume: {config.preset} on {config.task.name} <- {args.run_dir}")
-    return _report(session.execute())
+
+    def started(config, run_dir: str) -> None:
+        if budget:
+            _log(f"gacqd resume: the budget is now {', '.join(budget)}")
+        log_to_stderr()
+        _log(f"gacqd resume: {config.preset} on {config.task.name} <- {run_dir}")
+
+    run = api.resume(args.run_dir, generations=args.generations, evaluations=args.evaluations,
+                     time_limit=args.time_limit, address=args.address, archive=args.archive, token=args.token,
+                     tls=tls_from_args(args), quiet=args.quiet, on_start=started)
+    return _report(run.summary)
 
 
 def tasks(args: argparse.Namespace) -> int:
@@ -111,8 +104,8 @@ def tasks(args: argparse.Namespace) -> int:
 
 
 def evaluate(args: argparse.Namespace) -> int:
+    from learner.runtime.cluster import connect_ray, start_local_ray
     from services.run.preflight import check_ray
-    from services.run.runtime import connect_ray, start_local_ray
 
     if args.stochastic and args.policy_head != "gaussian":
         raise CommandError("--stochastic samples Gaussian-head actions: add --policy-head gaussian")

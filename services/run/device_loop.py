@@ -34,12 +34,13 @@ from archive_store import mirror as mirrors
 from archive_store.archive import ORIGINS, Status
 from archive_store.tessellation import Tessellation
 from evaluators.evaluation import EvaluatorConfig
-from evaluators.generation import GenerationSpec, generation, initial_state, merge_mirror
+from evaluators.generation import GenerationSpec, initial_state, merge_mirror
 from evaluators.rollout import build_episode
-from learner import faults, transfers
 from learner.emitters import Emitters
 from learner.gac import Learner
 from learner.replay import Batch, newest_rows, rows_bucket
+from learner.runtime import faults, transfers
+from learner.runtime.programs import compiled
 from services.run import metrics as M
 from services.run.budget import budget_reached
 from services.run.offspring import batch_split
@@ -115,8 +116,11 @@ class DeviceLoop:
             checkpoint, replay = self.state.restored
             if checkpoint is not None and "learner" in checkpoint:
                 saved = saved_learner_state(checkpoint, replay, learner_state)
+                # committed to the device, as the fresh state is: the compiled program's cache key tells committed
+                # arguments from uncommitted ones (a resume compiled the generation again: 19 s of a tiny run's 22)
                 learner_state = transfers.to_device(saved if replay is not None else
-                                                    saved._replace(replay=learner_state.replay))
+                                                    saved._replace(replay=learner_state.replay),
+                                                    jax.tree.leaves(learner_state)[0].sharding)
         return initial_state(self.spec, mirror, learner_state, self.state.generation, c.seed)
 
     def compile(self) -> dict[str, float]:
@@ -126,12 +130,11 @@ class DeviceLoop:
         jax.block_until_ready(self.device)
         seconds = {"state": time.perf_counter() - start}
         start = time.perf_counter()
-        step = functools.partial(generation, self.spec)
-        self.program = jax.jit(step, donate_argnums=0).lower(self.device).compile()
+        self.program = compiled(self.spec.program(), self.device)
         seconds["generation"] = time.perf_counter() - start
         # the first n rows of the report's genotypes, for n a power of two up to all of them: the host reads as many
         # as were added, with no program compiled in the loop
-        shape = jax.eval_shape(step, self.device)[1].genotypes
+        shape = self.program.out_info[1].genotypes
         sizes = sorted({min(1 << k, shape.shape[0]) for k in range(shape.shape[0].bit_length() + 1)})
         self.heads = {n: jax.jit(lambda rows, n=n: rows[:n]).lower(shape).compile() for n in sizes}
         if self.learner is not None:  # the checkpoints' copy: the learner state, the replay's newest rows by chunks
@@ -197,7 +200,7 @@ class DeviceLoop:
         added = int(small.num_added)
         head = next((n for n in self.heads if n >= added), None) if added else None
         genotypes = (transfers.to_host(self.heads[head](report.genotypes))[:added] if head
-                     else np.zeros((0, self.spec.episode.policy.genotype_size), np.float32))
+                     else np.zeros((0, report.genotypes.shape[1]), np.float32))
         waited = time.perf_counter() - start
         rows = small.added[:added]
         record = {"generation": int(small.generation),

@@ -22,9 +22,10 @@ import ray
 
 from archive_store.archive import ORIGINS, Status
 from archive_store.store import RequestIdReused
-from learner import emitters, transfers
+from learner import emitters
 from learner.emitters import Split
 from learner.networks import PolicyNetwork
+from learner.runtime import transfers
 from services.common.config import RunConfig
 from services.run import metrics as M
 from services.run.state import RunState

@@ -41,7 +41,7 @@ class Services:
                     self._start_actors(config, pipeline)
                     self._open_archive(config, run, archive, token, tls)
                 log.info(self._placement)
-            from learner import transfers  # JAX: imported by now
+            from learner.runtime import transfers  # JAX: imported by now
 
             self.driver_counts = transfers.counts()  # this process's counts go on over runs: the run's are the rest
         except BaseException:
@@ -68,7 +68,7 @@ class Services:
     def _start_ray(self, address: str | None) -> None:
         import ray
 
-        from services.run.runtime import connect_ray, start_local_ray
+        from learner.runtime.cluster import connect_ray, start_local_ray
 
         self.started_ray = not ray.is_initialized()
         if address:
@@ -132,16 +132,16 @@ class Services:
     def _single_policy_trainer(config: RunConfig, num_gpus: float):
         import ray
 
-        from learner import actors
+        from learner.runtime import actors
         from services.run.single_policy_service import SinglePolicyService
 
         actor = ray.remote(SinglePolicyService).options(**actors.actor_options(num_gpus, num_cpus=1))
         return actor.remote(config)
 
     def transfers(self) -> list[dict]:
-        """The bytes each process of the run moved since these services started (`learner.transfers`): this one,
+        """The bytes each process of the run moved since these services started (`learner.runtime.transfers`): this one,
         the evaluators', the learner's."""
-        from learner import transfers
+        from learner.runtime import transfers
 
         now = transfers.counts()
         processes = [{"process": "driver", **{k: v - self.driver_counts[k] for k, v in now.items()}}]
@@ -154,8 +154,8 @@ class Services:
         return processes
 
     def devices(self) -> dict[str, list[str]]:
-        """The JAX device each process of the run computed on (`learner.transfers.device_name`), by role."""
-        from learner import transfers
+        """The JAX device each process of the run computed on (`learner.runtime.transfers.device_name`), by role."""
+        from learner.runtime import transfers
 
         devices = {"driver": [transfers.device_name()]}
         if self.pool is not None:

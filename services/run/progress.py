@@ -41,8 +41,9 @@ class Progress:
             self.recent.append(row[M.TIME_GENERATION])
         eta = eta_seconds(self.config, row, statistics.median(self.recent)) if self.recent else None
         best, rate = row[M.MAX_FITNESS], row.get(M.ENV_STEPS_PER_S)
-        done = f"{row[M.GENERATION] + 1:,}{self.of}"
-        text = (f"gen {done:>11}  evals {row[M.EVALUATIONS]:>9,}  QD {row[M.QD_SCORE]:>12,.1f}  "
+        generation = row[M.GENERATION]  # metrics' numbering, from 0; then how many are done of the budget's
+        done = f"({generation + 1:,}{self.of})"
+        text = (f"gen {generation:>6,} {done:>13}  evals {row[M.EVALUATIONS]:>9,}  QD {row[M.QD_SCORE]:>12,.1f}  "
                 f"cov {row[M.COVERAGE]:5.1f}%  max {'-' if best is None else f'{best:9.2f}'}  "
                 f"{row[M.TIME_GENERATION]:6.2f} s/gen  {rate or 0:>9,.0f} env steps/s  ETA {format_seconds(eta)}")
         if self.live:
@@ -73,7 +74,7 @@ def format_seconds(seconds: float | None) -> str:
 def generations_without_pg(config: RunConfig) -> int:
     """The generations at least that make no PG offspring: the first (random genotypes), then GA-only ones
     until the evaluations' transitions (B x T each, fewer where episodes end early) fill a training batch."""
-    return max(1, math.ceil(config.learner.batch_size / (config.batch_size * config.task.episode_length)))
+    return max(1, math.ceil(config.learner.minibatch_size / (config.batch_size * config.task.episode_length)))
 
 
 def generation_cost(config: RunConfig, first: int = 0) -> str:
@@ -93,7 +94,7 @@ def generation_cost(config: RunConfig, first: int = 0) -> str:
         ga_only = (f"generations {low}-{k:,} are GA-only" if k > low else f"generation {k} is GA-only" if k == low
                    else "")
         words += (f"; the learner's train() of G = {c.num_loops:,} loops: {c.num_loops * c.critic_steps:,} critic and "
-                  f"{c.num_loops * c.actor_steps:,} actor steps of {c.batch_size} transitions, and PG variation: "
+                  f"{c.num_loops * c.actor_steps:,} actor steps of {c.minibatch_size} transitions, and PG variation: "
                   f"{pg} offspring x {c.pg_steps} steps")
         random = "Generation 1 is random" if first == 0 else ""
         if random or ga_only:
@@ -101,5 +102,5 @@ def generation_cost(config: RunConfig, first: int = 0) -> str:
                                                                                    ga_only[1:]))
         if ga_only:
             words += (f" (more where episodes end early): PG variation waits for the replay to hold a training batch "
-                      f"({c.batch_size} transitions)")
+                      f"({c.minibatch_size} transitions)")
     return words

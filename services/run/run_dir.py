@@ -15,7 +15,7 @@
                          (`services.run.ledger.Ledger`); the files a checkpoint covers are removed
     tensorboard/         the metrics rows as TensorBoard scalars (`tensorboard --logdir RUN_DIR`)
     transfers.json       per session that ran to its budget: its evaluations and the bytes each process moved
-                         (host to device, device to host, in from another process: `learner.transfers`)
+                         (host to device, device to host, in from another process: `learner.runtime.transfers`)
     plots/               curves and the archive picture, written when the run ends
 """
 

@@ -141,7 +141,7 @@ def compile_ahead(loop: Loop, config: RunConfig, with_learner: bool, with_actors
 @contextlib.contextmanager
 def _sigterm_as_interrupt():
     """SIGTERM (`ray job stop`, `timeout`, Slurm, a container stop) stops the run like Ctrl-C: checkpoint
-    first. The embedded Ray's processes run in a session of their own (`services.run.runtime`), so a SIGTERM
+    first. The embedded Ray's processes run in a session of their own (`learner.runtime.cluster`), so a SIGTERM
     to the run's process group leaves them up for that checkpoint."""
     if threading.current_thread() is not threading.main_thread():
         yield

@@ -20,8 +20,8 @@ from collections.abc import Callable
 import jax
 import ray
 
-from learner import faults
 from learner.emitters import GenerationKeys, generation_keys
+from learner.runtime import faults
 from services.archive.client import ArchiveClient
 from services.common.config import RunConfig
 from services.run import metrics as M
@@ -81,7 +81,7 @@ class RunState:
     def replay_ready(self) -> bool:
         """Whether the learner's replay holds a training batch: until then PG variation and the greedy actor
         would train on the empty buffer's zero rows, and offspring are all GA."""
-        return self.replay_rows >= self.config.learner.batch_size
+        return self.replay_rows >= self.config.learner.minibatch_size
 
     # ---- the budget ------------------------------------------------------------------------------
 

@@ -21,7 +21,7 @@ import numpy as np
 import ray
 
 from evaluators.evaluation import Transitions
-from learner import faults
+from learner.runtime import faults
 from services.run import metrics as M
 from services.run.ledger import Ledger
 from services.run.offspring import batch_split, compile_random_policies, insert_offspring, make_offspring

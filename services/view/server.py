@@ -29,7 +29,7 @@ import threading
 import numpy as np
 from aiohttp import web
 
-from archive_store.archive import ORIGINS
+from archive_store.archive import ORIGINS, origin_codes
 from archive_store.serialization import jsonable
 from services.run import metrics as M
 
@@ -43,7 +43,8 @@ SERIES_LENGTH = 10_000
 def elites_of(rows: dict) -> dict:
     """The page's columns of elite rows (as `Archive.rows` or a service's Query gives them)."""
     return {"cells": rows["cells"], "fitness": rows["fitness"], "descriptors": rows["descriptors"],
-            "origin": rows["origin"], "generation": rows["generation"], "ids": rows["ids"]}
+            "origin": origin_codes(rows["origin"], len(rows["cells"])), "generation": rows["generation"],
+            "ids": rows["ids"]}
 
 
 def tessellation_of(info: dict) -> dict:

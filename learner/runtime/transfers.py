@@ -41,10 +41,10 @@ def to_host(tree):
     return host
 
 
-def to_device(tree):
-    """`jax.device_put(tree)`, counted."""
+def to_device(tree, device=None):
+    """`jax.device_put(tree, device)`, counted."""
     count(TO_DEVICE, tree)
-    return jax.device_put(tree)
+    return jax.device_put(tree, device)
 
 
 def counts() -> dict[str, int]:

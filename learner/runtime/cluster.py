@@ -1,4 +1,4 @@
-"""The processes of a run: starting or joining Ray (the embedded default binds every port to 127.0.0.1),
+"""Starting or joining Ray (the embedded default binds every port to 127.0.0.1),
 and JAX's persistent compilation cache, shared by the driver and every Ray worker of the run.
 
 The cache is configured through JAX's own environment variables (`JAX_COMPILATION_CACHE_DIR`, ...),
@@ -17,7 +17,7 @@ import sys
 
 LOOPBACK_ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
 CACHE_ENV = "GACQD_JAX_CACHE"
-PROGRAMS_ENV = "GACQD_TRACED_PROGRAMS"  # learner.programs reads it; spelled here too, as importing it imports JAX
+PROGRAMS_ENV = "GACQD_TRACED_PROGRAMS"  # learner.runtime.programs reads it (spelled here: that one imports JAX)
 CVT_CACHE_ENV = "GACQD_CVT_CACHE"  # archive_store.tessellation reads it (spelled here: this module imports nothing)
 DEFAULT_CACHE_DIR = os.path.join(os.path.expanduser("~"), ".cache", "gacqd", "jax")
 
@@ -25,7 +25,7 @@ DEFAULT_CACHE_DIR = os.path.join(os.path.expanduser("~"), ".cache", "gacqd", "ja
 def compilation_cache_env(path: str | None = None) -> dict[str, str]:
     """JAX's cache settings as environment variables: programs that took >= 0.5 s to compile are kept in
     `path` (default: $GACQD_JAX_CACHE, else ~/.cache/gacqd/jax), the traced episode programs in its
-    `traced/` folder (`learner.programs`: a process skips the seconds of tracing an MJX rollout) and the CVT
+    `traced/` folder (`learner.runtime.programs`: a process skips the seconds of tracing an MJX rollout) and the CVT
     centroids in its `cvt/` folder (`archive_store.tessellation`: a new archive skips the k-means).
     Keeping every compiled program makes a warm start faster and a cold one slower (tests/test_learner.py warm
     51 -> 37 s, test_tasks.py cold 195 -> 223 s on a 2-core CPU): 0.5 s keeps the programs that matter without

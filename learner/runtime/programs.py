@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 PROGRAMS_ENV = "GACQD_TRACED_PROGRAMS"
-_SOURCES = pathlib.Path(__file__).resolve().parent.parent
+_SOURCES = pathlib.Path(__file__).resolve().parents[2]  # the repository's root: its packages' sources
 _log = logging.getLogger(__name__)
 
 
@@ -49,6 +49,15 @@ def cached_jit(fn: Callable, identity: str, donate_argnums: Sequence[int] = ()) 
     if not folder or not _serialization_available():
         return jax.jit(fn, donate_argnums=tuple(donate_argnums))
     return _CachedProgram(fn, identity, tuple(donate_argnums), pathlib.Path(folder))
+
+
+def compiled(program: Callable, *args) -> Callable:
+    """`program` (`cached_jit`'s or `jax.jit`'s) for these arguments (arrays or `jax.ShapeDtypeStruct`s), compiled
+    now or loaded from the compilation cache: called with arguments of that structure it never compiles again.
+    Its `out_info` is the output's tree of `jax.ShapeDtypeStruct`s."""
+    if isinstance(program, _CachedProgram):
+        return program.compiled(*args)
+    return program.lower(*args).compile()
 
 
 @functools.cache
@@ -65,9 +74,9 @@ def _serialization_available() -> bool:
 def _environment_digest() -> str:
     """What fixes a trace besides its function and arguments: the sources, the versions and JAX's settings."""
     digest = hashlib.sha256()
-    for package in ("evaluators", "learner"):
-        for path in sorted((_SOURCES / package).glob("*.py")):
-            digest.update(f"{package}/{path.name}".encode())
+    for package in ("archive_store", "evaluators", "learner"):  # the generation's program traces the mirror too
+        for path in sorted((_SOURCES / package).rglob("*.py")):
+            digest.update(str(path.relative_to(_SOURCES)).encode())
             digest.update(path.read_bytes())
     for dist in ("jax", "jaxlib", "mujoco", "mujoco-mjx"):
         digest.update(f"{dist}={importlib.metadata.version(dist)}".encode())
@@ -93,6 +102,13 @@ class _CachedProgram:
         from the compilation cache, without running it."""
         program, out_tree, leaves = self._compiled_for(args)
         return program.lower(*args) if out_tree is None else program.lower(*leaves)
+
+    def compiled(self, *args) -> Callable:
+        """`compiled(self, *args)`: the program for these arguments' signature, compiled ahead."""
+        program, out_tree, leaves = self._compiled_for(args)
+        if out_tree is None:
+            return program.lower(*args).compile()
+        return _Unflattened(program.lower(*leaves).compile(), out_tree)
 
     def _compiled_for(self, args: tuple) -> tuple[Callable, object, list]:
         leaves, in_tree = jax.tree.flatten(args)
@@ -137,6 +153,17 @@ class _CachedProgram:
 
         exported = jax.export.export(jax.jit(flat))(*avals)
         return exported, out_trees[0]
+
+
+class _Unflattened:
+    """A compiled program of flat leaves, called with the arguments' trees and returning the output's tree."""
+
+    def __init__(self, executable, out_tree):
+        self._executable, self._out_tree = executable, out_tree
+        self.out_info = jax.tree.unflatten(out_tree, executable.out_info)
+
+    def __call__(self, *args):
+        return jax.tree.unflatten(self._out_tree, self._executable(*jax.tree.leaves(args)))
 
 
 class _Unkeyable(Exception):
