@@ -34,7 +34,7 @@ def test_iso_line_is_its_formula():
 def composed():
     """Emitters over a small learner, and a selection of parents i at rank i of the draws (its ids 100 + i)."""
     learner = Learner(LearnerConfig(ActorCriticConfig(critic_hidden=(8, 8), policy_hidden=(4,)), pg_steps=2,
-                                    batch_size=4, replay_capacity=16), 5, 2)
+                                    minibatch_size=4, replay_capacity=16), 5, 2)
     state = learner.init(jax.random.PRNGKey(0))
     chosen = Emitters(learner.policy, Split(3, 2, 1), 0.0, 0.0, learner)  # no GA noise: a GA offspring is its x
     pool = jax.random.normal(jax.random.PRNGKey(1), (2 * chosen.batch_size, learner.policy.genotype_size))

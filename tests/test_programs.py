@@ -115,7 +115,7 @@ def test_a_learner_built_again_loads_its_programs_and_trains_to_the_same_bits(mo
     and loaded by the next (as a restarted learner process does); jax.jit's update agrees within rounding."""
     monkeypatch.setenv(programs.PROGRAMS_ENV, str(tmp_path))
     config = LearnerConfig(ActorCriticConfig("sac", critic_hidden=(8, 8), policy_hidden=(5,)), num_loops=2,
-                           pg_steps=2, batch_size=8, replay_capacity=64)
+                           pg_steps=2, minibatch_size=8, replay_capacity=64)
     rng = np.random.default_rng(0)
     batch = Batch(*(rng.normal(size=shape).astype(np.float32) for shape in ((32, 3), (32, 2), (32,), (32, 3), (32,))))
 
