@@ -478,3 +478,15 @@ def test_sigterm_drains_snapshots_and_the_cli_reads_the_archive(tmp_path):
     finally:
         proc.send_signal(signal.SIGTERM)
         proc.wait(timeout=30)
+
+
+def test_the_readmes_client_snippet_runs_as_written(server):
+    """The README's `ArchiveClient` lines, run against a served ant_uni archive (its address and token put in):
+    they left `genotypes` undefined, and `query()`'s origins came back as codes."""
+    readme = open(os.path.join(os.path.dirname(os.path.dirname(__file__)), "README.md")).read()
+    snippet = next(block for block in readme.split("```python")[1:] if "ArchiveClient(" in block).split("```")[0]
+    namespace: dict = {}
+    exec(snippet.replace('"127.0.0.1:50051"', repr(server.address)).replace('token="T"', f"token={TOKEN!r}"),
+         namespace)
+    assert namespace["parents"].shape == (128, namespace["size"])
+    assert list(namespace["best"]["origin"]) == ["ga"] and namespace["best"]["genotypes"].shape == (1, namespace["size"])
