@@ -489,4 +489,5 @@ def test_the_readmes_client_snippet_runs_as_written(server):
     exec(snippet.replace('"127.0.0.1:50051"', repr(server.address)).replace('token="T"', f"token={TOKEN!r}"),
          namespace)
     assert namespace["parents"].shape == (128, namespace["size"])
-    assert list(namespace["best"]["origin"]) == ["ga"] and namespace["best"]["genotypes"].shape == (1, namespace["size"])
+    best = namespace["best"]
+    assert list(best["origin"]) == ["ga"] and best["genotypes"].shape == (1, namespace["size"])
