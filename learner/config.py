@@ -58,7 +58,7 @@ class Algorithm:
 
 # The registry of actor-critic modules, by the name `learner.actor_critic.algorithm` takes (docs/extending.md).
 ALGORITHMS: dict[str, Algorithm] = {
-    "td3": Algorithm("deterministic", ("tau", "policy_noise", "noise_clip")),
+    "td3": Algorithm("deterministic", ("tau", "policy_noise", "noise_clip", "td3")),
     "sac": Algorithm("gaussian", ("tau", "alpha_init", "alpha_lr")),
     "droq": Algorithm("gaussian", ("tau", "alpha_init", "alpha_lr", "dropout")),
     "crossq": Algorithm("deterministic", ("policy_noise", "noise_clip", "crossq")),  # no target networks: no tau
@@ -103,6 +103,23 @@ class CrossQConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class TD3Config:
+    """TD3's own settings (`learner/td3.py`): Adam's betas for the actor and the critics (PG variation's Adam
+    keeps optax's, b1 0.9), and whether the critics' target actions come from a target actor (TD3's, updated by
+    tau) or from the live actor (CrossQ's way: b1 = 0.5 and `target_actor = false` with lr 1e-3 make the
+    control that isolates CrossQ's critic, docs/crossq.md)."""
+
+    adam_b1: float = 0.9
+    adam_b2: float = 0.999
+    target_actor: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("adam_b1", "adam_b2"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                raise ValueError(f"{name} must be in [0, 1), got {getattr(self, name)}")
+
+
+@dataclasses.dataclass(frozen=True)
 class ActorCriticConfig:
     """The paper's hyperparameter table (PGA-ME with TD3 / SAC / DroQ), and each module's own settings."""
 
@@ -119,6 +136,7 @@ class ActorCriticConfig:
     dropout: float = 0.01  # DroQ critics
     policy_hidden: tuple[int, ...] = (64, 64)
     policy_activation: str = "relu"  # hidden layers of the policies (tanh: the option for other studies)
+    td3: TD3Config = TD3Config()
     crossq: CrossQConfig = CrossQConfig()
 
     def __post_init__(self) -> None:

@@ -6,7 +6,8 @@ Critic (clipped double Q with target policy smoothing):
     L_critic = sum_i mean_batch (Q_i(s, a) - y)^2
 Actor (and PG variation):  L_actor = -mean_batch Q_1(s, pi(s))   (the first critic alone is computed)
 Targets (as QDax's PGA-ME): the critics' theta_targ <- tau * theta + (1 - tau) * theta_targ after every critic
-update, the actor's after every actor update.
+update, the actor's after every actor update. With `td3.target_actor = false` there is no target actor: a'
+comes from the live pi (as CrossQ's). Adam's betas are `td3.adam_b1`, `td3.adam_b2` (0.9, 0.999).
 """
 
 from __future__ import annotations
@@ -38,20 +39,23 @@ def make_td3(config: ActorCriticConfig, obs_size: int, action_size: int) -> Acto
     policy = PolicyNetwork(config.policy_spec, obs_size, action_size)
     critic = TwinCritic(config.critic_hidden)
     q1 = TwinCritic(config.critic_hidden, num_critics=1)  # critic 0 alone, for the actor's loss
-    actor_tx, critic_tx = optax.adam(config.actor_lr), optax.adam(config.critic_lr)
+    own = config.td3
+    adam = lambda lr: optax.adam(lr, b1=own.adam_b1, b2=own.adam_b2)  # noqa: E731
+    actor_tx, critic_tx = adam(config.actor_lr), adam(config.critic_lr)
 
     def init(key: jax.Array) -> TD3State:
         k_actor, k_critic = jax.random.split(key)
         actor = policy.init(k_actor)
         critic_params = critic.init(k_critic, jnp.zeros((1, obs_size)), jnp.zeros((1, action_size)))
         copy = lambda tree: jax.tree.map(jnp.copy, tree)  # noqa: E731  (targets own their buffers: donation)
-        return TD3State(actor, critic_params, copy(actor), copy(critic_params), actor_tx.init(actor),
-                        critic_tx.init(critic_params))
+        return TD3State(actor, critic_params, copy(actor) if own.target_actor else None, copy(critic_params),
+                        actor_tx.init(actor), critic_tx.init(critic_params))
 
     def critic_loss(critic_params, state: TD3State, batch: Batch, key: jax.Array) -> jax.Array:
         noise = jnp.clip(config.policy_noise * jax.random.normal(key, batch.actions.shape),
                          -config.noise_clip, config.noise_clip)
-        next_actions = jnp.clip(policy.act(state.target_actor, batch.next_obs) + noise, -1.0, 1.0)
+        acting = state.target_actor if own.target_actor else state.actor
+        next_actions = jnp.clip(policy.act(acting, batch.next_obs) + noise, -1.0, 1.0)
         next_q = jnp.min(critic.apply(state.target_critic, batch.next_obs, next_actions), axis=0)
         target = jax.lax.stop_gradient(batch.rewards + config.discount * (1.0 - batch.terminations) * next_q)
         q = critic.apply(critic_params, batch.obs, batch.actions)  # [2, N]
@@ -66,9 +70,8 @@ def make_td3(config: ActorCriticConfig, obs_size: int, action_size: int) -> Acto
         loss, grads = jax.value_and_grad(pg_loss)(state.actor, state, batch)
         updates, actor_opt = actor_tx.update(grads, state.actor_opt)
         actor = optax.apply_updates(state.actor, updates)
-        return state.replace(actor=actor, actor_opt=actor_opt,
-                             target_actor=optax.incremental_update(actor, state.target_actor, config.tau)), {
-            "actor_loss": loss}
+        target = optax.incremental_update(actor, state.target_actor, config.tau) if own.target_actor else None
+        return state.replace(actor=actor, actor_opt=actor_opt, target_actor=target), {"actor_loss": loss}
 
     def q_values(state: TD3State, obs: jax.Array, actions: jax.Array) -> jax.Array:
         return critic.apply(state.critic, obs, actions)

@@ -252,12 +252,12 @@ def test_the_generation_cost_says_which_generations_are_ga_only():
     from services.run.progress import generation_cost
 
     cost = generation_cost(cfg.resolve("pga-me-td3", ["batch_size=8", "task.episode_length=10"]))  # 80 a generation
-    assert "Generation 1 is random and generations 2-4 are GA-only" in cost  # 256 transitions: 4 generations
+    assert "Generation 0 is random and generations 1-3 are GA-only" in cost  # 256 transitions: 4 generations
     assert "replay to hold a training batch (256 transitions)" in cost
-    assert generation_cost(cfg.resolve("pga-me-td3")).endswith("Generation 1 is random")  # 128 x 1000 steps
+    assert generation_cost(cfg.resolve("pga-me-td3")).endswith("Generation 0 is random")  # 128 x 1000 steps
     small = cfg.resolve("pga-me-td3", ["batch_size=8", "task.episode_length=10"])
     resumed = generation_cost(small, first=2)  # a resume at generation 2 (its replay back with the checkpoint)
-    assert "random" not in resumed and "Generations 3-4 are GA-only" in resumed
+    assert "random" not in resumed and "Generations 2-3 are GA-only" in resumed  # numbered as metrics.csv does
     assert generation_cost(small, first=4).endswith("x 100 steps")  # nothing random or GA-only left
 
 

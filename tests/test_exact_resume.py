@@ -113,7 +113,7 @@ def test_killed_and_resumed_ends_as_the_undisturbed_run(undisturbed, tmp_path, p
     done = resume(run)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     assert "resuming" in done.stderr and f"{GENERATIONS} generations" in done.stdout
-    assert "Generation 1 is random" not in done.stderr  # what a resume's generations compute, from where it is
+    assert "Generation 0 is random" not in done.stderr  # what a resume's generations compute, from where it is
     assert run.config_text() == config and not os.path.exists(run.archive_address)
     _assert_same(_outcome(run), undisturbed(pipeline))
 

@@ -28,7 +28,7 @@ import optax
 import pytest
 from point_env import PointReach
 
-from learner.config import ActorCriticConfig, LearnerConfig, SinglePolicyConfig
+from learner.config import ActorCriticConfig, LearnerConfig, SinglePolicyConfig, TD3Config
 from learner.gac import Learner, make_actor_critic
 from learner.networks import CriticMLP, TwinCritic
 from learner.replay import Batch, FIFOReplay
@@ -291,6 +291,30 @@ def test_td3_target_and_losses_match_numpy():
     leaf = lambda t: np.asarray(jax.tree.leaves(t)[0])  # noqa: E731
     np.testing.assert_allclose(leaf(new_state.target_actor),
                                0.005 * leaf(new_state.actor) + 0.995 * leaf(state.target_actor), rtol=1e-5, atol=1e-7)
+
+
+def test_td3_at_crossqs_settings_targets_from_the_live_actor_and_moves_adam_at_b1():
+    """The control of docs/crossq.md: `td3.target_actor = false` takes a' from the live actor and keeps no target
+    actor; `td3.adam_b1` is the actor's and the critics' b1 (after one step Adam's mu^2 / nu is (1 - b1)^2 /
+    (1 - b2) for every parameter: 250 at b1 = 0.5, 10 at optax's 0.9)."""
+    config = ActorCriticConfig("td3", **SMALL, td3=TD3Config(adam_b1=0.5, target_actor=False))
+    td3 = make_actor_critic(config, OBS, ACT)
+    state = _jittered_state(td3)
+    assert state.target_actor is None
+    batch, key = _batch(), jax.random.PRNGKey(3)
+    after_critic, metrics = td3.update_critic(state, batch, key)
+    noise = np.clip(0.2 * np.asarray(jax.random.normal(key, batch.actions.shape)), -0.5, 0.5)
+    next_a = np.clip(np.tanh(np_policy(state.actor, batch.next_obs)) + noise, -1, 1)  # the live actor's
+    y = batch.rewards + 0.99 * (1 - batch.terminations) * np_critics(state.target_critic, batch.next_obs, next_a).min(0)
+    expected = ((np_critics(state.critic, batch.obs, batch.actions) - y) ** 2).mean(1).sum()
+    np.testing.assert_allclose(metrics["critic_loss"], expected, rtol=1e-4)
+    after_actor, _ = td3.update_actor(after_critic, batch, key)
+    assert after_actor.target_actor is None
+    for opt in (after_critic.critic_opt, after_actor.actor_opt):
+        adam = opt[0]
+        for mu, nu in zip(jax.tree.leaves(adam.mu), jax.tree.leaves(adam.nu)):
+            moved = np.asarray(nu) > 1e-20
+            np.testing.assert_allclose(np.asarray(mu)[moved] ** 2 / np.asarray(nu)[moved], 250.0, rtol=1e-3)
 
 
 def test_td3_soft_updates_the_target_critic_after_each_critic_step_and_the_target_actor_after_each_actor_step():

@@ -35,6 +35,10 @@ G_SWEEP = (150, 500, 2_500, 5_000, 25_000)
 # DroQ Reg. + C-UTD was capped in time in the paper (21 h for 10^6 evaluations); the same cap per evaluation, here
 # also for the single-policy baselines, whose DroQ (20 critic updates per transition) would take 6 h at 10^4.
 CUTD_SECONDS_PER_EVALUATION = 21 * 3600 / 1_000_000
+# TD3 at CrossQ's optimiser settings (lr 1e-3, Adam b1 0.5, no target actor): the control that isolates CrossQ's
+# critic (batch renormalization, the joint pass, no target critic) from the rest of its recipe (docs/crossq.md)
+CROSSQ_OPTIMISER = ("learner.actor_critic.critic_lr=0.001", "learner.actor_critic.actor_lr=0.001",
+                    "learner.actor_critic.td3.adam_b1=0.5", "learner.actor_critic.td3.target_actor=false")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,7 +51,7 @@ class Run:
 
     @property
     def name(self) -> str:
-        extra = "".join("_" + s.split(".")[-1].replace("=", "") for s in self.settings)
+        extra = "".join("_" + key.split(".")[-1] + value for key, _, value in (s.partition("=") for s in self.settings))
         return f"{self.preset}_{self.task}{extra}_s{self.seed}"
 
 
@@ -68,9 +72,11 @@ def studies(evaluations: int = EVALUATIONS) -> dict[str, list[Run]]:
         # 4. beyond the paper: PGA-ME (CrossQ) beside PGA-ME (TD3) at the original PGA-ME's training budget (300
         # critic steps a generation: G = 150 x G_critic 2 for both), on ant_uni (docs/crossq.md)
         "crossq": [Run(p, "ant_uni", s, ("learner.num_loops=150",)) for p in ("pga-me-td3", "pga-me-crossq")
-                   for s in SEEDS],
+                   for s in SEEDS] + [Run("pga-me-td3", "ant_uni", s, ("learner.num_loops=150", *CROSSQ_OPTIMISER))
+                                      for s in SEEDS],
         # 5. and their single-policy baselines, one critic update per transition
-        "crossq_baselines": [Run(p, "ant_uni", s) for p in ("td3", "crossq") for s in SEEDS],
+        "crossq_baselines": [Run(p, "ant_uni", s) for p in ("td3", "crossq") for s in SEEDS]
+                            + [Run("td3", "ant_uni", s, CROSSQ_OPTIMISER) for s in SEEDS],
     }
 
 

@@ -90,13 +90,13 @@ def generation_cost(config: RunConfig, first: int = 0) -> str:
         from services.run.offspring import batch_split
 
         pg, k = batch_split(config).pg, generations_without_pg(config)
-        low = max(first + 1, 2)  # 1-based, as the progress line counts them
-        ga_only = (f"generations {low}-{k:,} are GA-only" if k > low else f"generation {k} is GA-only" if k == low
-                   else "")
+        low, last = max(first, 1), k - 1  # numbered from 0, as metrics.csv and the progress line number them
+        ga_only = (f"generations {low}-{last:,} are GA-only" if last > low else
+                   f"generation {last} is GA-only" if last == low else "")
         words += (f"; the learner's train() of G = {c.num_loops:,} loops: {c.num_loops * c.critic_steps:,} critic and "
                   f"{c.num_loops * c.actor_steps:,} actor steps of {c.minibatch_size} transitions, and PG variation: "
                   f"{pg} offspring x {c.pg_steps} steps")
-        random = "Generation 1 is random" if first == 0 else ""
+        random = "Generation 0 is random" if first == 0 else ""
         if random or ga_only:
             words += ". " + (f"{random} and {ga_only}" if random and ga_only else (random or ga_only[0].upper() +
                                                                                    ga_only[1:]))
