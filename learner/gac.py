@@ -151,15 +151,17 @@ class Learner:
         """The PG emitter (the pure function `vary` compiles): offspring genotypes [P, G], `pg_steps` Adam steps
         (lr pg_lr) on the actor loss from each parent.
 
-        Each step draws one batch of transitions that every offspring's step uses (as QDax's PGA-ME)."""
+        Each step draws one batch of transitions that every offspring's step uses (as QDax's PGA-ME), and a key of
+        its own for each offspring's loss (a stochastic one, SAC's, draws its own actions)."""
         steps = self.config.pg_steps if pg_steps is None else pg_steps
         tx = optax.adam(self.config.pg_lr)
-        grad = jax.vmap(jax.grad(self.algorithm.pg_loss), in_axes=(0, None, None, None))
+        grad = jax.vmap(jax.grad(self.algorithm.pg_loss), in_axes=(0, None, None, 0))
+        num_parents = parents.shape[0]
 
         def step(carry, k):
             params, opt_state = carry  # [P, ...] each
             k_batch, k_loss = jax.random.split(k)
-            grads = grad(params, state.ac, self._sample(state.replay, k_batch), k_loss)
+            grads = grad(params, state.ac, self._sample(state.replay, k_batch), jax.random.split(k_loss, num_parents))
             updates, opt_state = jax.vmap(tx.update)(grads, opt_state)
             return (optax.apply_updates(params, updates), opt_state), None
 

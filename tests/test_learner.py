@@ -595,6 +595,19 @@ def test_pg_variation_draws_one_batch_per_step_for_every_offspring():
     np.testing.assert_allclose(alone[0], twice[0], rtol=1e-5, atol=1e-6)
 
 
+def test_pg_variation_gives_each_offspring_its_own_key():
+    """SAC's PG loss samples actions: the same parent twice draws two samples, two offspring (every parent
+    had the same key, so a stochastic loss drew the same noise for all offspring)."""
+    config = LearnerConfig(ActorCriticConfig("sac", **SMALL), num_loops=2, replay_capacity=256, minibatch_size=16,
+                           pg_steps=5)
+    learner = Learner(config, OBS, ACT)
+    state = learner.add(learner.init(jax.random.PRNGKey(0)), _batch(9, n=256), np.ones(256, bool))
+    state, _ = learner.train(state)
+    parent = learner.policy.init_genotypes(jax.random.PRNGKey(7), 1)
+    twice = np.asarray(learner.vary(state, parent[np.array([0, 0])], jax.random.PRNGKey(8)))
+    assert not np.allclose(twice[0], twice[1])
+
+
 @pytest.mark.parametrize("algorithm", ["td3", "sac"])
 def test_pg_variation_raises_the_critics_value_of_the_offspring(algorithm):
     # A small temperature, so SAC's variation climbs mostly Q rather than entropy.
