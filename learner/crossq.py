@@ -18,13 +18,15 @@ Batch renormalization (Ioffe 2017), per feature, training mode:
     r = 1, d = 0 for the first `warmup_steps` training calls (plain batch normalization);
     mu <- m mu + (1 - m) mu_B,  sigma^2 <- m sigma^2 + (1 - m) sigma_B^2
 evaluation mode: x_hat = (x - mu) / sigma; then gamma * x_hat + beta. sigma_B^2 is the batch's biased
-variance, and every sigma has epsilon added to its variance.
+variance, and every sigma has epsilon added to its variance. (sbx's layer, after the warm-up, normalises by the
+batch mean shifted by d sqrt(sigma_B^2) / r and the variance sigma_B^2 / r^2, epsilon added after: the same but
+where sigma_B^2 is near epsilon, a unit almost constant over the batch, whose d it shrinks and this one does not.)
 
 Departures from the paper (its code's TD3 mode), each a choice of this framework: the actor has no batch
 renormalization (policies are the archive's plain MLP genotypes, evaluated without statistics); the actor's
 loss reads the first critic (TD3's Q_1, as this project's TD3) where CrossQ's code takes the minimum; the
-actor's update count is the learner's G_actor per loop (the preset's G_critic = 3, G_actor = 1 is CrossQ's
-policy delay of 3).
+actor's update count is the learner's G_actor per loop (the preset's G_critic = 2, G_actor = 1, PGA-ME's, where
+CrossQ's code updates the actor every 3rd critic step). PG variation's Adam is the learner's (b1 0.9, `pg_lr`).
 """
 
 from __future__ import annotations

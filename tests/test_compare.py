@@ -378,3 +378,25 @@ def test_variation_utility_is_the_share_of_each_operators_offspring_added(tmp_pa
     assert compare(dirs, str(tmp_path / "report"))["utility"] == list(rows.values())
     text = format_table([], [], list(rows.values()))
     assert "Variation utility" in text and "50.00" in text and "actor" in text
+
+
+def test_an_older_runs_config_groups_with_a_newer_ones_of_the_same_settings(tmp_path):
+    """An older config.toml lacks the keys added since and names the minibatch `learner.batch_size`: it is read
+    with the defaults and the new names, so the two runs are one preset's replications, not two groups named by
+    every key one of them left out."""
+    finals = {"qd_score": 10.0, "coverage": 1.0, "max_fitness": 2.0}
+    older = write_run(tmp_path / "runs", "pga-me-td3", "ant_uni", 0, finals)
+    with open(os.path.join(older, "config.toml"), "a") as f:
+        f.write("\n[checkpoint]\nreplay_every = 0\n")  # a retired key
+    newer = write_run(tmp_path / "runs", "pga-me-td3", "ant_uni", 1, finals)
+    with open(os.path.join(newer, "config.toml")) as f:
+        text = f.read()
+    with open(os.path.join(newer, "config.toml"), "w") as f:
+        f.write(text.replace("[learner]\nnum_loops = 150\n", "[learner]\nnum_loops = 150\nminibatch_size = 256\n"
+                                                             "loops_batch = 0\n"))
+    with open(os.path.join(older, "config.toml")) as f:
+        text = f.read()
+    with open(os.path.join(older, "config.toml"), "w") as f:
+        f.write(text.replace("[learner]\nnum_loops = 150\n", "[learner]\nnum_loops = 150\nbatch_size = 256\n"))
+    groups = group_runs([load_run(older), load_run(newer)])
+    assert [name for name, _ in groups] == ["pga-me-td3"] and len(next(iter(groups.values()))) == 2

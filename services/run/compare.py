@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import logging
 import math
 import os
 import re
@@ -27,6 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from archive_store.serialization import jsonable
+from services.common import config as cfg
 from services.run import metrics as M
 from services.run.run_dir import RunDirectory
 
@@ -84,7 +86,8 @@ def load_run(run_dir: str | os.PathLike) -> Run:
         raise ValueError(f"{path}: not a directory")
     run = RunDirectory(path)
     config = _check_config(run.config_table(), run.config_file)
-    settings = {k: v for k, v in _flatten(config).items() if not k.startswith(_NOT_SETTINGS)}
+    settings = {k: v for k, v in _flatten(_with_defaults(config, run.config_file)).items()
+                if not k.startswith(_NOT_SETTINGS)}
     return Run(path, config["preset"], config["task"]["name"], config["task"].get("episode_length", 1000),
                config["seed"], _metrics(run), settings)
 
@@ -94,6 +97,21 @@ def _flatten(d: dict, prefix: str = "") -> dict:
     for k, v in d.items():
         out.update(_flatten(v, f"{prefix}{k}.") if isinstance(v, dict) else {prefix + k: v})
     return out
+
+
+def _with_defaults(config: dict, file: str) -> dict:
+    """The config with every key this version has, at its default where the file leaves it out, and under its
+    new name where it was renamed: an older run's config.toml does not differ from a newer one's by keys added
+    since. A file this version cannot read (a newer one's) as it is. Retired keys pass over without a word."""
+    logger = logging.getLogger("gacqd")
+    level = logger.level
+    logger.setLevel(logging.ERROR)
+    try:
+        return cfg.to_dict(cfg.load_toml(file))
+    except (cfg.ConfigError, OSError, ValueError):
+        return config
+    finally:
+        logger.setLevel(level)
 
 
 def _check_config(config: dict, file: str) -> dict:

@@ -20,9 +20,11 @@ PHASES = ("select", "vary", "train", "evaluate", "insert", "learn", "checkpoint"
 TIME_GENERATION = "time_generation"
 # throughput
 ENV_STEPS, ENV_STEPS_PER_S, LEARNER_STEPS_PER_S = "env_steps", "env_steps_per_s", "learner_steps_per_s"
-# the learner's last train()
+# the learner's last train(): its module's metrics (these, and any other its update functions return, under the
+# names they give them: docs/extending.md) and the replay's size
 CRITIC_LOSS, ACTOR_LOSS, ALPHA, REPLAY_SIZE = "critic_loss", "actor_loss", "alpha", "replay_size"
 LEARNER = (CRITIC_LOSS, ACTOR_LOSS, ALPHA, REPLAY_SIZE)
+TRAIN_BOOKKEEPING = ("critic_steps", "train_seconds", "env_steps", "mean_return")  # a train() answer's, for the loop
 TRAIN_RETURN = "train_return"  # single-policy: the mean return of the training episodes
 
 def phase(name: str) -> str:
@@ -48,8 +50,13 @@ NULLABLE = (QD_SCORE, COVERAGE, MAX_FITNESS, MEAN_FITNESS)  # numbers, or null w
 
 
 def learner_columns(metrics: dict) -> dict:
-    """The columns of a learner's (or single-policy trainer's) `train()` answer that ran."""
-    row = {k: metrics[k] for k in LEARNER if k in metrics}
+    """The columns of a learner's (or single-policy trainer's) `train()` answer: every metric its module's
+    update functions returned, a module's own included, and the learner's steps per second. A module's metric
+    named as one of the run's own columns is refused (ValueError)."""
+    row = {k: v for k, v in metrics.items() if k not in TRAIN_BOOKKEEPING}
+    clash = sorted(set(row) & (set(COLUMNS) - set(LEARNER)))
+    if clash:
+        raise ValueError(f"the learner's metrics {clash} are named as columns of the run's own: name them otherwise")
     if metrics.get("train_seconds"):
         row[LEARNER_STEPS_PER_S] = metrics["critic_steps"] / metrics["train_seconds"]
     return row
