@@ -8,6 +8,7 @@ import tomllib
 
 import pytest
 
+from learner.config import ALGORITHMS
 from services.common import config as cfg
 from services.run.compare import compare
 from services.run.offspring import batch_split
@@ -19,8 +20,10 @@ COMMITTED_RUNS = sorted(glob.glob(os.path.join(REPO, "benchmarks", "results", "r
 
 
 def test_presets_are_the_papers_algorithms_with_its_defaults():
-    assert cfg.preset_names() == ["crossq", "droq", "map-elites", "pga-me-crossq", "pga-me-droq-reg",
-                                  "pga-me-droq-reg-cutd", "pga-me-original", "pga-me-sac", "pga-me-td3", "sac", "td3"]
+    # the paper's presets are there (a new module's may be added beside them: the list is read, not pinned)
+    assert {"map-elites", "pga-me-droq-reg", "pga-me-droq-reg-cutd", "pga-me-original", "pga-me-sac", "pga-me-td3",
+            "td3", "sac", "droq"} <= set(cfg.preset_names())
+    assert {cfg.load_preset(n).learner.actor_critic.algorithm for n in cfg.preset_names()} <= set(ALGORITHMS)
     td3 = cfg.load_preset("pga-me-td3")
     assert (td3.batch_size, td3.variation.iso_sigma, td3.variation.line_sigma, td3.variation.p_pg) == (128, 0.01, 0.1,
                                                                                                        0.5)
@@ -31,7 +34,7 @@ def test_presets_are_the_papers_algorithms_with_its_defaults():
         100, 1e-3, 10**6, 256)
     me = cfg.load_preset("map-elites")
     assert me.variation.p_pg == 0 and not me.needs_learner
-    single = ("td3", "sac", "droq", "crossq")
+    single = [n for n in ALGORITHMS if n in cfg.preset_names()]  # a module's baseline preset is named as it
     assert {n: cfg.load_preset(n).mode for n in single} == dict.fromkeys(single, "single-policy")
     assert cfg.load_preset("pga-me-sac").evaluation.stochastic  # SAC policies sample, as in the paper
     assert cfg.load_preset("pga-me-sac").policy_spec.head == "gaussian" and td3.policy_spec.head == "deterministic"
@@ -94,7 +97,7 @@ def test_overrides_as_written_in_the_issue():
     ("learner.critic_stepz=3", "unknown key 'learner.critic_stepz': LearnerConfig has no field 'critic_stepz'"),
     ("task=ant_uni", "'task' is a section"),
     ("task.name.x=1", "task.name is not a section"),
-    ("learner.actor_critic.algorithm=ppo", "must be one of ['td3', 'sac', 'droq', 'crossq'], got 'ppo'"),
+    ("learner.actor_critic.algorithm=ppo", f"must be one of {list(ALGORITHMS)}, got 'ppo'"),
     ("variation.p_pg=1.5", "p_pg must be in [0, 1], got 1.5"),
     ("evaluation.stochastic=1", "must be true or false, got 1"),
     ("learner.actor_critic.critic_hidden=256", "must be a list like [256, 256]"),
