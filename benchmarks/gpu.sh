@@ -29,8 +29,9 @@
 #   runs                the PGA-ME presets on ant_uni, GENERATIONS each: runs.tar.gz
 #   crossq              PGA-ME (CrossQ) beside PGA-ME (TD3) at the paper's sizes (ant_uni, T = 1000, CrossQ's
 #                       2048-wide critics, 300 critic steps a generation, EVALUATIONS each (default 1,280: ten
-#                       generations), seeds 0-2: the `crossq` study), after the two learners' critic steps/s on
-#                       ant: learner_crossq.json, reproduce.tar.gz
+#                       generations), seeds 0-2: the `crossq` study, with its TD3 control), after the critic
+#                       update's FLOPs and seconds and the two learners' critic steps/s on ant: critic_cost.json,
+#                       learner_crossq.json, reproduce.tar.gz
 #   reproduce           one call of a reproduction study (STUDY: baselines, main, g_sweep, crossq or
 #                       crossq_baselines): reproduce.tar.gz (earlier exports in benchmarks/results/reproduce/ skipped)
 set -u
@@ -111,6 +112,7 @@ job_learner() {
 }
 
 job_crossq() {
+  timeout "$(left)" python3 -m benchmarks.critic_cost --out "$OUT/critic_cost.json"
   timeout "$(left)" python3 -m benchmarks.learner --repeats 2 --critic-loops 300 --algorithms td3 crossq \
     --tasks ant_uni --out "$OUT/learner_crossq.json"
   STUDY=crossq EVALUATIONS=${EVALUATIONS:-1280} SECONDS_PER_RUN=${SECONDS_PER_RUN:-150} job_reproduce
