@@ -32,8 +32,11 @@
 #                       generations), seeds 0-2: the `crossq` study, with its TD3 control), after the critic
 #                       update's FLOPs and seconds and the two learners' critic steps/s on ant: critic_cost.json,
 #                       learner_crossq.json, reproduce.tar.gz
+#   critic_cost         one critic update's FLOPs, bytes, HLO ops and seconds: TD3 [256, 256], CrossQ [2048, 2048] and
+#                       [256, 256] (benchmarks/critic_cost.py): critic_cost.json
 #   reproduce           one call of a reproduction study (STUDY: baselines, main, g_sweep, crossq or
-#                       crossq_baselines): reproduce.tar.gz (earlier exports in benchmarks/results/reproduce/ skipped)
+#                       crossq_baselines; SETTINGS: KEY=VALUE ... for every run): reproduce.tar.gz (earlier exports
+#                       in benchmarks/results/reproduce/ skipped)
 set -u
 cd "$(dirname "$0")/.."
 OUT=${OUT:-$PWD/gpu-out}
@@ -111,8 +114,12 @@ job_learner() {
     --out "$OUT/learner.json"
 }
 
-job_crossq() {
+job_critic_cost() {
   timeout "$(left)" python3 -m benchmarks.critic_cost --out "$OUT/critic_cost.json"
+}
+
+job_crossq() {
+  job_critic_cost
   timeout "$(left)" python3 -m benchmarks.learner --repeats 2 --critic-loops 300 --algorithms td3 crossq \
     --tasks ant_uni --out "$OUT/learner_crossq.json"
   STUDY=crossq EVALUATIONS=${EVALUATIONS:-1280} SECONDS_PER_RUN=${SECONDS_PER_RUN:-150} job_reproduce
@@ -145,7 +152,8 @@ job_reproduce() {
   mkdir -p "$OUT/reproduce"
   cp -r benchmarks/results/reproduce/. "$OUT/reproduce/" 2>/dev/null || true
   PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH} python3 benchmarks/reproduce/studies.py "${STUDY:?set STUDY to baselines, main, g_sweep, crossq or crossq_baselines}" --root /tmp/reproduce \
-    --export "$OUT/reproduce" --deadline "$(left)" --seconds-per-run "${SECONDS_PER_RUN:-420}" ${ONLY:+--only "$ONLY"}
+    --export "$OUT/reproduce" --deadline "$(left)" --seconds-per-run "${SECONDS_PER_RUN:-420}" ${ONLY:+--only "$ONLY"} \
+    $(for s in ${SETTINGS:-}; do printf -- '--set %s ' "$s"; done)
   # one file back: the runs are folders two levels down, deeper than the device tool returns
   tar -czf "$OUT/reproduce.tar.gz" -C "$OUT" reproduce && rm -r "$OUT/reproduce"
 }
