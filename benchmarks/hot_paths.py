@@ -36,17 +36,16 @@ def rollout(repeats: int) -> float:
 
 def generation(repeats: int) -> float:
     """One generation as one program (`evaluators.generation`): ant_uni, B = 32, T = 100, 1,024 CVT cells, TD3's
-    G = 50 loops and PG variation of 15 parents x 100 steps."""
-    import functools
-
+    G = 50 loops and PG variation of 15 parents x 100 steps; the program as a run compiles it (`spec.program()`:
+    its trace kept on disk where $GACQD_TRACED_PROGRAMS names a folder, the exported module then run)."""
     from archive_store import mirror as mirrors
     from archive_store.tessellation import CVT
     from evaluators.generation import GenerationSpec, initial_state
-    from evaluators.generation import generation as one_generation
     from evaluators.rollout import EvaluatorConfig, build_episode
     from learner.config import ActorCriticConfig, LearnerConfig
     from learner.emitters import Emitters, batch_split
     from learner.gac import Learner
+    from learner.runtime.programs import compiled
 
     episode = build_episode(EvaluatorConfig("ant_uni", episode_length=100, start_key=(0, 1)))
     learner = Learner(LearnerConfig(ActorCriticConfig("td3"), num_loops=50, replay_capacity=100_000), 27, 8)
@@ -54,7 +53,7 @@ def generation(repeats: int) -> float:
     spec = GenerationSpec(episode, emitters, mirrors.DeviceCells.of(CVT(1024, 4, seed=0)), 0.0, 50, start_key=(0, 1))
     mirror = mirrors.empty(1024, episode.policy.genotype_size, 4)
     state = initial_state(spec, mirror, learner.init(jax.random.PRNGKey(0)), 0, 0)
-    program = jax.jit(functools.partial(one_generation, spec), donate_argnums=0)
+    program = compiled(spec.program(), state)
     holder = {"state": state}
 
     def step():
