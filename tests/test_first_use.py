@@ -254,3 +254,19 @@ def test_make_run_gpu_installs_the_locked_jaxs_cuda_plugin_and_make_test_stays_o
     assert "cuda" not in test.stdout and "JAX_PLATFORMS=cpu .venv/bin/python -m pytest" in test.stdout
     wrong = make("run", "GPU=cuda11")
     assert wrong.returncode != 0 and "GPU must be cuda12 or cuda13" in wrong.stderr and "'cuda11'" in wrong.stderr
+
+
+def test_a_resume_compiles_nothing_its_run_did_not(tmp_path):
+    """A resume loads the traced generation and its executable from the caches its run filled: no new compiled
+    program (a resumed learner state's uncommitted arrays gave the generation another cache key, 19 s here)."""
+    env = {**ENV, "GACQD_JAX_CACHE": str(tmp_path / "cache")}
+    run_dir = str(tmp_path / "run")
+    settings = [a for s in TINY if not s.startswith(("budget.", "pipeline")) for a in ("--set", s)]
+    first = subprocess.run(gacqd("run", "--preset", "pga-me-td3", "--generations", "2", "--run-dir", run_dir,
+                                 "--quiet", *settings), capture_output=True, text=True, timeout=600, env=env)
+    assert first.returncode == 0, first.stderr[-2000:]
+    cached = sorted(os.listdir(tmp_path / "cache"))
+    resumed = subprocess.run(gacqd("resume", run_dir, "--generations", "3", "--quiet"), capture_output=True,
+                             text=True, timeout=600, env=env)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert sorted(os.listdir(tmp_path / "cache")) == cached
