@@ -6,8 +6,8 @@ compilation cache keeps only what comes after it. `cached_jit` keeps the traced 
 exports it (`jax.export`: StableHLO) to the folder named by $GACQD_TRACED_PROGRAMS, and a later one loads it,
 calls it, and has its compile served by the compilation cache. A program's file is named by a hash of all that
 fixes it: the caller's `identity` (task, policy, episode length, ...), the arguments' structure, shapes and
-dtypes, this project's JAX sources (`archive_store/`, `evaluators/`, `learner/`, their subpackages), the versions of jax, jaxlib, mujoco and
-mujoco-mjx, the backend and the JAX settings that change a trace. A loaded program gives the bits of the one
+dtypes, this project's JAX sources (`archive_store/`, `evaluators/`, `learner/`, their subpackages), the
+versions of jax, jaxlib, mujoco and mujoco-mjx, the backend and the JAX settings that change a trace. A loaded program gives the bits of the one
 traced; beside `jax.jit`'s it is compiled as another module, so XLA may round otherwise (seen: a streamed fitness
 differing in its last bit).
 
