@@ -7,9 +7,9 @@ exports it (`jax.export`: StableHLO) to the folder named by $GACQD_TRACED_PROGRA
 calls it, and has its compile served by the compilation cache. A program's file is named by a hash of all that
 fixes it: the caller's `identity` (task, policy, episode length, ...), the arguments' structure, shapes and
 dtypes, this project's JAX sources (`archive_store/`, `evaluators/`, `learner/`, their subpackages), the
-versions of jax, jaxlib, mujoco and mujoco-mjx, the backend and the JAX settings that change a trace. A loaded program gives the bits of the one
-traced; beside `jax.jit`'s it is compiled as another module, so XLA may round otherwise (seen: a streamed fitness
-differing in its last bit).
+versions of jax, jaxlib, mujoco and mujoco-mjx, the backend and the JAX settings that change a trace. A loaded
+program gives the bits of the one traced; beside `jax.jit`'s it is compiled as another module, so XLA may round
+otherwise (seen: a streamed fitness differing in its last bit).
 
 The folder is trusted as the compilation cache is (it holds programs, and each file's output structure is
 pickled). Without the variable, or without `flatbuffers` (what jax's serialization needs), `cached_jit` is
